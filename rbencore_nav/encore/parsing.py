@@ -2,13 +2,14 @@
 
 The trajectory parser follows the paper (App. D, "Evaluation Details"): an output that cannot be parsed is
 replaced by a **stationary** trajectory (all zeros) so the evaluation is not biased by dropping samples, and the
-failure is flagged and counted in every result. Parsing is safe: a bracket-matched substring goes through
+failure is flagged and counted in every result. The action must follow its header (``Planned Trajectory:``):
+a list elsewhere in the answer (e.g. the trajectory of a retrieved experience) is never taken as the action. Parsing is safe: a bracket-matched substring goes through
 ``ast.literal_eval`` (never ``eval``), and nothing in the input can raise out of :func:`parse_trajectory`.
 
 Example:
     ``parse_trajectory("Planned Trajectory:\\n[(0.1,1.0), ..., (0.6,6.0)]")`` gives ``traj`` of shape (6, 2),
     ``parse_failed=False``; ``parse_trajectory("no idea")`` gives zeros, ``parse_failed=True``,
-    ``reason="no '[' found"``.
+    ``reason="no 'Planned Trajectory:' header"``.
 """
 
 from __future__ import annotations
@@ -130,7 +131,8 @@ def parse_trajectory(text: str, n: int = 6, domain: str = "driving") -> ParsedTr
     Args:
         text: The model output (whole prior completion or only its action part).
         n: Required number of points (6 for driving).
-        domain: Selects the action header searched first (``"Planned Trajectory:"`` for driving).
+        domain: Selects the action header that must precede the list (``"Planned Trajectory:"`` for driving;
+            the list after its LAST occurrence is parsed).
 
     Returns:
         The parsed trajectory, or zeros ``(n, 2)`` with ``parse_failed=True`` and the reason.
@@ -139,8 +141,13 @@ def parse_trajectory(text: str, n: int = 6, domain: str = "driving") -> ParsedTr
         raise ValueError(f"n must be >= 1, got {n}")
     if not isinstance(text, str):
         return ParsedTrajectory(np.zeros((n, 2)), True, f"not a string ({type(text).__name__})")
+    header = ACTION_HEADER.get(domain)
+    if header is None:
+        raise KeyError(f"unknown domain {domain!r}; valid: {', '.join(ACTION_HEADER)}")
+    if header not in text:
+        return ParsedTrajectory(np.zeros((n, 2)), True, f"no {header!r} header")
     try:
-        body = bracketed_list(text, ACTION_HEADER.get(domain))
+        body = bracketed_list(text, header)
         traj = points_from_literal(body, n)
     except ValueError as exc:
         return ParsedTrajectory(np.zeros((n, 2)), True, str(exc))

@@ -5,24 +5,22 @@ from __future__ import annotations
 from collections.abc import Sequence
 from typing import Any, Protocol, runtime_checkable
 
-import numpy as np
+from rbencore_nav.encore.refine import Proposal
 
 
 @runtime_checkable
 class ReasoningModel(Protocol):
     """A jointly trained prior p(Z, A | C) and posterior q(Z | C, A).
 
-    ``demo`` and traces are opaque to refinement: it only reads ``demo.id`` and ``trace.strategy``.
+    ``demo`` objects are opaque to refinement: it only reads ``demo.id``; of a candidate it reads the parsed
+    trace's ``strategy`` and the ``well_formed`` flag.
     """
 
-    def sample_posterior(self, demo: Any, k: int, *, temperature: float, seed: int) -> list[Any]:
-        """Draw ``k`` traces Z ~ q(. | C, A); deterministic given ``seed``."""
-        ...
+    def propose(self, demos: Sequence[Any], k: int, *, temperature: float, seeds: Sequence[int]) -> list[Proposal]:
+        """For each demo: ``k`` candidates Z ~ q(. | C, A) at ``temperature`` and their exact scores.
 
-    def log_joint(self, demo: Any, traces: Sequence[Any]) -> np.ndarray:
-        """log p(Z, A | C) per trace, shape ``(len(traces),)``, in nats."""
-        ...
-
-    def log_posterior(self, demo: Any, traces: Sequence[Any]) -> np.ndarray:
-        """log q(Z | C, A) per trace, shape ``(len(traces),)``, in nats."""
+        ``log_posterior`` must be log q of the sampled candidates at ``temperature`` (the distribution they were
+        drawn from), ``log_joint`` log p(Z, A | C) of the same candidates, ``log_action`` its log p(A | C, Z)
+        part. Deterministic given ``seeds`` (one per demo) and the demos.
+        """
         ...

@@ -1,14 +1,17 @@
 """Resumable, sharded refinement runs writing one JSON line per demonstration.
 
-Sharding: a rank's shard is the demonstrations sorted by ``id`` (string order), then ``[rank::world_size]``;
-it does not depend on the input order, and because every record depends only on ``(seed, demo.id)``
-(:mod:`rbencore_nav.encore.refine`), merging the shards of any ``world_size`` gives the same refined set.
+Sharding: the demonstrations are sorted by ``id`` (string order) and cut into chunks of ``batch_size``; chunk i
+belongs to rank ``i % world_size`` and is proposed in one ``propose`` call. The chunks do not depend on the input
+order or on ``world_size``, so merging the shards of any ``world_size`` gives the same refined set (a batched
+sampler may depend on the composition of its batch, which this fixes).
 
-File format: each line is ``RefineRecord.to_dict(trace_to_dict)`` plus ``"run": {"seed", "k",
-"temperature"}``. Lines are appended whole and flushed + fsynced every ``flush_every`` records. On restart the
-existing file is read: a partial last line (no trailing newline, e.g. after a kill) is truncated away, done
-demo ids are skipped, and a line from another run configuration or shard is an error. Usage under
-``torchrun --nproc-per-node 2 ...`` or ``accelerate launch``::
+File format: each line is ``RefineRecord.to_dict(trace_to_dict)`` plus ``"run"`` (seed, K, temperature,
+batch size, weighting, malformed policy and the caller's ``run_extra``, e.g. the generation cap and the hash of
+the model). Lines are appended whole and flushed + fsynced every ``flush_every`` records. On restart the
+existing file is read: a partial last line (no trailing newline, e.g. after a kill) is truncated away, a chunk
+whose records are all present is skipped, a partly written chunk is proposed again and only its missing records
+are appended (the others come out identical), and a line from another run configuration or shard is an error.
+Usage under ``torchrun --nproc-per-node 2 ...`` or ``accelerate launch``::
 
     info = dist_info()
     report = refine_to_jsonl(demos, model, 8, f"refined.rank{info.rank}.jsonl", seed=0,
@@ -30,7 +33,7 @@ from typing import Any
 
 from rbencore_nav.datasets.records import read_jsonl, write_jsonl
 from rbencore_nav.encore.refine import RefineRecord, refine
-from rbencore_nav.progress import progress
+from rbencore_nav.progress import progress_bar
 
 log = logging.getLogger(__name__)
 
@@ -76,18 +79,27 @@ def _check_rank(rank: int, world_size: int) -> None:
         raise ValueError(f"need 0 <= rank < world_size, got rank={rank}, world_size={world_size}")
 
 
-def shard_for_rank(demos: Iterable[Any], rank: int, world_size: int) -> list[Any]:
-    """This rank's demonstrations: sorted by ``id``, then every ``world_size``-th from ``rank``.
+def shard_chunks(demos: Iterable[Any], rank: int, world_size: int, chunk_size: int = 1) -> list[list[Any]]:
+    """This rank's chunks: the demonstrations sorted by ``id``, cut into ``chunk_size`` chunks, every
+    ``world_size``-th chunk from ``rank``.
 
     Raises:
-        ValueError: On a bad rank / world size or duplicate demonstration ids.
+        ValueError: On a bad rank / world size / chunk size or duplicate demonstration ids.
     """
     _check_rank(rank, world_size)
+    if chunk_size < 1:
+        raise ValueError(f"chunk_size must be >= 1, got {chunk_size!r}")
     ordered = sorted(demos, key=lambda d: d.id)
     dups = sorted({a.id for a, b in zip(ordered, ordered[1:], strict=False) if a.id == b.id})
     if dups:
         raise ValueError(f"duplicate demonstration ids: {dups[:5]}{' ...' if len(dups) > 5 else ''}")
-    return ordered[rank::world_size]
+    chunks = [ordered[i:i + chunk_size] for i in range(0, len(ordered), chunk_size)]
+    return chunks[rank::world_size]
+
+
+def shard_for_rank(demos: Iterable[Any], rank: int, world_size: int, chunk_size: int = 1) -> list[Any]:
+    """This rank's demonstrations (the concatenation of :func:`shard_chunks`)."""
+    return [d for chunk in shard_chunks(demos, rank, world_size, chunk_size) for d in chunk]
 
 
 @dataclass(frozen=True)
@@ -171,7 +183,9 @@ def _scan_existing(path: Path, run: Mapping[str, Any], shard_ids: set[str]) -> t
 def refine_to_jsonl(demos: Iterable[Any], model: Any, k: int, out_path: str | Path, *, seed: int,
                     temperature: float = 1.0, rank: int = 0, world_size: int = 1,
                     trace_to_dict: Callable[[Any], Any] | None = None, flush_every: int = 1,
-                    batch_size: int = 16) -> RefineRunReport:
+                    batch_size: int = 16, weighting: str = "joint", malformed: str = "keep",
+                    run_extra: Mapping[str, Any] | None = None, on_record: Callable[[Any], None] | None = None
+                    ) -> RefineRunReport:
     """Refine this rank's shard into ``out_path`` (JSON lines), resuming a previous interrupted run.
 
     Args:
@@ -185,34 +199,50 @@ def refine_to_jsonl(demos: Iterable[Any], model: Any, k: int, out_path: str | Pa
         world_size: Number of shards.
         trace_to_dict: Trace serialiser (default ``trace.to_dict()``).
         flush_every: Flush + fsync after this many records (and always at the end).
-        batch_size: Passed to ``refine`` for models with the batching hook.
+        batch_size: Demonstrations per chunk (one ``propose`` call; module docstring).
+        weighting, malformed: Passed to :func:`~rbencore_nav.encore.refine.refine`.
+        run_extra: More run identity recorded in every line and checked on resume (e.g. the generation cap,
+            the model's hash).
+        on_record: Called with each record as it is written (progress, live statistics).
 
     Returns:
         A :class:`RefineRunReport`.
     """
     if flush_every < 1:
         raise ValueError(f"flush_every must be >= 1, got {flush_every!r}")
-    shard = shard_for_rank(demos, rank, world_size)
-    run = {"seed": int(seed), "k": int(k), "temperature": float(temperature)}
+    chunks = shard_chunks(demos, rank, world_size, batch_size)
+    shard_ids = {d.id for c in chunks for d in c}
+    run = {"seed": int(seed), "k": int(k), "temperature": float(temperature), "batch_size": int(batch_size),
+           "weighting": weighting, "malformed": malformed, **dict(run_extra or {})}
     path = Path(out_path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    done, truncated = _scan_existing(path, run, {d.id for d in shard})
-    todo = [d for d in shard if d.id not in done]
-    log.info("rank %d/%d: %d demos in shard, %d already done, %d to refine -> %s", rank, world_size, len(shard),
-             len(done), len(todo), path)
+    done, truncated = _scan_existing(path, run, shard_ids)
+    todo = [c for c in chunks if not all(d.id in done for d in c)]
+    n_todo = sum(1 for c in todo for d in c if d.id not in done)
+    log.info("rank %d/%d: %d demos in shard, %d already done, %d to refine -> %s", rank, world_size,
+             len(shard_ids), len(done), n_todo, path)
     written = 0
     with open(path, "a", encoding="utf-8") as fh:
-        records = refine(todo, model, k, seed=seed, temperature=temperature, batch_size=batch_size)
-        for rec in progress(records, total=len(todo), desc=f"refine rank {rank}"):
-            line = json.dumps({**rec.to_dict(trace_to_dict), "run": run}, ensure_ascii=False, allow_nan=False)
-            fh.write(line + "\n")
-            written += 1
-            if written % flush_every == 0:
-                fh.flush()
-                os.fsync(fh.fileno())
+        bar = progress_bar(n_todo, desc=f"refine rank {rank} (K={k})", unit="demo")
+        for chunk in todo:
+            records = refine(chunk, model, k, seed=seed, temperature=temperature, batch_size=len(chunk),
+                             weighting=weighting, malformed=malformed)
+            for rec in records:
+                if rec.demo_id in done:
+                    continue
+                line = json.dumps({**rec.to_dict(trace_to_dict), "run": run}, ensure_ascii=False, allow_nan=False)
+                fh.write(line + "\n")
+                written += 1
+                bar.update(1)
+                if on_record is not None:
+                    on_record(rec)
+                if written % flush_every == 0:
+                    fh.flush()
+                    os.fsync(fh.fileno())
+        bar.close()
         fh.flush()
         os.fsync(fh.fileno())
-    return RefineRunReport(str(path), rank, world_size, len(shard), len(done), written, truncated, run)
+    return RefineRunReport(str(path), rank, world_size, len(shard_ids), len(done), written, truncated, run)
 
 
 def merge_shards(shard_paths: Sequence[str | Path], out_path: str | Path, expected_ids: Sequence[str], *,

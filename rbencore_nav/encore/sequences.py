@@ -11,6 +11,18 @@ Formats (paper Sec. IV-B, fig. 13):
 processor. ``prefix`` is text that opens the assistant turn but is given, not generated or scored (used by
 ``forced``). Driving actions render as the paper's AV example: ``Planned Trajectory:\\n[(x1,y1), ...]`` with two
 decimals; navigation actions as ``Trace:\\n[[x, y], ...]`` in normalised image coordinates.
+
+Token layout: a completion is the concatenation of its ``segments``, each tokenized on its own and the ids
+joined (so training, scoring and the importance weights see the same token boundaries):
+
+* ``prior``: (reasoning, separator + header, action list) -- or (header, action list) without reasoning;
+* ``posterior``: (reasoning,);  ``noreason``: (header, action list);  ``forced``: (action list,) after the
+  given header prefix.
+
+``action_start`` is the index of the first segment of the action term log p(A | C, Z): the action LIST. The
+separator and header before it belong to the reasoning term, because emitting them is the decision to stop
+reasoning (after the last primitive the prior either opens another primitive or writes the header). A sampled
+reasoning is scored under the prior as ``its sampled ids + ids(separator + header) + ids(list) + <|im_end|>``.
 """
 
 from __future__ import annotations
@@ -24,6 +36,8 @@ from rbencore_nav.datasets.records import Demonstration, PrimitiveType, Reasonin
 
 KINDS = ("prior", "posterior", "noreason", "forced")
 ACTION_HEADER = {"driving": "Planned Trajectory:", "navigation": "Trace:"}
+REASONING_ACTION_SEPARATOR = "\n\n"
+"""Text between the reasoning and the action in a prior completion (part of the action segment)."""
 
 _INSTRUCTION = {
     "driving": "Plan 6 ego waypoints for the next 3 s, one every 0.5 s (x right, y forward, metres, ego at (0,0)).",
@@ -48,6 +62,8 @@ class Sequence:
         images: Image paths of the context.
         reasoning: The reasoning part of the completion ("" when none).
         action: The action part of the completion ("" for ``posterior``).
+        segments: Pieces of ``completion`` (their concatenation) that are tokenized separately (module docstring).
+        action_start: Index of the first segment of the action term (``len(segments)`` when there is none).
     """
 
     kind: str
@@ -58,11 +74,23 @@ class Sequence:
     images: tuple[str, ...]
     reasoning: str = ""
     action: str = ""
+    segments: tuple[str, ...] = ()
+    action_start: int = -1
+
+    def __post_init__(self) -> None:
+        segments = tuple(self.segments) if self.segments else (self.completion,)
+        if "".join(segments) != self.completion:
+            raise ValueError(f"sequence {self.demo_id!r}: segments do not concatenate to the completion")
+        object.__setattr__(self, "segments", segments)
+        start = len(segments) if self.action_start < 0 else self.action_start
+        if not 0 <= start <= len(segments):
+            raise ValueError(f"sequence {self.demo_id!r}: action_start {start} outside 0..{len(segments)}")
+        object.__setattr__(self, "action_start", start)
 
     def to_dict(self) -> dict:
         return {"kind": self.kind, "demo_id": self.demo_id, "prompt": self.prompt, "prefix": self.prefix,
                 "completion": self.completion, "images": list(self.images), "reasoning": self.reasoning,
-                "action": self.action}
+                "action": self.action, "segments": list(self.segments), "action_start": self.action_start}
 
 
 def format_action(action: np.ndarray, domain: str, decimals: int = 2) -> str:
@@ -82,6 +110,11 @@ def format_action(action: np.ndarray, domain: str, decimals: int = 2) -> str:
     return f"{ACTION_HEADER[domain]}\n{body}"
 
 
+def action_list_text(action: np.ndarray, domain: str, decimals: int = 2) -> str:
+    """The action's list alone (no header), e.g. ``[(0.10,4.55), ...]``: how a trajectory reads as plain text."""
+    return format_action(action, domain, decimals).split("\n", 1)[1]
+
+
 def context_prompt(demo: Demonstration) -> str:
     """The context part of every prompt: instruction, embodiment/task, text context."""
     parts = [_INSTRUCTION[demo.domain]]
@@ -95,7 +128,7 @@ def context_prompt(demo: Demonstration) -> str:
 
 
 def render(demo: Demonstration, trace: ReasoningTrace | None, kind: str, types: Seq[PrimitiveType],
-           decimals: int = 2) -> Sequence:
+           decimals: int = 2, reasoning_text: str | None = None) -> Sequence:
     """Render ``demo`` (+ ``trace``) in format ``kind``.
 
     Args:
@@ -104,6 +137,8 @@ def render(demo: Demonstration, trace: ReasoningTrace | None, kind: str, types: 
         kind: One of ``KINDS``.
         types: Primitive types used to render the trace.
         decimals: Action digits.
+        reasoning_text: Use this reasoning text as is instead of rendering ``trace`` (e.g. a sampled candidate
+            that is not well formed, trained as sampled).
 
     Returns:
         The rendered :class:`Sequence`.
@@ -113,18 +148,30 @@ def render(demo: Demonstration, trace: ReasoningTrace | None, kind: str, types: 
     ctx = context_prompt(demo)
     what = _WHAT[demo.domain]
     action = format_action(demo.action, demo.domain, decimals)
-    reasoning = trace.render(types) if (trace is not None and trace.steps) else ""
+    if reasoning_text is not None:
+        reasoning = reasoning_text
+    else:
+        reasoning = trace.render(types) if (trace is not None and trace.steps) else ""
     if kind == "posterior":
         prompt = f"{ctx}\n{_ASK_POSTERIOR.format(what=what, action=action)}"
-        return Sequence(kind, demo.id, prompt, "", reasoning, demo.context.images, reasoning, "")
+        return Sequence(kind, demo.id, prompt, "", reasoning, demo.context.images, reasoning, "", (reasoning,), 1)
     prompt = f"{ctx}\n{_ASK_PRIOR.format(what=what)}"
+    lead, body = action_segments(action, bool(reasoning) and kind == "prior")
     if kind == "prior":
-        completion = f"{reasoning}\n\n{action}" if reasoning else action
-        return Sequence(kind, demo.id, prompt, "", completion, demo.context.images, reasoning, action)
+        segments = (reasoning, lead, body) if reasoning else (lead, body)
+        return Sequence(kind, demo.id, prompt, "", reasoning + lead + body, demo.context.images, reasoning, action,
+                        segments, len(segments) - 1)
     if kind == "noreason":
-        return Sequence(kind, demo.id, prompt, "", action, demo.context.images, "", action)
-    header = ACTION_HEADER[demo.domain] + "\n"
-    return Sequence(kind, demo.id, prompt, header, action[len(header):], demo.context.images, "", action)
+        return Sequence(kind, demo.id, prompt, "", action, demo.context.images, "", action, (lead, body), 1)
+    return Sequence(kind, demo.id, prompt, lead, body, demo.context.images, "", action, (body,), 0)
+
+
+def action_segments(action: str, after_reasoning: bool) -> tuple[str, str]:
+    """``(lead, list)`` of a rendered action: lead = [separator +] header + newline (the stop-reasoning
+    decision), list = the action list (what the action term scores)."""
+    header, body = action.split("\n", 1)
+    lead = f"{REASONING_ACTION_SEPARATOR if after_reasoning else ''}{header}\n"
+    return lead, body
 
 
 def split_output(text: str, domain: str) -> tuple[str, str]:

@@ -11,6 +11,12 @@ S_R = {k : R in Z_k} and S_notR its complement. Computed in log space (logsumexp
   assumption it approaches Delta I_R + log((1 - d) / d) as K grows;
 * ``refined_log_odds``: log(f / (1 - f)) of the frequency f of R among the refined traces (the dataset view).
 
+* ``action_term_diff`` / ``reasoning_term_diff`` (the weight decomposition): the mean over demos of
+  mean_{k in S_R} t_k - mean_{k in S_notR} t_k for the action term t = log p(A | C, Z) and for the reasoning term
+  t = log p(Z | C) - log q(Z | C, A); their sum is the mean log-weight difference. A primitive whose reasoning
+  term is strongly negative is pruned because its TEXT is hard for the prior to predict (on small models mostly
+  a length effect), not because it informs the action.
+
 A demonstration where S_R or S_notR is empty is skipped and counted in ``n_one_side_empty``; one where a side
 has only zero weights (its log-ratio is infinite) is skipped and counted in ``n_zero_weight_side``.
 """
@@ -54,7 +60,9 @@ class PrimitiveStat:
         refined_log_odds: log-odds of ``freq_refined``.
         delta_i: Proposition 1 estimate of Delta I_R (nats); NaN when no demo was usable.
         weighted_log_odds: Mean per-demo log-odds of the SIR draw containing it; NaN when no demo was usable.
-        n_used: Demonstrations entering ``delta_i`` and ``weighted_log_odds``.
+        action_term_diff: Mean with-minus-without difference of log p(A | C, Z) (nats); NaN when no demo usable.
+        reasoning_term_diff: Mean with-minus-without difference of log p(Z | C) - log q(Z | C, A) (nats).
+        n_used: Demonstrations entering ``delta_i``, ``weighted_log_odds`` and the term differences.
         n_one_side_empty: Demonstrations skipped because no candidate had (or lacked) the primitive.
         n_zero_weight_side: Demonstrations skipped because one side had only zero weights.
     """
@@ -69,6 +77,8 @@ class PrimitiveStat:
     n_used: int
     n_one_side_empty: int
     n_zero_weight_side: int
+    action_term_diff: float = math.nan
+    reasoning_term_diff: float = math.nan
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready dict; infinite or NaN values are written as ``None`` (see the counts)."""
@@ -76,7 +86,9 @@ class PrimitiveStat:
                 "candidate_log_odds": _finite_or_none(self.candidate_log_odds),
                 "refined_log_odds": _finite_or_none(self.refined_log_odds),
                 "delta_i": _finite_or_none(self.delta_i),
-                "weighted_log_odds": _finite_or_none(self.weighted_log_odds), "n_used": self.n_used,
+                "weighted_log_odds": _finite_or_none(self.weighted_log_odds),
+                "action_term_diff": _finite_or_none(self.action_term_diff),
+                "reasoning_term_diff": _finite_or_none(self.reasoning_term_diff), "n_used": self.n_used,
                 "n_one_side_empty": self.n_one_side_empty, "n_zero_weight_side": self.n_zero_weight_side}
 
 
@@ -93,6 +105,15 @@ class PrimitiveStats:
         length_unit: ``"tokens"`` (``length_fn`` given), ``"chars"`` (``render_fn`` only) or None.
         mean_length_refined: Mean length of the refined traces (None without ``render_fn``).
         mean_length_candidates: Mean length of all candidates (None without ``render_fn``).
+        n_well_formed: Candidates that are well formed (text parses and re-renders to itself, ended in time).
+        n_hit_cap: Candidates that reached the generation cap.
+        n_fallback: Demonstrations whose draw fell back to the exact weights (``malformed = reject``).
+        n_drawn_malformed: Demonstrations whose drawn candidate is not well formed.
+        n_drawn_empty: Demonstrations whose drawn candidate has no primitive.
+        mean_action_term: Mean over all candidates of log p(A | C, Z) (nats).
+        mean_reasoning_term: Mean over all candidates of log p(Z | C) - log q(Z | C, A) (nats).
+        ess_quantiles: ESS at the 10 / 50 / 90 % quantiles over demonstrations.
+        n_degenerate: Demonstrations with ESS < 1.5 (the draw is nearly an argmax).
     """
 
     primitives: tuple[PrimitiveStat, ...]
@@ -103,6 +124,20 @@ class PrimitiveStats:
     length_unit: str | None = None
     mean_length_refined: float | None = None
     mean_length_candidates: float | None = None
+    n_well_formed: int = 0
+    n_hit_cap: int = 0
+    n_fallback: int = 0
+    n_drawn_malformed: int = 0
+    n_drawn_empty: int = 0
+    mean_action_term: float = math.nan
+    mean_reasoning_term: float = math.nan
+    ess_quantiles: tuple[float, float, float] = (math.nan, math.nan, math.nan)
+    n_degenerate: int = 0
+
+    @property
+    def degenerate(self) -> bool:
+        """Refinement selected nothing: every drawn trace is empty, or ESS < 1.5 for nearly every demo (>= 90 %)."""
+        return self.n_drawn_empty == self.n_demos or self.n_degenerate >= 0.9 * self.n_demos
 
     def __getitem__(self, name: str) -> PrimitiveStat:
         for p in self.primitives:
@@ -114,8 +149,13 @@ class PrimitiveStats:
         return {"n_demos": self.n_demos, "n_candidates": self.n_candidates, "mean_ess": self.mean_ess,
                 "mean_bound": _finite_or_none(self.mean_bound), "length_unit": self.length_unit,
                 "mean_length_refined": self.mean_length_refined,
-                "mean_length_candidates": self.mean_length_candidates,
-                "primitives": [p.to_dict() for p in self.primitives]}
+                "mean_length_candidates": self.mean_length_candidates, "n_well_formed": self.n_well_formed,
+                "n_hit_cap": self.n_hit_cap, "n_fallback": self.n_fallback,
+                "n_drawn_malformed": self.n_drawn_malformed, "n_drawn_empty": self.n_drawn_empty,
+                "mean_action_term": _finite_or_none(self.mean_action_term),
+                "mean_reasoning_term": _finite_or_none(self.mean_reasoning_term),
+                "ess_quantiles": [_finite_or_none(q) for q in self.ess_quantiles], "n_degenerate": self.n_degenerate,
+                "degenerate": self.degenerate, "primitives": [p.to_dict() for p in self.primitives]}
 
 
 def _membership(traces: Sequence[Any], names: Sequence[str], cache: dict[int, list[bool]]) -> np.ndarray:
@@ -158,6 +198,24 @@ def demo_log_ratios(log_w: np.ndarray, member: np.ndarray) -> tuple[np.ndarray, 
     return delta, lse_in - lse_out, status
 
 
+def term_differences(terms: np.ndarray, member: np.ndarray) -> np.ndarray:
+    """Per primitive, mean of ``terms`` over candidates with it minus over candidates without it.
+
+    Args:
+        terms: ``(K,)`` per-candidate values (e.g. the action term), finite.
+        member: ``(K, P)`` membership.
+
+    Returns:
+        ``(P,)``; NaN where a side is empty.
+    """
+    n_in = member.sum(axis=0)
+    n_out = member.shape[0] - n_in
+    with np.errstate(divide="ignore", invalid="ignore"):
+        mean_in = (terms[:, None] * member).sum(axis=0) / n_in
+        mean_out = (terms[:, None] * ~member).sum(axis=0) / n_out
+    return np.where((n_in > 0) & (n_out > 0), mean_in - mean_out, np.nan)
+
+
 def _lengths(records: Sequence[RefineRecord], length_fn: Callable[[str], int] | None,
              render_fn: Callable[[Any], str] | None) -> tuple[str | None, float | None, float | None]:
     if render_fn is None:
@@ -176,7 +234,7 @@ def _lengths(records: Sequence[RefineRecord], length_fn: Callable[[str], int] | 
             return int(measure(render_fn(t)))
 
     refined = float(np.mean([length(r.trace) for r in records]))
-    cands = float(np.mean([length(t) for r in records for t in r.candidates]))
+    cands = float(np.mean([length(c.trace) for r in records for c in r.candidates]))
     return ("tokens" if length_fn is not None else "chars"), refined, cands
 
 
@@ -198,20 +256,25 @@ def primitive_stats(records: Iterable[RefineRecord], primitive_names: Sequence[s
     if not recs:
         raise ValueError("primitive_stats needs at least one refine record")
     names = list(primitive_names) if primitive_names is not None else sorted(
-        {n for r in recs for t in r.candidates for n in t.strategy})
+        {n for r in recs for c in r.candidates for n in c.strategy})
     n_p = len(names)
     cand_hits, refined_hits = np.zeros(n_p), np.zeros(n_p)
-    sums = np.zeros((2, n_p))
+    sums = np.zeros((4, n_p))
     counts = np.zeros((3, n_p), dtype=np.int64)
     cache: dict[int, list[bool]] = {}
     for r in recs:
-        member = _membership(r.candidates, names, cache)
+        member = _membership([c.trace for c in r.candidates], names, cache)
         cand_hits += member.sum(axis=0)
         refined_hits += member[r.index]
         delta, odds, status = demo_log_ratios(np.asarray(r.log_w), member)
+        action_diff = term_differences(np.asarray(r.log_action), member)
+        reason_term = np.asarray(r.reasoning_term)
+        reason_diff = term_differences(np.where(np.isfinite(reason_term), reason_term, 0.0), member)
         ok = status == 0
         sums[0, ok] += delta[ok]
         sums[1, ok] += odds[ok]
+        sums[2, ok] += np.nan_to_num(action_diff[ok])
+        sums[3, ok] += np.nan_to_num(reason_diff[ok])
         counts[:, :] += np.stack([status == s for s in range(3)])
     n_cand = int(sum(r.k for r in recs))
     prims = []
@@ -222,12 +285,23 @@ def primitive_stats(records: Iterable[RefineRecord], primitive_names: Sequence[s
             name=name, freq_candidates=fc, freq_refined=fr, candidate_log_odds=_log_odds(fc),
             refined_log_odds=_log_odds(fr), delta_i=float(sums[0, j] / used) if used else math.nan,
             weighted_log_odds=float(sums[1, j] / used) if used else math.nan, n_used=used,
-            n_one_side_empty=int(counts[1, j]), n_zero_weight_side=int(counts[2, j])))
+            n_one_side_empty=int(counts[1, j]), n_zero_weight_side=int(counts[2, j]),
+            action_term_diff=float(sums[2, j] / used) if used else math.nan,
+            reasoning_term_diff=float(sums[3, j] / used) if used else math.nan))
         if used < len(recs):
             log.info("primitive %r: %d of %d demos skipped (%d one side empty, %d zero-weight side)", name,
                      len(recs) - used, len(recs), counts[1, j], counts[2, j])
     unit, len_ref, len_cand = _lengths(recs, length_fn, render_fn)
-    return PrimitiveStats(primitives=tuple(prims), n_demos=len(recs), n_candidates=n_cand,
-                          mean_ess=float(np.mean([r.ess for r in recs])),
-                          mean_bound=float(np.mean([r.bound for r in recs])), length_unit=unit,
-                          mean_length_refined=len_ref, mean_length_candidates=len_cand)
+    ess = np.array([r.ess for r in recs])
+    action = np.concatenate([np.asarray(r.log_action) for r in recs])
+    reason = np.concatenate([np.asarray(r.reasoning_term) for r in recs])
+    return PrimitiveStats(
+        primitives=tuple(prims), n_demos=len(recs), n_candidates=n_cand, mean_ess=float(ess.mean()),
+        mean_bound=float(np.mean([r.bound for r in recs])), length_unit=unit, mean_length_refined=len_ref,
+        mean_length_candidates=len_cand, n_well_formed=sum(c.well_formed for r in recs for c in r.candidates),
+        n_hit_cap=sum(c.hit_cap for r in recs for c in r.candidates), n_fallback=sum(r.fallback for r in recs),
+        n_drawn_malformed=sum(not r.drawn.well_formed for r in recs),
+        n_drawn_empty=sum(not r.drawn.strategy for r in recs),
+        mean_action_term=float(np.mean(action[np.isfinite(action)])) if np.isfinite(action).any() else math.nan,
+        mean_reasoning_term=float(np.mean(reason[np.isfinite(reason)])) if np.isfinite(reason).any() else math.nan,
+        ess_quantiles=tuple(float(q) for q in np.quantile(ess, [0.1, 0.5, 0.9])), n_degenerate=int((ess < 1.5).sum()))

@@ -31,6 +31,7 @@ import numpy as np
 from scipy.special import log_softmax, logsumexp
 
 from rbencore_nav.datasets.records import PrimitiveType, ReasoningTrace
+from rbencore_nav.encore.refine import Candidate, Proposal
 from rbencore_nav.registry import Registry
 
 
@@ -223,18 +224,26 @@ class TabularModel:
         idx = self.strategy_index(traces)
         return self.log_prior_z[idx] + self.log_lik[c, idx, a]
 
-    def log_posterior(self, demo: Any, traces: Sequence[Any]) -> np.ndarray:
-        """log q(Z | C, A), shape ``(len(traces),)``, nats."""
+    def log_action(self, demo: Any, traces: Sequence[Any]) -> np.ndarray:
+        """log p(A | C, Z), shape ``(len(traces),)``, nats (the action term of the joint)."""
         c, a = self._ca(demo)
-        return self.log_q[c, a, self.strategy_index(traces)]
+        return self.log_lik[c, self.strategy_index(traces), a]
 
-    def refine_batch(self, demos: Sequence[Any], k: int, *, temperature: float, seeds: Sequence[int]
-                     ) -> list[tuple[list[ReasoningTrace], np.ndarray, np.ndarray]]:
-        """The batching hook of :func:`~rbencore_nav.encore.refine.refine`: the three calls for each demo."""
+    def log_posterior(self, demo: Any, traces: Sequence[Any], temperature: float = 1.0) -> np.ndarray:
+        """log q_T(Z | C, A) of the tempered, renormalised posterior, shape ``(len(traces),)``, nats."""
+        c, a = self._ca(demo)
+        lq = self.log_q[c, a] / temperature
+        return (lq - logsumexp(lq))[self.strategy_index(traces)]
+
+    def propose(self, demos: Sequence[Any], k: int, *, temperature: float, seeds: Sequence[int]) -> list[Proposal]:
+        """The :class:`~rbencore_nav.encore.protocol.ReasoningModel` call: per demo ``k`` samples of q_T and
+        their exact scores (q at the sampling temperature); every candidate is well formed."""
         out = []
         for demo, s in zip(demos, seeds, strict=True):
             traces = self.sample_posterior(demo, k, temperature=temperature, seed=s)
-            out.append((traces, self.log_joint(demo, traces), self.log_posterior(demo, traces)))
+            cands = tuple(Candidate(t, self.render(t), True, False, len(t.steps)) for t in traces)
+            out.append(Proposal(cands, self.log_joint(demo, traces),
+                                self.log_posterior(demo, traces, temperature), self.log_action(demo, traces)))
         return out
 
     # -- exact quantities (paper Sec. IV-C, App. B-C) ----------------------------------------------------------

@@ -47,12 +47,24 @@ class ModelConfig:
     tiny_hidden: int = _f(64, "tiny model: text hidden size")
     tiny_layers: int = _f(2, "tiny model: text layers")
     tiny_vocab: int = _f(512, "tiny model: BPE vocabulary size")
+    tiny_heads: int = _f(4, "tiny model: attention heads (hidden / heads dims each; 2 is faster on CPU)")
+    tiny_tag_tokens: bool = _f(False, "tiny model: each primitive tag is one token (a trace's structure is then one "
+                               "decision per primitive)")
     lora_r: int = _f(8, "LoRA rank")
     lora_alpha: int = _f(16, "LoRA alpha")
     train_embeddings: bool = _f(False, "also train the text embeddings and LM head in full (peft modules_to_save); "
                                 "needed for a tiny random-init base, leave off for real checkpoints")
     min_pixels: int = _f(32 * 32, "image processor lower pixel bound")
     max_pixels: int = _f(64 * 64, "image processor upper pixel bound (explicit budget)")
+
+
+@dataclass(frozen=True)
+class PretrainConfig:
+    steps: int = _f(0, "tiny base only: causal-LM steps on the domain's plain texts before the recipe (0 = off; "
+                    "never for real checkpoints)")
+    batch_size: int = _f(16, "tiny base pretraining: blocks per step")
+    lr: float = _f(3e-3, "tiny base pretraining: peak learning rate")
+    block_size: int = _f(256, "tiny base pretraining: tokens per block")
 
 
 @dataclass(frozen=True)
@@ -70,6 +82,8 @@ class TrainConfig:
     grad_accum: int = _f(1, "gradient accumulation steps")
     max_steps: int = _f(-1, "stop after this many optimizer steps (-1 = epochs decide)")
     time_budget_s: float = _f(0.0, "stop training after this many seconds (0 = no limit); baselines share it")
+    group_by_length: bool = _f(True, "batch rows of similar token length (less padding)")
+    warmup_steps: float = _f(0.0, "learning-rate warmup steps (< 1: fraction of training)")
 
 
 @dataclass(frozen=True)
@@ -77,6 +91,13 @@ class RefineConfig:
     k: int = _f(16, "posterior samples per demonstration (paper: AV 16, navigation 4)")
     temperature: float = _f(1.0, "posterior sampling temperature (paper: 1.0, navigation 0.7)")
     max_new_tokens: int = _f(256, "cap on generated reasoning tokens per candidate")
+    batch_size: int = _f(16, "demonstrations per batched posterior-sampling call (fixes the batch composition, "
+                         "so it is part of the run's identity)")
+    weighting: str = _f("joint", "importance weights: 'joint' (exact, p(Z,A|C)/q(Z|C,A)) or 'action' (ablation: "
+                        "log p(A|C,Z) only)")
+    malformed: str = _f("keep", "malformed candidates: 'keep' (exact SIR, weighed as sampled) or 'reject' "
+                        "(zero weight; a demo without any well-formed candidate falls back to exact weights, "
+                        "counted)")
 
 
 @dataclass(frozen=True)
@@ -98,6 +119,7 @@ class RecipeConfig:
     seed: int = _f(0, "global seed (data, dropout, training, sampling, resampling)")
     data: DataConfig = field(default_factory=DataConfig)
     model: ModelConfig = field(default_factory=ModelConfig)
+    pretrain: PretrainConfig = field(default_factory=PretrainConfig)
     warmstart: WarmstartConfig = field(default_factory=WarmstartConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
     refine: RefineConfig = field(default_factory=RefineConfig)
@@ -138,7 +160,7 @@ def _coerce(value: Any, ftype: Any, name: str) -> Any:
     return value
 
 
-_SECTIONS = {"data": DataConfig, "model": ModelConfig, "warmstart": WarmstartConfig, "train": TrainConfig,
+_SECTIONS = {"data": DataConfig, "model": ModelConfig, "pretrain": PretrainConfig, "warmstart": WarmstartConfig, "train": TrainConfig,
              "refine": RefineConfig, "predict": PredictConfig, "closed_loop": ClosedLoopConfig}
 
 

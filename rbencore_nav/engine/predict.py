@@ -40,6 +40,7 @@ class Prediction:
         n_tokens: Generated tokens.
         latency_s: Latency of the batched generate call.
         primitives: Primitive names found in the generated reasoning.
+        hit_cap: Generation stopped at the token budget.
     """
 
     demo_id: str
@@ -50,11 +51,13 @@ class Prediction:
     n_tokens: int
     latency_s: float
     primitives: tuple[str, ...]
+    hit_cap: bool = False
 
     def to_dict(self) -> dict[str, Any]:
         return {"demo_id": self.demo_id, "action": None if self.action is None else np.asarray(self.action).tolist(),
                 "parse_failed": self.parse_failed, "reason": self.reason, "text": self.text,
-                "n_tokens": self.n_tokens, "latency_s": self.latency_s, "primitives": list(self.primitives)}
+                "n_tokens": self.n_tokens, "latency_s": self.latency_s, "primitives": list(self.primitives),
+                "hit_cap": self.hit_cap}
 
 
 def _parse(text: str, domain: str, types: Sequence[Any]) -> tuple[np.ndarray | None, bool, str, tuple[str, ...]]:
@@ -89,7 +92,7 @@ def predict_demos(reasoner: Any, demos: Sequence[Demonstration], *, mode: str = 
     out = []
     for demo, g in zip(demos, gens, strict=True):
         action, failed, reason, names = _parse(g.text, demo.domain, reasoner.types)
-        out.append(Prediction(demo.id, action, failed, reason, g.text, g.n_new_tokens, g.latency_s, names))
+        out.append(Prediction(demo.id, action, failed, reason, g.text, g.n_new_tokens, g.latency_s, names, g.hit_cap))
     return out
 
 

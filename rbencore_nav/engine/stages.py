@@ -63,17 +63,25 @@ def _noreason_sequences(cfg: RecipeConfig, data: DataBundle, _refined: str | Non
 
 
 def _bootstrap_sequences(cfg: RecipeConfig, data: DataBundle, refined: str | None) -> list:
+    """The prior sequences of the drawn candidates: a well-formed one in its canonical rendering (identical to its
+    text), one that is not well formed as its sampled text (exact SIR keeps what was sampled)."""
     from rbencore_nav.encore.runner import read_refined
     from rbencore_nav.encore.sequences import render
 
     if not refined:
         raise ValueError("stage 'bootstrap' needs the refined traces (--refined runs/<refine>/refined.jsonl)")
     by_id = {d.id: d for d in data.train}
-    seqs = []
+    seqs, n_malformed = [], 0
     for rec in read_refined(refined, ReasoningTrace.from_dict):
         if rec.demo_id not in by_id:
             raise ValueError(f"{refined}: refined demo {rec.demo_id!r} is not among the training demonstrations")
-        seqs.append(render(by_id[rec.demo_id], rec.trace, "prior", data.types))
+        drawn = rec.drawn
+        text = None if drawn.well_formed or drawn.text is None else drawn.text
+        n_malformed += text is not None
+        seqs.append(render(by_id[rec.demo_id], drawn.trace, "prior", data.types, reasoning_text=text))
+    if n_malformed:
+        log.warning("bootstrap: %d of %d refined traces are not well formed and are trained as sampled text",
+                    n_malformed, len(seqs))
     return seqs
 
 
@@ -153,7 +161,8 @@ def _run_train_stage(cfg: RecipeConfig, stage: str, run_dir: Path, data: DataBun
     t = cfg.train
     report = reasoner.train(seqs, output_dir=run_dir, epochs=t.epochs, lr=t.lr, batch_size=t.batch_size,
                             grad_accum=t.grad_accum, max_steps=t.max_steps, seed=cfg.seed,
-                            time_budget_s=t.time_budget_s or None)
+                            time_budget_s=t.time_budget_s or None, group_by_length=t.group_by_length,
+                            warmup_steps=t.warmup_steps)
     kinds: dict[str, int] = {}
     for s in seqs:
         kinds[s.kind] = kinds.get(s.kind, 0) + 1
@@ -183,17 +192,35 @@ def _run_refine(cfg: RecipeConfig, warm_dir: str | Path, run_dir: Path, data: Da
         return json.loads((run_dir / STAGE_FILE).read_text())
     dist = dist_info()
     reasoner = Qwen3VLReasoner.load(warm_dir, trainable=False)
-    # the posterior's generation cap for refinement (the protocol's sample_posterior takes no token budget)
-    reasoner.config = dataclasses.replace(reasoner.config, max_new_tokens=cfg.refine.max_new_tokens)
+    r = cfg.refine
+    # the posterior's generation cap for refinement (propose takes the reasoner's default)
+    reasoner.config = dataclasses.replace(reasoner.config, max_new_tokens=r.max_new_tokens)
     shard = run_dir / f"refined.rank{dist.rank}-of-{dist.world_size}.jsonl"
-    rep = refine_to_jsonl(list(data.train), reasoner, cfg.refine.k, shard, seed=cfg.seed,
-                          temperature=cfg.refine.temperature, rank=dist.rank, world_size=dist.world_size)
+    extra = {"max_new_tokens": r.max_new_tokens, "warm_adapter": adapter_digest(warm_dir)}
+    rep = refine_to_jsonl(list(data.train), reasoner, r.k, shard, seed=cfg.seed, temperature=r.temperature,
+                          rank=dist.rank, world_size=dist.world_size, batch_size=r.batch_size,
+                          weighting=r.weighting, malformed=r.malformed, run_extra=extra)
     _barrier(dist.world_size)
     if dist.rank != 0:
         return {"rank": dist.rank, "shard": rep.to_dict()}
     shards = [run_dir / f"refined.rank{r}-of-{dist.world_size}.jsonl" for r in range(dist.world_size)]
     merge_shards(shards, run_dir / "refined.jsonl", [d.id for d in data.train])
     return _refine_summary(cfg, run_dir, warm_dir, data, reasoner, dist.world_size)
+
+
+def adapter_digest(run_dir: str | Path) -> str:
+    """SHA-256 (16 hex) of a run's saved adapter weights: the identity of a trained stage's output."""
+    import hashlib
+
+    adapter = Path(run_dir) / "adapter"
+    files = sorted(adapter.glob("*.safetensors")) if adapter.is_dir() else []
+    if not files:
+        raise FileNotFoundError(f"{adapter}: no adapter weights (*.safetensors); train the stage first")
+    h = hashlib.sha256()
+    for f in files:
+        h.update(f.name.encode())
+        h.update(f.read_bytes())
+    return h.hexdigest()[:16]
 
 
 def _refine_summary(cfg: RecipeConfig, run_dir: Path, warm_dir: str | Path, data: DataBundle, reasoner: Any,
@@ -205,8 +232,15 @@ def _refine_summary(cfg: RecipeConfig, run_dir: Path, warm_dir: str | Path, data
     stats = primitive_stats(records, [t.name for t in data.types], length_fn=reasoner.count_tokens,
                             render_fn=lambda tr: tr.render(data.types))
     resolved = refine_config(cfg, warm_dir)
+    if stats.degenerate:
+        log.warning("refine: degenerate refinement (%d of %d drawn traces empty, ESS < 1.5 for %d demos): the "
+                    "refined set carries no selection", stats.n_drawn_empty, stats.n_demos, stats.n_degenerate)
+    if stats.n_well_formed < stats.n_candidates:
+        log.info("refine: %d of %d candidates well formed (%d hit the %d-token cap)", stats.n_well_formed,
+                 stats.n_candidates, stats.n_hit_cap, cfg.refine.max_new_tokens)
     out = {"stage": "refine", "n_demos": len(records), "k": cfg.refine.k, "temperature": cfg.refine.temperature,
-           "world_size": world_size, "warmstart_rate": 1.0 - cfg.warmstart.d, "primitive_stats": stats.to_dict(),
+           "weighting": cfg.refine.weighting, "malformed": cfg.refine.malformed, "world_size": world_size,
+           "warmstart_rate": 1.0 - cfg.warmstart.d, "primitive_stats": stats.to_dict(),
            "config": resolved, "config_hash": config_hash(resolved), "env": env_block(resolved)}
     atomic_write_json(run_dir / "primitive_stats.json", stats.to_dict())
     atomic_write_json(run_dir / STAGE_FILE, out)
@@ -214,8 +248,9 @@ def _refine_summary(cfg: RecipeConfig, run_dir: Path, warm_dir: str | Path, data
 
 
 def refine_config(cfg: RecipeConfig, warm_dir: str | Path) -> dict[str, Any]:
-    """The resolved configuration recorded (and hashed) for a refine stage."""
-    return {"stage": "refine", "warm_dir": str(warm_dir), "recipe": cfg.to_dict()}
+    """The resolved configuration recorded (and hashed) for a refine stage, incl. the warm adapter's digest."""
+    return {"stage": "refine", "warm_dir": str(warm_dir), "warm_adapter": adapter_digest(warm_dir),
+            "recipe": cfg.to_dict()}
 
 
 def _barrier(world_size: int) -> None:

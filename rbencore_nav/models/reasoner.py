@@ -6,54 +6,48 @@ mixture in its two prompt formats (``prior`` and ``posterior`` sequences of
 
 Token layout of every row (training, scoring and generation use the same ids)::
 
-    processor(chat_template(user: [image placeholders] + prompt), images) | tok(prefix) | tok(completion + <|im_end|>)
-    <----------------------- masked (labels -100) ------------------------------------> <---- trained/scored ---->
+    processor(chat_template(user: [image placeholders] + prompt), images) | tok(prefix) | tok(segment_1) ... <|im_end|>
+    <----------------------- masked (labels -100) ------------------------------------> <-- trained / scored -->
 
-The three parts are tokenized SEPARATELY and joined at the token level, so the scored span is exact (a BPE merge
-across the boundary cannot shift it). Rows are right-padded for training and scoring, left-padded for generation.
+The prompt, the prefix and each completion segment are tokenized SEPARATELY and joined at the token level, so the
+scored spans are exact (a BPE merge across a boundary cannot shift them). Rows are right-padded for training and
+scoring, left-padded for generation.
 
-Scoring convention: ``log_joint``/``log_posterior`` score a trace in its canonical rendering
-(``ReasoningTrace.render``), so p and q always see the same token sequence for the same trace, even when the
-sampled text had different spacing or tokenization. ``sample_posterior`` draws at ``temperature``; the
-importance weight log p - log q is that of the T = 1 proposal only when ``temperature == 1``.
+Refinement scores exactly what was sampled (:meth:`Qwen3VLReasoner.propose`): the posterior's sampled token ids
+``z`` (through its end token) give log q(Z | C, A) under the posterior prompt at the SAMPLING temperature; the
+same ids without the end token, followed by ``tok(separator + header) + tok(action list) + <|im_end|>``, give
+log p(Z, A | C) under the prior prompt at T = 1, split inside that one teacher-forced pass at the first token of
+the action list into log p(Z | C) (the reasoning and the decision to stop it) and the action term
+log p(A | C, Z). The weights are therefore exact importance weights of the
+proposal the candidates came from.
+
+Vision placeholder tokens are never generated (``SUPPRESSED_TOKENS``: suppressed in ``generate`` and
+renormalised away in every score, so log q is that of the sampler that really ran).
+
+Determinism: ``propose`` samples all K candidates of all demonstrations of a call in one ``generate`` under a
+seed derived from the call's per-demo seeds; the result depends on the batch composition (the runner fixes it:
+:mod:`rbencore_nav.encore.runner`). ``generate`` with ``temperature=0`` is greedy.
 
 Distributed training: :meth:`Qwen3VLReasoner.train` uses ``transformers.Trainer`` and runs unchanged under
-``torchrun --nproc_per_node N`` or ``accelerate launch`` (DDP; each rank loads the base on ``cuda:$LOCAL_RANK``).
-For sharded training of the 8B / 30B-A3B bases use ``accelerate launch --config_file fsdp.yaml`` (the PEFT
-FSDP recipe; with a ``PeftModel`` the Trainer switches to PEFT's auto-wrap policy, so the trainable LoRA weights
-and the frozen base weights are wrapped separately, ``transformers.distributed.fsdp.update_fsdp_plugin_peft``)::
-
-    compute_environment: LOCAL_MACHINE
-    distributed_type: FSDP
-    mixed_precision: bf16
-    num_machines: 1
-    num_processes: 8
-    fsdp_config:
-      fsdp_version: 1
-      fsdp_auto_wrap_policy: TRANSFORMER_BASED_WRAP
-      fsdp_transformer_layer_cls_to_wrap: Qwen3VLTextDecoderLayer,Qwen3VLVisionBlock   # MoE: Qwen3VLMoe...
-      fsdp_sharding_strategy: FULL_SHARD
-      fsdp_backward_prefetch: BACKWARD_PRE
-      fsdp_state_dict_type: SHARDED_STATE_DICT
-      fsdp_cpu_ram_efficient_loading: true
-      fsdp_sync_module_states: true
-      fsdp_use_orig_params: false
-
-Under FSDP the adapter is gathered as a full state dict and written by rank 0 (untested here: CPU-only CI).
+``torchrun --nproc_per_node N`` or ``accelerate launch`` (DDP; each rank loads the base on ``cuda:$LOCAL_RANK``);
+FSDP through ``accelerate launch --config_file configs/accelerate_fsdp.yaml`` (the adapter is gathered as a full
+state dict and written by rank 0).
 
 Example:
     >>> r = Qwen3VLReasoner.create("runs/tiny_base", primitive_types=DRIVING_PRIMITIVES, domain="driving")  # doctest: +SKIP
     >>> r.train(seqs, output_dir="runs/warm", epochs=1, lr=1e-2, batch_size=4)                           # doctest: +SKIP
-    >>> traces = r.sample_posterior(demo, 8, temperature=1.0, seed=0)                                      # doctest: +SKIP
-    >>> log_w = r.log_joint(demo, traces) - r.log_posterior(demo, traces)                                 # doctest: +SKIP
+    >>> [prop] = r.propose([demo], 8, temperature=1.0, seeds=[0])                                         # doctest: +SKIP
+    >>> log_w = prop.log_joint - prop.log_posterior                                                       # doctest: +SKIP
 """
 
 from __future__ import annotations
 
 import contextlib
 import copy
+import hashlib
 import json
 import logging
+import os
 import time
 from collections import OrderedDict
 from collections.abc import Iterator, Mapping
@@ -66,35 +60,92 @@ import numpy as np
 import torch
 
 from rbencore_nav.datasets.records import Demonstration, PrimitiveType, ReasoningTrace
-from rbencore_nav.encore.sequences import KINDS, Sequence, render
+from rbencore_nav.encore.refine import Candidate, Proposal
+from rbencore_nav.encore.sequences import KINDS, Sequence, action_segments, format_action, render
 from rbencore_nav.models.loading import DEFAULT_MAX_PIXELS, DEFAULT_MIN_PIXELS, load_base
-from rbencore_nav.models.records import (
-    FORMAT_VERSION,  # noqa: F401  (re-exported)
-    REASONER_FILE,
-    TARGET_REGEX,
-    Generation,
-    PosteriorSample,
-    ReasonerConfig,
-    TrainReport,
-)
-from rbencore_nav.models.training import TimeBudgetCallback, _TrainingMixin
+from rbencore_nav.models.records import REASONER_FILE, TARGET_REGEX, Generation, ReasonerConfig
+from rbencore_nav.models.training import IGNORE_INDEX, _TrainingMixin, target_mask
 from rbencore_nav.provenance import atomic_write_json, env_block
 
 logger = logging.getLogger(__name__)
 
 END_OF_TURN = "<|im_end|>"
-IGNORE_INDEX = -100
-_PROMPT_CACHE_SIZE = 8
+SUPPRESSED_TOKENS = ("<|vision_start|>", "<|vision_end|>", "<|vision_pad|>", "<|image_pad|>", "<|video_pad|>")
+"""Tokens the reasoner never generates (suppressed in ``generate``, renormalised away in every score)."""
+PROMPT_CACHE_BYTES = 512 * 2 ** 20
+"""Upper bound on the memory of cached prompt encodings (token ids + image patches)."""
+LOGPROB_CHUNK = 4096
+"""Scored positions per log-softmax chunk (bounds the float32 copy of the logits for large vocabularies)."""
 
 
 @dataclass(frozen=True)
 class _Prompt:
-    """Processor output for one prompt (batch of one): ids/mm types as lists, vision tensors or None."""
+    """Processor output for one prompt (+ given prefix): ids / mm types as lists, vision tensors or None."""
 
     input_ids: list[int]
     mm_token_type_ids: list[int]
     pixel_values: torch.Tensor | None = None
     image_grid_thw: torch.Tensor | None = None
+
+    @property
+    def nbytes(self) -> int:
+        pv = 0 if self.pixel_values is None else self.pixel_values.numel() * self.pixel_values.element_size()
+        return 16 * len(self.input_ids) + pv
+
+    def extended(self, ids: Seq[int]) -> _Prompt:
+        """This prompt followed by text tokens ``ids`` (mm type 0)."""
+        if not ids:
+            return self
+        return replace(self, input_ids=self.input_ids + list(ids), mm_token_type_ids=self.mm_token_type_ids + [0] * len(ids))
+
+
+class _PromptCache:
+    """LRU cache of prompt encodings bounded by their memory (``PROMPT_CACHE_BYTES``)."""
+
+    def __init__(self, max_bytes: int = PROMPT_CACHE_BYTES) -> None:
+        self.max_bytes = int(max_bytes)
+        self._items: OrderedDict[tuple[str, tuple[str, ...]], _Prompt] = OrderedDict()
+        self._bytes = 0
+
+    def get(self, key: tuple[str, tuple[str, ...]]) -> _Prompt | None:
+        item = self._items.get(key)
+        if item is not None:
+            self._items.move_to_end(key)
+        return item
+
+    def put(self, key: tuple[str, tuple[str, ...]], value: _Prompt) -> None:
+        if key in self._items or value.nbytes > self.max_bytes:
+            return
+        self._items[key] = value
+        self._bytes += value.nbytes
+        while self._bytes > self.max_bytes:
+            _, old = self._items.popitem(last=False)
+            self._bytes -= old.nbytes
+
+    def clear(self) -> None:
+        self._items.clear()
+        self._bytes = 0
+
+
+def pad_rows(rows: Seq[Seq[int]], fill: int, side: str = "right") -> tuple[torch.Tensor, list[int]]:
+    """Stack variable-length int rows into ``(B, max_len)`` with ``fill``; returns the tensor and each row's offset.
+
+    Args:
+        rows: Token (or label / type) rows.
+        fill: Padding value.
+        side: ``right`` (scoring, training) or ``left`` (generation).
+    """
+    if side not in ("right", "left"):
+        raise ValueError(f"side must be 'right' or 'left', got {side!r}")
+    n = max(len(r) for r in rows)
+    out = torch.full((len(rows), n), fill, dtype=torch.long)
+    offsets = []
+    for i, r in enumerate(rows):
+        off = 0 if side == "right" else n - len(r)
+        if len(r):
+            out[i, off:off + len(r)] = torch.as_tensor(list(r), dtype=torch.long)
+        offsets.append(off)
+    return out, offsets
 
 
 @contextlib.contextmanager
@@ -102,8 +153,14 @@ def _seeded(seed: int, device: torch.device) -> Iterator[None]:
     """Run under ``torch.manual_seed(seed)`` without disturbing the caller's global RNG state."""
     devices = [device.index or 0] if device.type == "cuda" else []
     with torch.random.fork_rng(devices=devices):
-        torch.manual_seed(int(seed))
+        torch.manual_seed(int(seed) % (2 ** 63))
         yield
+
+
+def combine_seeds(seeds: Seq[int]) -> int:
+    """One 63-bit seed from an ordered list of seeds (SHA-256)."""
+    blob = ",".join(str(int(s)) for s in seeds).encode()
+    return int.from_bytes(hashlib.sha256(blob).digest()[:8], "big") >> 1
 
 
 def _cat_vision(parts: Seq[_Prompt]) -> dict[str, torch.Tensor]:
@@ -113,6 +170,29 @@ def _cat_vision(parts: Seq[_Prompt]) -> dict[str, torch.Tensor]:
         return {}
     grids = [p.image_grid_thw for p in parts if p.image_grid_thw is not None]
     return {"pixel_values": torch.cat(pv, 0), "image_grid_thw": torch.cat(grids, 0)}
+
+
+def token_logprobs(logits: torch.Tensor, targets: torch.Tensor, temperature: float = 1.0,
+                   suppress: Seq[int] = (), chunk: int = LOGPROB_CHUNK) -> torch.Tensor:
+    """``log softmax(logits / T)[target]`` per row, float64, computed ``chunk`` rows at a time.
+
+    Args:
+        logits: ``(N, V)`` raw logits.
+        targets: ``(N,)`` token ids.
+        temperature: T > 0 (the distribution a sampler at temperature T draws from).
+        suppress: Token ids the sampler never emits (their probability mass is renormalised away, as
+            ``generate(suppress_tokens=...)`` does).
+        chunk: Rows per float32 log-softmax.
+    """
+    out = torch.empty(logits.shape[0], dtype=torch.float64, device=logits.device)
+    banned = torch.as_tensor(list(suppress), dtype=torch.long, device=logits.device)
+    for s in range(0, logits.shape[0], chunk):
+        lg = logits[s:s + chunk].float() / float(temperature)
+        if banned.numel():
+            lg[:, banned] = -torch.inf
+        lse = torch.logsumexp(lg, dim=-1)
+        out[s:s + chunk] = (lg.gather(-1, targets[s:s + chunk, None])[:, 0] - lse).double()
+    return out
 
 
 class Qwen3VLReasoner(_TrainingMixin):
@@ -133,7 +213,12 @@ class Qwen3VLReasoner(_TrainingMixin):
         eos = model.generation_config.eos_token_id
         eos = [eos] if isinstance(eos, int) else list(eos or [])
         self._eos_ids = sorted(set(eos) | set(self._end_ids))
-        self._prompt_cache: OrderedDict[tuple[str, tuple[str, ...]], _Prompt] = OrderedDict()
+        self._special_ids = frozenset(tok.all_special_ids) | frozenset(
+            i for i, t in tok.added_tokens_decoder.items() if t.special)
+        # vision placeholders never belong in an answer (a sampled one would break the image-token count)
+        self._suppress_ids = sorted(i for i in (tok.convert_tokens_to_ids(t) for t in SUPPRESSED_TOKENS)
+                                    if isinstance(i, int) and i != tok.unk_token_id)
+        self._prompt_cache = _PromptCache()
         self._check_frozen_vision()
 
     # ------------------------------------------------------------------ construction / persistence
@@ -143,12 +228,12 @@ class Qwen3VLReasoner(_TrainingMixin):
                device: str | torch.device | None = None, dtype: str | torch.dtype | None = None,
                image_root: str | Path | None = None, max_new_tokens: int = 256,
                min_pixels: int = DEFAULT_MIN_PIXELS, max_pixels: int = DEFAULT_MAX_PIXELS,
-               max_length: int | None = None, score_batch_size: int = 8, seed: int = 0,
+               max_length: int | None = None, score_batch_size: int = 16, seed: int = 0,
                modules_to_save: Seq[str] = ()) -> Qwen3VLReasoner:
         """Load the base checkpoint and attach a fresh LoRA adapter (deterministic by ``seed``).
 
         Args:
-            base_path: Local Qwen3-VL checkpoint folder (real or :func:`~rbencore_nav.models.tiny.build_tiny_checkpoint`).
+            base_path: Local Qwen3-VL checkpoint folder (real, tiny or pretrained tiny).
             primitive_types: Primitive types used to render and parse traces (all of ``domain``).
             domain: ``"driving"`` or ``"navigation"``.
             lora_r, lora_alpha, lora_dropout, target_regex: LoRA settings (language-model projections only).
@@ -157,7 +242,7 @@ class Qwen3VLReasoner(_TrainingMixin):
             max_new_tokens: Default generation budget.
             min_pixels, max_pixels: Image pixel budget.
             max_length: Refuse rows longer than this (never truncates).
-            score_batch_size: Traces per scoring forward pass.
+            score_batch_size: Rows per teacher-forced scoring forward pass.
             seed: Seed of the LoRA initialisation.
             modules_to_save: Language-model modules trained in full next to LoRA (tiny random bases only; see
                 :class:`ReasonerConfig`).
@@ -174,14 +259,13 @@ class Qwen3VLReasoner(_TrainingMixin):
                           bias="none", task_type="CAUSAL_LM", modules_to_save=list(modules_to_save) or None)
         with _seeded(seed, model.device):
             pm = get_peft_model(model, lora)
-        cfg = ReasonerConfig(base_path=str(Path(base_path).resolve()), domain=domain,
+        cfg = ReasonerConfig(base_path=str(base_path), domain=domain,
                              primitive_types=tuple(t.to_dict() for t in types), lora_r=lora_r, lora_alpha=lora_alpha,
                              lora_dropout=lora_dropout, target_regex=target_regex,
                              modules_to_save=tuple(modules_to_save), max_new_tokens=max_new_tokens,
                              min_pixels=min_pixels, max_pixels=max_pixels,
-                             image_root=str(Path(image_root).resolve()) if image_root is not None else None,
-                             max_length=max_length,
-                             score_batch_size=score_batch_size, device=str(model.device),
+                             image_root=str(image_root) if image_root is not None else None,
+                             max_length=max_length, score_batch_size=score_batch_size, device=str(model.device),
                              dtype=str(model.dtype).replace("torch.", ""))
         return cls(pm, processor, cfg)
 
@@ -202,12 +286,14 @@ class Qwen3VLReasoner(_TrainingMixin):
 
         adapter_dir = _find_adapter_dir(Path(run_dir_or_adapter_dir))
         cfg = ReasonerConfig.from_dict(json.loads((adapter_dir / REASONER_FILE).read_text(encoding="utf-8")))
-        base = Path(base_path) if base_path is not None else Path(cfg.base_path)
+        base = Path(base_path) if base_path is not None else _resolve_from(cfg.base_path, adapter_dir)
+        if image_root is None and cfg.image_root is not None:
+            image_root = _resolve_from(cfg.image_root, adapter_dir)
         model, processor = load_base(base, device=device, dtype=dtype, min_pixels=cfg.min_pixels,
                                      max_pixels=cfg.max_pixels)
         pm = PeftModel.from_pretrained(model, str(adapter_dir), is_trainable=trainable)
         pm.eval()
-        changes: dict[str, Any] = {"base_path": str(base.resolve()), "device": str(pm.device),
+        changes: dict[str, Any] = {"base_path": str(base), "device": str(pm.device),
                                    "dtype": str(pm.dtype).replace("torch.", "")}
         if image_root is not None:
             changes["image_root"] = str(image_root)
@@ -226,7 +312,9 @@ class Qwen3VLReasoner(_TrainingMixin):
         self.tokenizer.save_pretrained(str(out))
         self.processor.image_processor.save_pretrained(str(out))
         (out / "chat_template.jinja").write_text(self.processor.chat_template, encoding="utf-8")
-        cfg = replace(self.config, device=str(self.device), dtype=str(self.dtype).replace("torch.", ""))
+        cfg = replace(self.config, device=str(self.device), dtype=str(self.dtype).replace("torch.", ""),
+                      base_path=_relative_to(self.config.base_path, out),
+                      image_root=None if self.config.image_root is None else _relative_to(self.config.image_root, out))
         atomic_write_json(out / REASONER_FILE, {**cfg.to_dict(), "env": env_block(cfg.to_dict())})
         logger.info("saved reasoner adapter to %s", out)
         return out
@@ -272,31 +360,21 @@ class Qwen3VLReasoner(_TrainingMixin):
         return images
 
     def _encode_prompt(self, seq: Sequence) -> _Prompt:
-        """Chat template + processor for the user turn of ``seq``; checks placeholder/image consistency.
-
-        The last few prompts are cached by ``(prompt text, image paths)``: sampling and scoring the same demo
-        re-use one encoding (image files are assumed not to change during a run).
-        """
+        """Chat template + processor for the user turn of ``seq`` (cached by prompt text and image paths; image
+        files are assumed not to change during a run); checks placeholder / image consistency."""
         key = (seq.prompt, seq.images)
-        if key in self._prompt_cache:
-            self._prompt_cache.move_to_end(key)
-            return self._prompt_cache[key]
-        prompt = self._encode_prompt_uncached(seq)
-        self._prompt_cache[key] = prompt
-        while len(self._prompt_cache) > _PROMPT_CACHE_SIZE:
-            self._prompt_cache.popitem(last=False)
-        return prompt
-
-    def _encode_prompt_uncached(self, seq: Sequence) -> _Prompt:
+        cached = self._prompt_cache.get(key)
+        if cached is not None:
+            return cached
         content = [{"type": "image"} for _ in seq.images] + [{"type": "text", "text": seq.prompt}]
         text = self.processor.apply_chat_template([{"role": "user", "content": content}], tokenize=False,
                                                   add_generation_prompt=True)
         images = self._load_images(seq)
         enc = self.processor(text=[text], images=images or None, return_tensors="pt")
-        ids = enc["input_ids"][0].tolist()
-        prompt = _Prompt(ids, enc["mm_token_type_ids"][0].tolist(), enc.get("pixel_values"),
-                         enc.get("image_grid_thw"))
+        prompt = _Prompt(enc["input_ids"][0].tolist(), enc["mm_token_type_ids"][0].tolist(),
+                         enc.get("pixel_values"), enc.get("image_grid_thw"))
         self._preflight(seq, prompt)
+        self._prompt_cache.put(key, prompt)
         return prompt
 
     def _preflight(self, seq: Sequence, prompt: _Prompt) -> None:
@@ -308,17 +386,28 @@ class Qwen3VLReasoner(_TrainingMixin):
             raise ValueError(f"demonstration {seq.demo_id!r}: {n_img_tokens} image tokens / {n_grids} grids for "
                              f"{len(seq.images)} images (expected {expected} tokens)")
 
-    def _target_ids(self, text: str) -> list[int]:
-        """``text`` + end-of-turn, tokenized on its own."""
-        return self.tokenizer(text, add_special_tokens=False)["input_ids"] + list(self._end_ids)
+    def _text_ids(self, text: str) -> list[int]:
+        return self.tokenizer(text, add_special_tokens=False)["input_ids"] if text else []
 
-    def _prefix_ids(self, prefix: str) -> list[int]:
-        return self.tokenizer(prefix, add_special_tokens=False)["input_ids"] if prefix else []
+    def completion_ids(self, seq: Sequence) -> list[int]:
+        """The completion's ids: each segment tokenized on its own, joined, then the end-of-turn token."""
+        out: list[int] = []
+        for segment in seq.segments:
+            out += self._text_ids(segment)
+        return out + list(self._end_ids)
+
+    def _head(self, seq: Sequence) -> _Prompt:
+        """The prompt encoding of ``seq`` followed by its (given, untrained) prefix."""
+        return self._encode_prompt(seq).extended(self._text_ids(seq.prefix))
 
     def _check_length(self, demo_id: str, n: int) -> None:
         if self.config.max_length is not None and n > self.config.max_length:
             raise ValueError(f"demonstration {demo_id!r}: {n} tokens exceed max_length {self.config.max_length} "
                              "(sequences are never truncated)")
+
+    def row_length(self, seq: Sequence) -> int:
+        """Tokens of the training row of ``seq`` (prompt + prefix + completion)."""
+        return len(self._head(seq).input_ids) + len(self.completion_ids(seq))
 
     def encode(self, seq: Sequence) -> dict[str, torch.Tensor]:
         """One training row: ``input_ids``/``labels``/``mm_token_type_ids`` (L,) and vision tensors.
@@ -326,100 +415,211 @@ class Qwen3VLReasoner(_TrainingMixin):
         Labels are -100 on the prompt (incl. image tokens) and on the ``prefix``; the completion and the
         end-of-turn token are trained.
         """
-        prompt = self._encode_prompt(seq)
-        prefix = self._prefix_ids(seq.prefix)
-        target = self._target_ids(seq.completion)
-        ids = prompt.input_ids + prefix + target
+        head = self._head(seq)
+        target = self.completion_ids(seq)
+        ids = head.input_ids + target
         self._check_length(seq.demo_id, len(ids))
-        n_masked = len(prompt.input_ids) + len(prefix)
         row = {"input_ids": torch.tensor(ids, dtype=torch.long),
-               "labels": torch.tensor([IGNORE_INDEX] * n_masked + target, dtype=torch.long),
-               "mm_token_type_ids": torch.tensor(prompt.mm_token_type_ids + [0] * (len(prefix) + len(target)),
-                                                 dtype=torch.long)}
-        if prompt.pixel_values is not None:
-            row["pixel_values"] = prompt.pixel_values
-            row["image_grid_thw"] = prompt.image_grid_thw
+               "labels": torch.tensor([IGNORE_INDEX] * len(head.input_ids) + target, dtype=torch.long),
+               "mm_token_type_ids": torch.tensor(head.mm_token_type_ids + [0] * len(target), dtype=torch.long)}
+        if head.pixel_values is not None:
+            row["pixel_values"] = head.pixel_values
+            row["image_grid_thw"] = head.image_grid_thw
         return row
 
     def collate(self, rows: Seq[Mapping[str, torch.Tensor]]) -> dict[str, torch.Tensor]:
-        """Right-pad rows from :meth:`encode` into a batch (pad id, attention 0, labels -100, mm type 0)."""
-        n = max(len(r["input_ids"]) for r in rows)
-        batch = {"input_ids": torch.full((len(rows), n), self._pad_id, dtype=torch.long),
-                 "attention_mask": torch.zeros((len(rows), n), dtype=torch.long),
-                 "labels": torch.full((len(rows), n), IGNORE_INDEX, dtype=torch.long),
-                 "mm_token_type_ids": torch.zeros((len(rows), n), dtype=torch.long)}
-        for i, r in enumerate(rows):
-            m = len(r["input_ids"])
-            batch["input_ids"][i, :m] = r["input_ids"]
-            batch["attention_mask"][i, :m] = 1
-            batch["labels"][i, :m] = r["labels"]
-            batch["mm_token_type_ids"][i, :m] = r["mm_token_type_ids"]
+        """Right-pad rows from :meth:`encode` into a batch (pad id, attention 0, labels -100, mm type 0) and add
+        the ``logits_to_keep`` mask of the trained positions (:func:`~rbencore_nav.models.training.target_mask`)."""
+        ids, _ = pad_rows([r["input_ids"].tolist() for r in rows], self._pad_id)
+        labels, _ = pad_rows([r["labels"].tolist() for r in rows], IGNORE_INDEX)
+        mm, _ = pad_rows([r["mm_token_type_ids"].tolist() for r in rows], 0)
+        mask, _ = pad_rows([[1] * len(r["input_ids"]) for r in rows], 0)
+        batch = {"input_ids": ids, "attention_mask": mask, "labels": labels, "mm_token_type_ids": mm,
+                 "logits_to_keep": target_mask(labels)}
         pv = [r["pixel_values"] for r in rows if "pixel_values" in r]
         if pv:
             batch["pixel_values"] = torch.cat(pv, 0)
             batch["image_grid_thw"] = torch.cat([r["image_grid_thw"] for r in rows if "image_grid_thw" in r], 0)
         return batch
 
-    # ------------------------------------------------------------------ training: see models.training._TrainingMixin
+    def _batch(self, heads: Seq[_Prompt], tails: Seq[Seq[int]], side: str) -> tuple[dict[str, torch.Tensor], list[int]]:
+        """Model inputs for rows ``head + tail`` padded on ``side``; returns the batch and each row's offset."""
+        rows = [h.input_ids + list(t) for h, t in zip(heads, tails, strict=True)]
+        ids, offsets = pad_rows(rows, self._pad_id, side)
+        mask, _ = pad_rows([[1] * len(r) for r in rows], 0, side)
+        mm, _ = pad_rows([h.mm_token_type_ids + [0] * len(t) for h, t in zip(heads, tails, strict=True)], 0, side)
+        dev = self.device
+        batch = {"input_ids": ids.to(dev), "attention_mask": mask.to(dev), "mm_token_type_ids": mm.to(dev),
+                 **{k: v.to(dev) for k, v in _cat_vision(heads).items()}}
+        return batch, offsets
 
     # ------------------------------------------------------------------ scoring
     @torch.no_grad()
-    def score_ids(self, demo: Demonstration, kind: str, targets: Seq[Seq[int]]) -> np.ndarray:
+    def score_rows(self, heads: Seq[_Prompt], targets: Seq[Seq[int]], *, temperature: float = 1.0,
+                   splits: Seq[int] | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Teacher-forced log-probabilities of each target as the continuation of its head.
+
+        Args:
+            heads: Prompt (+ prefix) encodings, one per row.
+            targets: Token-id sequences, each non-empty.
+            temperature: Score under softmax(logits / T) (T of a sampler; 1 for the model itself).
+            splits: Per row, the target index where the tail sum starts (default: the whole target).
+
+        Returns:
+            ``(total (R,), tail (R,))`` in nats (float64): the sum over each target and over its tail.
+        """
+        if any(len(t) == 0 for t in targets):
+            raise ValueError("score_rows: empty target token sequence")
+        splits = [0] * len(targets) if splits is None else list(splits)
+        total = np.zeros(len(targets), dtype=np.float64)
+        tail = np.zeros(len(targets), dtype=np.float64)
+        self.model.eval()
+        bs = max(1, int(self.config.score_batch_size))
+        for s in range(0, len(targets), bs):
+            sl = slice(s, s + bs)
+            total[sl], tail[sl] = self._score_chunk(list(heads[sl]), [list(t) for t in targets[sl]], temperature,
+                                                    splits[sl])
+        return total, tail
+
+    def _score_chunk(self, heads: list[_Prompt], targets: list[list[int]], temperature: float,
+                     splits: list[int]) -> tuple[np.ndarray, np.ndarray]:
+        """One right-padded forward pass; logits only at the positions that predict a target token."""
+        for h, t in zip(heads, targets, strict=True):
+            self._check_length("<scored row>", len(h.input_ids) + len(t))
+        batch, _ = self._batch(heads, targets, "right")
+        keep = torch.zeros_like(batch["input_ids"], dtype=torch.bool)
+        for i, (h, t) in enumerate(zip(heads, targets, strict=True)):
+            p0 = len(h.input_ids)
+            keep[i, p0 - 1:p0 - 1 + len(t)] = True
+        logits = self.model(**batch, logits_to_keep=keep).logits  # (sum of target lengths, V), row-major
+        flat = torch.tensor([x for t in targets for x in t], dtype=torch.long, device=logits.device)
+        lp = token_logprobs(logits, flat, temperature, self._suppress_ids).cpu().numpy()
+        total, tail, pos = np.zeros(len(targets)), np.zeros(len(targets)), 0
+        for i, (t, s) in enumerate(zip(targets, splits, strict=True)):
+            seg = lp[pos:pos + len(t)]
+            total[i], tail[i] = seg.sum(), seg[s:].sum()
+            pos += len(t)
+        return total, tail
+
+    def score_ids(self, demo: Demonstration, kind: str, targets: Seq[Seq[int]], *, temperature: float = 1.0
+                  ) -> np.ndarray:
         """Teacher-forced log-prob (nats, float64) of each token sequence as the completion of ``kind``'s prompt.
 
         Args:
             demo: The demonstration (its context, and its action for ``posterior``).
             kind: Sequence kind giving the prompt (and prefix for ``forced``).
             targets: Token-id sequences (e.g. ``completion + <|im_end|>``), each non-empty.
+            temperature: Score under softmax(logits / T).
 
         Returns:
             ``(len(targets),)`` sums of log p(token | prompt, prefix, previous tokens).
         """
         if not targets:
             return np.zeros(0, dtype=np.float64)
-        if any(len(t) == 0 for t in targets):
-            raise ValueError(f"demonstration {demo.id!r}: empty target token sequence")
-        seq = render(demo, None, kind, self.types)
-        prompt = self._encode_prompt(seq)
-        head = prompt.input_ids + self._prefix_ids(seq.prefix)
-        self.model.eval()
-        out = np.zeros(len(targets), dtype=np.float64)
-        bs = max(1, int(self.config.score_batch_size))
-        for s in range(0, len(targets), bs):
-            out[s:s + bs] = self._score_chunk(demo.id, prompt, head, [list(t) for t in targets[s:s + bs]])
-        return out
-
-    def _score_chunk(self, demo_id: str, prompt: _Prompt, head: list[int], targets: list[list[int]]) -> np.ndarray:
-        """One right-padded forward pass over rows ``head + target``; logits only from the span start on."""
-        p0 = len(head)
-        n = p0 + max(len(t) for t in targets)
-        self._check_length(demo_id, n)
-        ids = torch.full((len(targets), n), self._pad_id, dtype=torch.long)
-        mask = torch.zeros((len(targets), n), dtype=torch.long)
-        mm = torch.zeros((len(targets), n), dtype=torch.long)
-        for i, t in enumerate(targets):
-            ids[i, :p0 + len(t)] = torch.tensor(head + t)
-            mask[i, :p0 + len(t)] = 1
-            mm[i, :len(prompt.mm_token_type_ids)] = torch.tensor(prompt.mm_token_type_ids)
-        dev = self.device
-        batch = {"input_ids": ids.to(dev), "attention_mask": mask.to(dev), "mm_token_type_ids": mm.to(dev),
-                 **{k: v.to(dev) for k, v in _cat_vision([prompt] * len(targets)).items()}}
-        logits = self.model(**batch, logits_to_keep=n - p0 + 1).logits  # positions p0-1 .. n-1
-        logp = torch.log_softmax(logits[:, :-1].float(), dim=-1)
-        tgt = ids[:, p0:].to(dev)
-        tok_lp = logp.gather(-1, tgt[..., None])[..., 0].double() * mask[:, p0:].to(dev)
-        return tok_lp.sum(-1).cpu().numpy()
+        head = self._head(render(demo, None, kind, self.types))
+        return self.score_rows([head] * len(targets), targets, temperature=temperature)[0]
 
     def log_joint(self, demo: Demonstration, traces: Seq[ReasoningTrace]) -> np.ndarray:
-        """log p(Z, A | C): the prior sequence's completion (reasoning + action + <|im_end|>), per trace (nats)."""
-        return self.score_ids(demo, "prior", [self._completion_ids(demo, t, "prior") for t in traces])
+        """log p(Z, A | C) of each trace in its canonical rendering (the prior completion incl. <|im_end|>)."""
+        return self._joint_and_action(demo, traces)[0]
 
-    def log_posterior(self, demo: Demonstration, traces: Seq[ReasoningTrace]) -> np.ndarray:
-        """log q(Z | C, A): the posterior sequence's completion (reasoning + <|im_end|>), per trace (nats)."""
-        return self.score_ids(demo, "posterior", [self._completion_ids(demo, t, "posterior") for t in traces])
+    def log_action(self, demo: Demonstration, traces: Seq[ReasoningTrace]) -> np.ndarray:
+        """log p(A | C, Z): the action segment (+ <|im_end|>) of each canonically rendered prior completion."""
+        return self._joint_and_action(demo, traces)[1]
 
-    def _completion_ids(self, demo: Demonstration, trace: ReasoningTrace, kind: str) -> list[int]:
-        return self._target_ids(render(demo, trace, kind, self.types).completion)
+    def _joint_and_action(self, demo: Demonstration, traces: Seq[ReasoningTrace]) -> tuple[np.ndarray, np.ndarray]:
+        if not traces:
+            return np.zeros(0), np.zeros(0)
+        seqs = [render(demo, t, "prior", self.types) for t in traces]
+        targets = [self.completion_ids(s) for s in seqs]
+        splits = [sum(len(self._text_ids(g)) for g in s.segments[:s.action_start]) for s in seqs]
+        head = self._head(seqs[0])
+        return self.score_rows([head] * len(targets), targets, splits=splits)
+
+    def log_posterior(self, demo: Demonstration, traces: Seq[ReasoningTrace], *, temperature: float = 1.0
+                      ) -> np.ndarray:
+        """log q(Z | C, A) of each canonically rendered trace (+ <|im_end|>) at ``temperature``."""
+        return self.score_ids(demo, "posterior", [self.completion_ids(render(demo, t, "posterior", self.types))
+                                                  for t in traces], temperature=temperature)
+
+    # ------------------------------------------------------------------ refinement proposals
+    @torch.no_grad()
+    def propose(self, demos: Seq[Demonstration], k: int, *, temperature: float = 1.0, seeds: Seq[int],
+                max_new_tokens: int | None = None) -> list[Proposal]:
+        """K posterior samples per demonstration (all K x B in one ``generate``) and their exact scores.
+
+        Args:
+            demos: The demonstrations (context and action are used).
+            k: Candidates per demonstration (>= 1).
+            temperature: Sampling temperature (> 0); log q is scored at this temperature.
+            seeds: One seed per demonstration; the call's sampling seed is :func:`combine_seeds` of them.
+            max_new_tokens: Generation cap per candidate (default: the reasoner's).
+
+        Returns:
+            One :class:`~rbencore_nav.encore.refine.Proposal` per demonstration, in order.
+        """
+        if k < 1:
+            raise ValueError(f"propose: k must be >= 1, got {k}")
+        if temperature <= 0:
+            raise ValueError(f"propose: temperature must be > 0, got {temperature}")
+        if len(seeds) != len(demos):
+            raise ValueError(f"propose: {len(seeds)} seeds for {len(demos)} demonstrations")
+        if not demos:
+            return []
+        post = [self._head(render(d, None, "posterior", self.types)) for d in demos]
+        samples = self._sample(post, k, temperature, combine_seeds(seeds), max_new_tokens)
+        return [self._score_proposal(d, post[i], samples[i * k:(i + 1) * k], temperature)
+                for i, d in enumerate(demos)]
+
+    def _sample(self, heads: list[_Prompt], k: int, temperature: float, seed: int,
+                max_new_tokens: int | None) -> list[tuple[list[int], bool]]:
+        """``(ids through the end token, ended)`` for K samples of each head (rows head-major)."""
+        rows = [h for h in heads for _ in range(k)]
+        batch, _ = self._batch(rows, [[]] * len(rows), "left")
+        gc = self._generation_config(max_new_tokens or self.config.max_new_tokens, temperature)
+        self.model.eval()
+        with _seeded(seed, self.device):
+            out = self.model.generate(**batch, generation_config=gc)
+        new = out[:, batch["input_ids"].shape[1]:].tolist()
+        return [self._cut(r) for r in new]
+
+    def _cut(self, ids: list[int]) -> tuple[list[int], bool]:
+        """Generated ids through the first end token (inclusive), and whether one was produced (rows that end
+        are padded after their end token; a row without one ran to the cap and holds only real tokens)."""
+        for j, t in enumerate(ids):
+            if t in self._eos_ids:
+                return ids[:j + 1], True
+        return ids, False
+
+    def _score_proposal(self, demo: Demonstration, post_head: _Prompt, samples: list[tuple[list[int], bool]],
+                        temperature: float) -> Proposal:
+        """Exact log q (at T), log p and the action term of the sampled ids (module docstring)."""
+        prior_head = self._head(render(demo, None, "prior", self.types))
+        action = format_action(demo.action, demo.domain)
+        leads = {after: self._text_ids(action_segments(action, after)[0]) for after in (False, True)}
+        tail = self._text_ids(action_segments(action, False)[1]) + list(self._end_ids)
+        bodies = [ids[:-1] if ended else ids for ids, ended in samples]
+        q_targets = [ids for ids, _ in samples]
+        p_targets = [b + leads[bool(b)] + tail for b in bodies]
+        splits = [len(b) + len(leads[bool(b)]) for b in bodies]
+        log_q, _ = self.score_rows([post_head] * len(samples), q_targets, temperature=temperature)
+        log_p, log_a = self.score_rows([prior_head] * len(samples), p_targets, splits=splits)
+        cands = tuple(self._candidate(ids, ended) for ids, ended in samples)
+        return Proposal(cands, log_p, log_q, log_a)
+
+    def _candidate(self, ids: list[int], ended: bool) -> Candidate:
+        """The parsed candidate of sampled ids (through the end token when ``ended``).
+
+        Well formed: it ended with the end-of-turn token the recipe trains, its reasoning holds no special token,
+        and its text parses and re-renders to exactly the same text.
+        """
+        body = ids[:-1] if ended else ids
+        text = self.tokenizer.decode(body, skip_special_tokens=True)
+        trace = ReasoningTrace.parse(text, self.types)
+        canonical_end = ended and ids[-1:] == self._end_ids[-1:]
+        clean = not any(t in self._special_ids for t in body)
+        well = bool(canonical_end and clean and trace.render(self.types) == text)
+        return Candidate(trace, text, well, not ended, len(ids))
 
     # ------------------------------------------------------------------ generation
     def _generation_config(self, max_new_tokens: int, temperature: float, **extra: Any) -> Any:
@@ -429,53 +629,8 @@ class Qwen3VLReasoner(_TrainingMixin):
         gc.update(do_sample=sampling, temperature=float(temperature) if sampling else None,
                   top_k=0 if sampling else None, top_p=1.0 if sampling else None, repetition_penalty=None,
                   max_new_tokens=int(max_new_tokens), eos_token_id=self._eos_ids, pad_token_id=self._pad_id,
-                  max_length=None, **extra)
+                  max_length=None, suppress_tokens=list(self._suppress_ids) or None, **extra)
         return gc
-
-    def _decode(self, new: torch.Tensor) -> tuple[list[int], str]:
-        """Generated ids through the first end token (inclusive) and their text without special tokens."""
-        ids = new.tolist()
-        for j, t in enumerate(ids):
-            if t in self._eos_ids:
-                ids = ids[: j + 1]
-                break
-        return ids, self.tokenizer.decode(ids, skip_special_tokens=True)
-
-    @torch.no_grad()
-    def sample_posterior_scored(self, demo: Demonstration, k: int, *, temperature: float = 1.0, seed: int = 0,
-                                max_new_tokens: int | None = None) -> list[PosteriorSample]:
-        """Draw ``k`` traces from q(. | C, A) in one ``generate`` call; also returns log q of the sampled tokens.
-
-        Deterministic given ``seed`` and independent of other demos (one call per demo).
-        """
-        if k < 1:
-            raise ValueError(f"sample_posterior: k must be >= 1, got {k}")
-        if temperature <= 0:
-            raise ValueError(f"sample_posterior: temperature must be > 0, got {temperature}")
-        prompt = self._encode_prompt(render(demo, None, "posterior", self.types))
-        dev = self.device
-        batch = {"input_ids": torch.tensor([prompt.input_ids], device=dev),
-                 "attention_mask": torch.ones((1, len(prompt.input_ids)), dtype=torch.long, device=dev),
-                 "mm_token_type_ids": torch.tensor([prompt.mm_token_type_ids], device=dev),
-                 **{kk: v.to(dev) for kk, v in _cat_vision([prompt]).items()}}
-        gc = self._generation_config(max_new_tokens or self.config.max_new_tokens, temperature,
-                                     num_return_sequences=k, output_logits=True, return_dict_in_generate=True)
-        self.model.eval()
-        with _seeded(seed, dev):
-            out = self.model.generate(**batch, generation_config=gc)
-        new = out.sequences[:, len(prompt.input_ids):]
-        scores = self.model.compute_transition_scores(out.sequences, out.logits, normalize_logits=True)
-        samples = []
-        for i in range(k):
-            ids, text = self._decode(new[i])
-            log_q = float(scores[i, :len(ids)].double().sum())
-            samples.append(PosteriorSample(ReasoningTrace.parse(text, self.types), text, tuple(ids), log_q))
-        return samples
-
-    def sample_posterior(self, demo: Demonstration, k: int, *, temperature: float = 1.0,
-                         seed: int = 0) -> list[ReasoningTrace]:
-        """``k`` traces Z ~ q(. | C, A) (``generate(do_sample=True, top_k=0, top_p=1)``), parsed leniently."""
-        return [s.trace for s in self.sample_posterior_scored(demo, k, temperature=temperature, seed=seed)]
 
     @torch.no_grad()
     def generate(self, demos: Seq[Demonstration], kind: str = "prior", *, max_new_tokens: int | None = None,
@@ -492,7 +647,7 @@ class Qwen3VLReasoner(_TrainingMixin):
             batch_size: Demos per ``generate`` call.
 
         Returns:
-            One :class:`Generation` per demo, in order.
+            One :class:`Generation` per demo, in order (``hit_cap`` when the budget ended it).
         """
         if kind not in KINDS:
             raise KeyError(f"unknown sequence kind {kind!r}; valid: {', '.join(KINDS)}")
@@ -504,29 +659,30 @@ class Qwen3VLReasoner(_TrainingMixin):
 
     def _generate_batch(self, demos: list[Demonstration], kind: str, gc: Any, seed: int) -> list[Generation]:
         seqs = [render(d, None, kind, self.types) for d in demos]
-        prompts = [self._encode_prompt(s) for s in seqs]
-        heads = [p.input_ids + self._prefix_ids(s.prefix) for p, s in zip(prompts, seqs, strict=True)]
-        n = max(len(h) for h in heads)
-        ids = torch.full((len(heads), n), self._pad_id, dtype=torch.long)
-        mask = torch.zeros((len(heads), n), dtype=torch.long)
-        mm = torch.zeros((len(heads), n), dtype=torch.long)
-        for i, (h, p) in enumerate(zip(heads, prompts, strict=True)):
-            ids[i, n - len(h):] = torch.tensor(h)
-            mask[i, n - len(h):] = 1
-            mm[i, n - len(h):n - len(h) + len(p.mm_token_type_ids)] = torch.tensor(p.mm_token_type_ids)
-        dev = self.device
-        batch = {"input_ids": ids.to(dev), "attention_mask": mask.to(dev), "mm_token_type_ids": mm.to(dev),
-                 **{k: v.to(dev) for k, v in _cat_vision(prompts).items()}}
+        heads = [self._head(s) for s in seqs]
+        batch, _ = self._batch(heads, [[]] * len(heads), "left")
         self.model.eval()
         t0 = time.perf_counter()
-        with _seeded(seed, dev):
-            seqs_out = self.model.generate(**batch, generation_config=gc)
+        with _seeded(seed, self.device):
+            out = self.model.generate(**batch, generation_config=gc)
         latency = time.perf_counter() - t0
-        out = []
+        results = []
         for i, (d, s) in enumerate(zip(demos, seqs, strict=True)):
-            new_ids, text = self._decode(seqs_out[i, n:])
-            out.append(Generation(d.id, s.prefix + text, len(new_ids), latency))
-        return out
+            ids, ended = self._cut(out[i, batch["input_ids"].shape[1]:].tolist())
+            text = self.tokenizer.decode(ids, skip_special_tokens=True)
+            results.append(Generation(d.id, s.prefix + text, len(ids), latency, not ended))
+        return results
+
+
+def _relative_to(path: str | Path, folder: Path) -> str:
+    """``path`` relative to ``folder`` (how saved metadata records it, so a run folder can move with its base)."""
+    return os.path.relpath(Path(path).resolve(), folder.resolve())
+
+
+def _resolve_from(path: str, folder: Path) -> Path:
+    """A recorded path: absolute as is, relative against ``folder``."""
+    p = Path(path)
+    return p if p.is_absolute() else (folder / p).resolve()
 
 
 def _find_adapter_dir(path: Path) -> Path:
@@ -534,7 +690,3 @@ def _find_adapter_dir(path: Path) -> Path:
         if (cand / REASONER_FILE).is_file():
             return cand
     raise FileNotFoundError(f"{path}: no {REASONER_FILE} here or in {path / 'adapter'} (not a saved reasoner)")
-
-
-__all__ = ["Generation", "PosteriorSample", "Qwen3VLReasoner", "ReasonerConfig", "TARGET_REGEX", "TimeBudgetCallback",
-           "TrainReport"]

@@ -1,5 +1,4 @@
-"""Frozen records of the Qwen3-VL reasoner: its saved configuration, generations, posterior samples and
-training reports (re-exported by :mod:`rbencore_nav.models.reasoner`)."""
+"""Frozen records of the Qwen3-VL reasoner: its saved configuration, generations and training reports."""
 
 from __future__ import annotations
 
@@ -24,7 +23,7 @@ class ReasonerConfig:
     """Everything needed to rebuild a reasoner around a base checkpoint (saved as ``reasoner.json``).
 
     Attributes:
-        base_path: Absolute path of the base checkpoint folder.
+        base_path: The base checkpoint folder (saved relative to the adapter folder; resolved on load).
         domain: ``"driving"`` or ``"navigation"``.
         primitive_types: The primitive types as dicts (``PrimitiveType.to_dict``), canonical order.
         lora_r, lora_alpha, lora_dropout, target_regex: The LoRA configuration.
@@ -33,9 +32,10 @@ class ReasonerConfig:
             cannot adapt; empty (the default) for real checkpoints. Never a vision module.
         max_new_tokens: Default generation budget (tokens).
         min_pixels, max_pixels: Image area bounds after resizing (pixels; one visual token per 32×32 px).
-        image_root: Folder that relative image paths are resolved against (None: the working directory).
+        image_root: Folder that relative image paths are resolved against (None: the working directory; saved
+            relative to the adapter folder).
         max_length: Refuse (never truncate) rows longer than this many tokens (None: no limit).
-        score_batch_size: Traces per teacher-forced scoring forward pass.
+        score_batch_size: Rows per teacher-forced scoring forward pass.
         device, dtype: Where the model ran when saved (informational; loading picks the device again).
     """
 
@@ -52,7 +52,7 @@ class ReasonerConfig:
     max_pixels: int = DEFAULT_MAX_PIXELS
     image_root: str | None = None
     max_length: int | None = None
-    score_batch_size: int = 8
+    score_batch_size: int = 16
     device: str = "cpu"
     dtype: str = "float32"
 
@@ -83,37 +83,23 @@ class Generation:
         text: Decoded text (special tokens removed); for ``forced`` it starts with the given prefix.
         n_new_tokens: Generated tokens, including the end-of-turn token when one was produced.
         latency_s: Wall time of the batched ``generate`` call that produced it (seconds).
+        hit_cap: Generation stopped at the token budget without an end token.
     """
 
     demo_id: str
     text: str
     n_new_tokens: int
     latency_s: float
+    hit_cap: bool = False
 
     def to_dict(self) -> dict[str, Any]:
         return {"demo_id": self.demo_id, "text": self.text, "n_new_tokens": self.n_new_tokens,
-                "latency_s": self.latency_s}
+                "latency_s": self.latency_s, "hit_cap": self.hit_cap}
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> Generation:
-        return cls(str(d["demo_id"]), str(d["text"]), int(d["n_new_tokens"]), float(d["latency_s"]))
-
-
-@dataclass(frozen=True)
-class PosteriorSample:
-    """A posterior sample with its sampling-time log-probability.
-
-    Attributes:
-        trace: The parsed trace.
-        text: The decoded completion.
-        token_ids: The sampled tokens (through the end-of-turn token when produced).
-        log_q: Sum of log q(token) at T = 1 over ``token_ids`` (nats), from the raw logits of ``generate``.
-    """
-
-    trace: ReasoningTrace
-    text: str
-    token_ids: tuple[int, ...]
-    log_q: float
+        return cls(str(d["demo_id"]), str(d["text"]), int(d["n_new_tokens"]), float(d["latency_s"]),
+                   bool(d.get("hit_cap", False)))
 
 
 @dataclass(frozen=True)
@@ -129,6 +115,7 @@ class TrainReport:
         stopped_by_budget: True when ``time_budget_s`` ended training early.
         trainable_params: Trainable parameter count.
         adapter_dir: Where the adapter was saved ("" when not saved).
+        n_tokens: Non-padding tokens processed (prompt + completion, all ranks).
     """
 
     n_sequences: int
@@ -139,19 +126,22 @@ class TrainReport:
     stopped_by_budget: bool
     trainable_params: int
     adapter_dir: str = ""
+    n_tokens: int = 0
+
+    @property
+    def tokens_per_s(self) -> float:
+        """Non-padding tokens per second of training wall time."""
+        return self.n_tokens / self.runtime_s if self.runtime_s > 0 else 0.0
 
     def to_dict(self) -> dict[str, Any]:
         return {"n_sequences": self.n_sequences, "steps": self.steps, "epochs": self.epochs,
                 "loss_curve": [list(p) for p in self.loss_curve], "runtime_s": self.runtime_s,
                 "stopped_by_budget": self.stopped_by_budget, "trainable_params": self.trainable_params,
-                "adapter_dir": self.adapter_dir}
+                "adapter_dir": self.adapter_dir, "n_tokens": self.n_tokens, "tokens_per_s": self.tokens_per_s}
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> TrainReport:
         return cls(int(d["n_sequences"]), int(d["steps"]), float(d["epochs"]),
                    tuple((int(s), float(v)) for s, v in d["loss_curve"]), float(d["runtime_s"]),
-                   bool(d["stopped_by_budget"]), int(d["trainable_params"]), str(d.get("adapter_dir", "")))
-
-
-__all__ = ["FORMAT_VERSION", "Generation", "PosteriorSample", "REASONER_FILE", "ReasonerConfig", "TARGET_REGEX",
-           "TrainReport"]
+                   bool(d["stopped_by_budget"]), int(d["trainable_params"]), str(d.get("adapter_dir", "")),
+                   int(d.get("n_tokens", 0)))

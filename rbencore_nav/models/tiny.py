@@ -3,7 +3,7 @@
 The folder written by :func:`build_tiny_checkpoint` has the layout of a real Hugging Face Qwen3-VL checkpoint
 (``config.json``, ``generation_config.json``, ``model.safetensors``, ``tokenizer.json`` + ``tokenizer_config.json``,
 ``preprocessor_config.json``, ``chat_template.jinja``) and loads through the same code path as a real one
-(:func:`rbencore_nav.models.loading.load_base`). Recipe: ``/work/shared/reference/qwen3vl-offline.md``.
+(:func:`rbencore_nav.models.loading.load_base`). Constraints of the config: see :func:`tiny_config`.
 
 Example:
     >>> from rbencore_nav.models.tiny import build_tiny_checkpoint, default_corpus
@@ -131,14 +131,23 @@ def train_bpe(corpus_texts: Sequence[str], vocab_size: int = 512) -> tuple[dict[
     return dict(model["vocab"]), merges
 
 
-def build_tokenizer(corpus_texts: Sequence[str], vocab_size: int = 512):
-    """A ``Qwen2Tokenizer`` over a BPE trained on ``corpus_texts``, with the Qwen specials and chat template."""
+def build_tokenizer(corpus_texts: Sequence[str], vocab_size: int = 512, whole_tokens: Sequence[str] = ()):
+    """A ``Qwen2Tokenizer`` over a BPE trained on ``corpus_texts``, with the Qwen specials and chat template.
+
+    Args:
+        corpus_texts: BPE training documents.
+        vocab_size: BPE vocabulary size (the Qwen specials and ``whole_tokens`` come on top).
+        whole_tokens: Strings that become single (non-special) tokens, e.g. the primitives' question tags: a tiny
+            model then learns a trace's structure as one decision per primitive instead of spelling each tag.
+    """
     from tokenizers import AddedToken
     from transformers import Qwen2Tokenizer
 
     vocab, merges = train_bpe(corpus_texts, vocab_size)
     tok = Qwen2Tokenizer(vocab=vocab, merges=merges)
     tok.add_tokens([AddedToken(t, special=True, normalized=False) for t in SPECIAL_TOKENS[1:]])
+    if whole_tokens:
+        tok.add_tokens([AddedToken(t, special=False, normalized=False) for t in dict.fromkeys(whole_tokens)])
     tok.chat_template = CHAT_TEMPLATE
     return tok
 
@@ -167,16 +176,24 @@ def mrope_section(head_dim: int) -> list[int]:
     return [half - 2 * hw, hw, hw]
 
 
-def tiny_config(tok, hidden: int = 64, layers: int = 2):
-    """A tiny ``Qwen3VLConfig`` consistent with ``tok`` (4 heads, 2 KV heads, vision depth 2, hidden 32)."""
+def tiny_config(tok, hidden: int = 64, layers: int = 2, heads: int = 4):
+    """A tiny ``Qwen3VLConfig`` consistent with ``tok`` (``heads`` attention heads of ``hidden / heads`` dims,
+    half as many KV heads; vision depth 2, hidden 32).
+
+    On a CPU the attention kernel's cost at a given width ``hidden`` falls with fewer, wider heads (2 x 32 runs
+    about 25 % faster than 4 x 16 at 400 tokens), which is why the demo uses 2 heads.
+    """
     from transformers import Qwen3VLConfig
 
     if hidden % 8 or hidden < 16:
         raise ValueError(f"tiny_config: hidden must be a multiple of 8 and >= 16, got {hidden}")
-    head_dim = hidden // 4
+    if heads not in (2, 4, 8) or hidden % heads or (hidden // heads) % 4:
+        raise ValueError(f"tiny_config: heads must be 2, 4 or 8 and divide hidden into a multiple of 4, got {heads}")
+    head_dim = hidden // heads
     ids = {t: tok.convert_tokens_to_ids(t) for t in SPECIAL_TOKENS}
     text = dict(vocab_size=len(tok), hidden_size=hidden, intermediate_size=2 * hidden, num_hidden_layers=layers,
-                num_attention_heads=4, num_key_value_heads=2, head_dim=head_dim, max_position_embeddings=4096,
+                num_attention_heads=heads, num_key_value_heads=heads // 2, head_dim=head_dim,
+                max_position_embeddings=4096,
                 rope_parameters={"rope_type": "default", "rope_theta": 5e5,
                                  "mrope_section": mrope_section(head_dim), "mrope_interleaved": True},
                 pad_token_id=ids["<|endoftext|>"])
@@ -189,7 +206,8 @@ def tiny_config(tok, hidden: int = 64, layers: int = 2):
 
 
 def build_tiny_checkpoint(out_dir: str | Path, *, corpus_texts: Sequence[str], hidden: int = 64, layers: int = 2,
-                          vocab_size: int = 512, image_edge: int = 64, seed: int = 0) -> Path:
+                          vocab_size: int = 512, image_edge: int = 64, seed: int = 0, heads: int = 4,
+                          whole_tokens: Sequence[str] = ()) -> Path:
     """Build and save a random-init tiny Qwen3-VL checkpoint folder (deterministic by ``seed``).
 
     Args:
@@ -200,6 +218,8 @@ def build_tiny_checkpoint(out_dir: str | Path, *, corpus_texts: Sequence[str], h
         vocab_size: BPE vocabulary size including specials.
         image_edge: Pixel budget of the image processor (at most ``image_edge**2`` pixels per image).
         seed: Seed of the weight initialisation.
+        heads: Attention heads (see :func:`tiny_config`).
+        whole_tokens: Strings added as single tokens (see :func:`build_tokenizer`).
 
     Returns:
         The checkpoint folder.
@@ -209,8 +229,8 @@ def build_tiny_checkpoint(out_dir: str | Path, *, corpus_texts: Sequence[str], h
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    tok = build_tokenizer(corpus_texts, vocab_size)
-    cfg = tiny_config(tok, hidden, layers)
+    tok = build_tokenizer(corpus_texts, vocab_size, whole_tokens)
+    cfg = tiny_config(tok, hidden, layers, heads)
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed)
         model = Qwen3VLForConditionalGeneration(cfg).eval()

@@ -1,5 +1,19 @@
-"""Training helpers of the Qwen3-VL reasoner: Trainer callbacks, the lazy dataset and the ``transformers.Trainer``
-wiring behind :meth:`rbencore_nav.models.reasoner.Qwen3VLReasoner.train` (a mixin of that class)."""
+"""Training of the Qwen3-VL reasoner through ``transformers.Trainer`` (a mixin of
+:class:`~rbencore_nav.models.reasoner.Qwen3VLReasoner`).
+
+Two things keep a CPU / small-GPU step cheap without leaving the Trainer:
+
+* **Logits only where a label is set.** The collator adds a boolean ``logits_to_keep`` mask (``(B, L)``, True at
+  position j when ``labels[:, j + 1]`` is trained); the model projects only those hidden states onto the vocabulary
+  (``transformers``' ``slice_logits_to_keep``) and :func:`completion_loss`, the Trainer's ``compute_loss_func``,
+  takes the cross-entropy over exactly those rows. Prompt, image and padding positions never reach the LM head.
+  The loss equals the model's own shifted cross-entropy over the labels (tested).
+* **Length-grouped batches.** ``group_by_length`` uses ``transformers``' ``LengthGroupedSampler`` over the exact
+  row lengths (computed once from the cached prompt encodings), so a batch pads to a similar length.
+
+Both run unchanged under ``torchrun`` / ``accelerate`` (DDP, FSDP): the mask travels in the batch and the model's
+forward does the slicing, so no submodule is called outside the wrapped model.
+"""
 
 from __future__ import annotations
 
@@ -12,14 +26,15 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from transformers import PrinterCallback, TrainerCallback
+from transformers import PrinterCallback, Trainer, TrainerCallback
+from transformers.trainer_pt_utils import LengthGroupedSampler
 
 from rbencore_nav.encore.sequences import Sequence
 from rbencore_nav.models.records import TrainReport
 from rbencore_nav.provenance import atomic_write_json, env_block
 
-#: The reasoner module's logger (training logs keep the name they had before this module was split out).
-logger = logging.getLogger("rbencore_nav.models.reasoner")
+logger = logging.getLogger(__name__)
+IGNORE_INDEX = -100
 
 
 class TimeBudgetCallback(TrainerCallback):
@@ -45,15 +60,16 @@ class _LogCallback(TrainerCallback):
 
     def on_log(self, args, state, control, logs=None, **kwargs):  # noqa: D102
         if logs and state.is_world_process_zero:
-            logger.info("step %d: %s", state.global_step, logs)
+            logger.info("step %d/%d: %s", state.global_step, state.max_steps, logs)
 
 
-class _LazyDataset(torch.utils.data.Dataset):
-    """Encodes sequences on access (images are loaded per step, never all at once)."""
+class CompletionDataset(torch.utils.data.Dataset):
+    """Rendered sequences encoded on access by ``encode`` (the model caches prompt encodings, not the rows)."""
 
-    def __init__(self, sequences: Seq[Sequence], encode: Any) -> None:
+    def __init__(self, sequences: Seq[Sequence], encode: Any, length: Any | None = None) -> None:
         self.sequences = list(sequences)
         self.encode = encode
+        self._length = length
 
     def __len__(self) -> int:
         return len(self.sequences)
@@ -61,19 +77,74 @@ class _LazyDataset(torch.utils.data.Dataset):
     def __getitem__(self, i: int) -> dict[str, torch.Tensor]:
         return self.encode(self.sequences[i])
 
+    def lengths(self) -> list[int]:
+        """Token length of every row (prompt + prefix + completion), for length grouping."""
+        if self._length is None:
+            return [len(self[i]["input_ids"]) for i in range(len(self))]
+        return [int(self._length(s)) for s in self.sequences]
+
+
+def target_mask(labels: torch.Tensor) -> torch.Tensor:
+    """``(B, L)`` bool: True at position j when ``labels[:, j + 1]`` is trained (the positions that need logits)."""
+    keep = torch.zeros_like(labels, dtype=torch.bool)
+    keep[:, :-1] = labels[:, 1:] != IGNORE_INDEX
+    return keep
+
+
+def completion_loss(outputs: Any, labels: torch.Tensor, num_items_in_batch: torch.Tensor | int | None = None
+                    ) -> torch.Tensor:
+    """Cross-entropy of the kept logits against their next-token labels (the Trainer's ``compute_loss_func``).
+
+    Args:
+        outputs: Model output whose ``logits`` are ``(N, V)``: one row per True entry of :func:`target_mask`
+            (row-major), as produced by passing that mask as ``logits_to_keep``.
+        labels: ``(B, L)`` labels with ``-100`` on untrained positions.
+        num_items_in_batch: Trained tokens over the whole accumulated (and, with token averaging, global) batch;
+            the sum is divided by it. ``None``: the mean over this micro-batch.
+
+    Returns:
+        The scalar loss in nats per trained token.
+    """
+    shifted = labels[:, 1:]
+    targets = shifted[shifted != IGNORE_INDEX].to(outputs.logits.device)
+    logits = outputs.logits.float()
+    if logits.shape[0] != targets.shape[0]:
+        raise RuntimeError(f"completion_loss: {logits.shape[0]} kept logits for {targets.shape[0]} trained labels "
+                           "(was the batch's logits_to_keep mask passed to the model?)")
+    total = torch.nn.functional.cross_entropy(logits, targets, reduction="sum")
+    if num_items_in_batch is None:
+        return total / max(int(targets.numel()), 1)
+    return total / num_items_in_batch
+
+
+class _CompletionTrainer(Trainer):
+    """``Trainer`` with a length-grouped sampler over precomputed row lengths (``lengths=None``: the default)."""
+
+    def __init__(self, *args: Any, lengths: list[int] | None = None, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        self._lengths = lengths
+
+    def _get_train_sampler(self, train_dataset: Any = None) -> Any:
+        if self._lengths is None:
+            return super()._get_train_sampler(train_dataset)
+        gen = torch.Generator().manual_seed(int(self.args.data_seed if self.args.data_seed is not None
+                                                else self.args.seed))
+        return LengthGroupedSampler(self.args.train_batch_size * self.args.gradient_accumulation_steps,
+                                    lengths=self._lengths, generator=gen)
+
 
 class _TrainingMixin:
     """:meth:`train` and its rank-aware save, mixed into :class:`~rbencore_nav.models.reasoner.Qwen3VLReasoner`."""
 
-    # ------------------------------------------------------------------ training
     def train(self, sequences: Seq[Sequence], *, output_dir: str | Path, epochs: float = 1.0, lr: float = 2e-4,
               batch_size: int = 4, grad_accum: int = 1, max_steps: int = -1, seed: int = 0,
               time_budget_s: float | None = None, logging_steps: int = 10, lr_scheduler_type: str = "linear",
-              warmup_steps: int | float = 0, save: bool = True) -> TrainReport:
+              warmup_steps: int | float = 0, group_by_length: bool = True, save: bool = True,
+              callbacks: Seq[TrainerCallback] = ()) -> TrainReport:
         """Supervised LoRA training on rendered sequences with ``transformers.Trainer``.
 
-        The loss is the mean NLL over completion tokens (prompt, prefix and padding are masked). Mix ``prior``
-        and ``posterior`` sequences to train both roles jointly (the warm-start stage).
+        The loss is the mean NLL over completion tokens (prompt, prefix and padding are masked and never reach
+        the LM head: module docstring). Mix ``prior`` and ``posterior`` sequences to train both roles jointly.
 
         Args:
             sequences: Rendered sequences (any kinds), e.g. from :func:`rbencore_nav.encore.sequences.render`.
@@ -88,12 +159,14 @@ class _TrainingMixin:
             time_budget_s: Stop after this many seconds (checked after each step; not deterministic).
             logging_steps: Loss logging period in optimizer steps.
             lr_scheduler_type, warmup_steps: Learning-rate schedule (warmup_steps < 1 is a fraction of training).
+            group_by_length: Batch rows of similar length (``LengthGroupedSampler``) instead of uniform shuffling.
             save: Save the adapter and report at the end (rank 0 only).
+            callbacks: Extra ``TrainerCallback`` objects (e.g. progress bars or intermediate evaluations).
 
         Returns:
-            The :class:`TrainReport` (loss curve, steps, runtime).
+            The :class:`TrainReport` (loss curve, steps, runtime, trained tokens).
         """
-        from transformers import Trainer, TrainingArguments
+        from transformers import TrainingArguments
 
         if not sequences:
             raise ValueError("train: no sequences")
@@ -109,19 +182,22 @@ class _TrainingMixin:
             data_seed=seed, logging_strategy="steps", logging_steps=logging_steps, save_strategy="no",
             report_to="none", remove_unused_columns=False, dataloader_num_workers=0, label_names=["labels"],
             use_cpu=not on_cuda, bf16=on_cuda and self.dtype == torch.bfloat16,
-            disable_tqdm=not sys.stderr.isatty(), ddp_find_unused_parameters=False)
-        callbacks: list[TrainerCallback] = [_LogCallback()] + ([budget] if budget else [])
-        trainer = Trainer(model=self.model, args=args, train_dataset=_LazyDataset(sequences, self.encode),
-                          data_collator=self.collate, callbacks=callbacks)
+            disable_tqdm=not sys.stderr.isatty(), ddp_find_unused_parameters=False,
+            include_num_input_tokens_seen="non_padding")
+        dataset = CompletionDataset(sequences, self.encode, self.row_length)
+        callbacks = [_LogCallback(), *([budget] if budget else []), *callbacks]
+        trainer = _CompletionTrainer(model=self.model, args=args, train_dataset=dataset, data_collator=self.collate,
+                                     callbacks=callbacks, compute_loss_func=completion_loss,
+                                     lengths=dataset.lengths() if group_by_length else None)
         trainer.remove_callback(PrinterCallback)  # it prints to stdout; _LogCallback logs instead
         t0 = time.perf_counter()
         result = trainer.train()
         runtime = time.perf_counter() - t0
         self.model.eval()
         curve = tuple((int(h["step"]), float(h["loss"])) for h in trainer.state.log_history if "loss" in h)
-        adapter_dir = ""
         report = TrainReport(len(sequences), int(result.global_step), float(trainer.state.epoch or 0.0), curve,
-                             runtime, bool(budget and budget.stopped), sum(self.trainable_parameters().values()))
+                             runtime, bool(budget and budget.stopped), sum(self.trainable_parameters().values()),
+                             n_tokens=int(trainer.state.num_input_tokens_seen or 0))
         if save:
             adapter_dir = str(self._save_after_training(trainer, out / "adapter"))
             report = replace(report, adapter_dir=adapter_dir)
@@ -142,6 +218,3 @@ class _TrainingMixin:
         elif trainer.is_world_process_zero():
             self.save(adapter_dir)
         return adapter_dir
-
-
-__all__ = ["TimeBudgetCallback"]

@@ -1,7 +1,13 @@
-"""Context and primitive texts from simulator truth, in the Agent-Driver text style (concise).
+"""Context and primitive texts from simulator truth, in the Agent-Driver text style, kept short.
 
 All positions in the texts are in the ego frame of :mod:`rbencore_nav.sim.frames` (x right, y forward,
 metres, origin at the ego now); speeds in m/s. The mission goal never appears in the context text.
+
+Length matters on the embedded CPU demo (attention cost grows with the square of the sequence): the texts keep
+Agent-Driver's block structure (ego-state block, ``- Notable Objects / Potential Effects`` blocks, the
+experience trajectory) but drop redundant lines, list at most two nearby cars and write the retrieved
+experience with one decimal. With the tiny tokenizer (digits split one by one) the all-primitives completion
+is about 280 tokens including the 75-token trajectory.
 """
 
 from __future__ import annotations
@@ -60,9 +66,9 @@ def _pts(points: np.ndarray) -> str:
 def context_text(state: EgoState, history: np.ndarray) -> str:
     """The model's text context: Agent-Driver ego block without the Mission Goal line.
 
-    Velocity and heading speed are in metres per 0.5 s and the (ax, ay) acceleration is the difference of the
-    last two history displacements, as in GPT-Driver / Agent-Driver; Can Bus is (lateral, longitudinal)
-    acceleration in m/s^2.
+    Velocity is in metres per 0.5 s and the (ax, ay) acceleration is the difference of the last two history
+    displacements, as in GPT-Driver / Agent-Driver; Can Bus is (lateral, longitudinal) acceleration in m/s^2.
+    Agent-Driver's Heading Speed (= vy here) and Steering (a function of the heading rate) lines are left out.
 
     Args:
         state: The current ego state.
@@ -79,8 +85,6 @@ def context_text(state: EgoState, history: np.ndarray) -> str:
         f" - Heading Angular Velocity (v_yaw): ({state.yaw_rate:.2f})",
         f" - Acceleration (ax,ay): ({ax:.2f},{ay:.2f})",
         f" - Can Bus: ({state.speed * state.yaw_rate:.2f},{state.accel:.2f})",
-        f" - Heading Speed: ({0.5 * state.speed:.2f})",
-        f" - Steering: ({state.steering:.2f})",
         f"Historical Trajectory (last 2 seconds): {_pts(h)}",
     ])
 
@@ -118,8 +122,9 @@ def _relative_lane(d: int) -> str:
 
 
 def perception_text(lane: int, n_lanes: int, left_m: float, right_m: float, cars: np.ndarray,
-                    car_lanes: np.ndarray, max_cars: int = 3, radius: float = 40.0) -> str:
-    """Lane, shoulder distances and the (at most ``max_cars``) nearest cars.
+                    car_lanes: np.ndarray, max_cars: int = 2, radius: float = 40.0) -> str:
+    """Lane, shoulder distances and the (at most ``max_cars``) nearest cars (positions and speeds rounded to
+    whole metres and m/s).
 
     Args:
         lane: Ego lane index (0 = leftmost).
@@ -131,17 +136,13 @@ def perception_text(lane: int, n_lanes: int, left_m: float, right_m: float, cars
         max_cars: Cars listed at most.
         radius: Only cars closer than this are listed [m].
     """
-    lines = [f"Ego-vehicle is in lane {lane + 1} of {n_lanes} (counted from the left).",
-             "Distance to both sides of road shoulders of current ego-vehicle location:",
-             f"Current ego-vehicle's distance to left shoulder is {left_m:.1f}m and right shoulder is {right_m:.1f}m"]
+    lines = [f"Lane {lane + 1} of {n_lanes}; distance to left shoulder {left_m:.1f}m, right shoulder {right_m:.1f}m"]
     cars = np.asarray(cars, dtype=np.float64).reshape(-1, 3)
     dist = np.hypot(cars[:, 0], cars[:, 1])
     order = [i for i in np.argsort(dist, kind="stable") if dist[i] < radius][:max_cars]
-    if order:
-        lines.append("Nearby cars:")
     for i in order:
         x, y, v = cars[i]
-        lines.append(f" - car in {_relative_lane(int(car_lanes[i]) - lane)} at ({x:.1f},{y:.1f}), speed {v:.1f}m/s")
+        lines.append(f" - car in {_relative_lane(int(car_lanes[i]) - lane)} at ({x:.0f},{y:.0f}), {v:.0f}m/s")
     return "\n".join(lines)
 
 
@@ -161,11 +162,11 @@ def notable_text(leader: Sequence[float] | None, ego_speed: float, max_gap: floa
         return _objects_block(None, None)
     x, y, v, gap = (float(a) for a in leader)
     closing = ego_speed - v
-    obj = f"car at ({x:.1f},{y:.1f}), gap {gap:.1f}m, speed {v:.1f}m/s, closing speed {closing:.1f}m/s"
+    obj = f"car ahead, gap {gap:.1f}m, closing speed {closing:.1f}m/s"
     if closing > 0.5 and gap / closing < 6.0:
-        effect = f"closing in, time to contact {gap / closing:.1f}s; slow down or change lane"
+        effect = "closing in; slow down or change lane"
     else:
-        effect = "keep a safe following distance"
+        effect = "keep a safe distance"
     return _objects_block(obj, effect)
 
 
@@ -179,16 +180,16 @@ def collidable_text(hits: Sequence[tuple[np.ndarray, np.ndarray, float]], max_ob
     if not hits:
         return _objects_block(None, None)
     blocks = []
-    for now, then, t in list(hits)[:max_objects]:
-        obj = f"car at ({now[0]:.1f},{now[1]:.1f}), moving to ({then[0]:.1f},{then[1]:.1f}) at {t:.1f} second"
-        blocks.append(_objects_block(obj, f"within the safe zone of the ego-vehicle at {t:.1f} second"))
+    for now, _then, t in list(hits)[:max_objects]:
+        obj = f"car at ({now[0]:.1f},{now[1]:.1f})"
+        blocks.append(_objects_block(obj, f"within the safe zone at {t:.1f}s"))
     return "\n".join(blocks)
 
 
 def experience_text(confidence: float, future: np.ndarray) -> str:
-    """Agent-Driver's retrieved-experience block (source header stripped)."""
-    return (f"Most similar driving experience from memory with confidence score: {confidence:.2f}:\n"
-            f"The planned trajectory in this experience for your reference:\n{_pts(future)}")
+    """Agent-Driver's retrieved-experience block, shortened (one header line, one decimal)."""
+    pts = "[" + ", ".join(f"({x:.1f},{y:.1f})" for x, y in np.asarray(future, dtype=np.float64)) + "]"
+    return f"Most similar experience, confidence {confidence:.2f}:\n{pts}"
 
 
 _CONDITIONS = ("clear sky", "sunny", "overcast", "light rain", "heavy rain", "fog", "drizzle", "light snow")
