@@ -53,8 +53,18 @@ def env_block(config: Any = None) -> dict[str, Any]:
             "config_hash": config_hash(config) if config is not None else None}
 
 
+def umask_mode(base: int = 0o666) -> int:
+    """``base`` with the process umask applied: the mode ``open()`` would give a new file.
+
+    ``tempfile.mkstemp`` always creates 0600 files, so every atomic writer chmods its temp file to this.
+    """
+    mask = os.umask(0)
+    os.umask(mask)
+    return base & ~mask
+
+
 def atomic_write_text(path: str | Path, text: str) -> Path:
-    """Write ``text`` to ``path`` atomically (temp file in the same folder, then rename)."""
+    """Write ``text`` to ``path`` atomically (temp file in the same folder, then rename), mode from the umask."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
@@ -63,6 +73,7 @@ def atomic_write_text(path: str | Path, text: str) -> Path:
             fh.write(text)
             fh.flush()
             os.fsync(fh.fileno())
+        os.chmod(tmp, umask_mode())
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
@@ -70,9 +81,20 @@ def atomic_write_text(path: str | Path, text: str) -> Path:
     return path
 
 
-def atomic_write_json(path: str | Path, obj: Any) -> Path:
-    """Write ``obj`` as indented JSON atomically."""
-    return atomic_write_text(path, json.dumps(obj, indent=2, sort_keys=False, default=_json_default) + "\n")
+def atomic_write_json(path: str | Path, obj: Any, *, allow_nan: bool = True) -> Path:
+    """Write ``obj`` as indented JSON atomically.
+
+    Args:
+        path: Destination file.
+        obj: JSON-serialisable object (numpy arrays / scalars, sets and paths are converted).
+        allow_nan: When False a NaN / infinity anywhere is a ``ValueError`` instead of a bare ``NaN`` token,
+            which strict JSON readers reject; result writers clean such values to null first.
+
+    Returns:
+        ``path``.
+    """
+    text = json.dumps(obj, indent=2, sort_keys=False, default=_json_default, allow_nan=allow_nan)
+    return atomic_write_text(path, text + "\n")
 
 
 def _json_default(obj: Any) -> Any:

@@ -146,18 +146,45 @@ def iter_navitrace(path: str | Path, split: str | None = None) -> Iterator[NaviT
     Yields:
         Validated :class:`NaviTraceSample` records. Bad rows raise ``ValueError`` naming file, row and field.
     """
-    import pyarrow.parquet as pq
-
     for file, split_name in navitrace_files(path, split):
-        pf = pq.ParquetFile(file)
+        pf = _open_parquet(file)
         missing = [c for c in COLUMNS if c not in pf.schema_arrow.names]
         if missing:
             raise ValueError(f"{file}: missing columns {missing}; found {pf.schema_arrow.names}")
         row0 = 0
-        for batch in pf.iter_batches(batch_size=_BATCH_ROWS, columns=list(COLUMNS)):
+        for batch in _batches(pf, file):
             for i in range(batch.num_rows):
                 yield _row_to_sample(batch, i, f"{file} row {row0 + i}", split_name)
             row0 += batch.num_rows
+
+
+def _open_parquet(file: Path) -> Any:
+    """``pq.ParquetFile``; a file that is not parquet (text, truncated) is a ``ValueError`` naming it."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    try:
+        return pq.ParquetFile(file)
+    except (pa.ArrowException, OSError) as exc:
+        raise ValueError(f"{file}: not a readable parquet file ({type(exc).__name__}: {exc})") from None
+
+
+def _batches(pf: Any, file: Path) -> Iterator[Any]:
+    """The record batches of ``pf``; corrupt data is a ``ValueError`` naming the file and the first bad row."""
+    import pyarrow as pa
+
+    batches = pf.iter_batches(batch_size=_BATCH_ROWS, columns=list(COLUMNS))
+    row0 = 0
+    while True:
+        try:
+            batch = next(batches)
+        except StopIteration:
+            return
+        except (pa.ArrowException, OSError) as exc:
+            raise ValueError(f"{file}: unreadable parquet data at or after row {row0} "
+                             f"({type(exc).__name__}: {exc})") from None
+        yield batch
+        row0 += batch.num_rows
 
 
 def _row_to_sample(batch: Any, i: int, where: str, split: str) -> NaviTraceSample:

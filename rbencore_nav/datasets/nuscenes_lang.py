@@ -46,6 +46,8 @@ import numpy as np
 
 from rbencore_nav.datasets.records import Context, Demonstration, write_jsonl
 from rbencore_nav.encore.parsing import bracketed_list, points_from_literal
+from rbencore_nav.metrics.numbers import real_array
+from rbencore_nav.metrics.strict_json import DECODER, DuplicateKeyError, line_of_duplicate, load_json, read_text
 from rbencore_nav.provenance import atomic_write_json, env_block
 
 logger = logging.getLogger(__name__)
@@ -184,7 +186,10 @@ def record_action(record: Mapping[str, Any], token: str) -> np.ndarray:
         if from_text is None:
             raise ValueError(f"record {token!r}: field 'planning_target' is missing")
         return from_text
-    arr = np.asarray(record["ego_fut_traj"], dtype=np.float64)
+    try:
+        arr = real_array(record["ego_fut_traj"])
+    except ValueError as exc:
+        raise ValueError(f"record {token!r}: field 'ego_fut_traj': {exc}") from None
     if arr.shape == (7, 2):
         arr = arr[1:]
     if arr.shape != (6, 2) or not np.isfinite(arr).all():
@@ -196,11 +201,26 @@ def record_action(record: Mapping[str, Any], token: str) -> np.ndarray:
     return arr
 
 
+def record_ego(record: Mapping[str, Any], token: str) -> str:
+    """The ``ego`` text (the demonstration's context); missing, null, non-text or blank is an error."""
+    if "ego" not in record:
+        raise ValueError(f"record {token!r}: field 'ego' is missing (the context needs the ego state)")
+    ego = record["ego"]
+    if not isinstance(ego, str):
+        raise ValueError(f"record {token!r}: field 'ego' must be text, got {'null' if ego is None else type(ego).__name__}")
+    if not ego.strip():
+        raise ValueError(f"record {token!r}: field 'ego' is empty (the context needs the ego state)")
+    return ego
+
+
 def record_mask(record: Mapping[str, Any], token: str) -> np.ndarray:
     """The ``(6, 2)`` uint8 GT mask (extension ``ego_fut_mask``; all ones when absent)."""
     if record.get("ego_fut_mask") is None:
         return np.ones((6, 2), dtype=np.uint8)
-    m = np.asarray(record["ego_fut_mask"], dtype=np.float64)
+    try:
+        m = real_array(record["ego_fut_mask"], allow_bool=True)
+    except ValueError as exc:
+        raise ValueError(f"record {token!r}: field 'ego_fut_mask': {exc}") from None
     if m.shape == (6,):
         m = np.repeat(m[:, None], 2, axis=1)
     if m.shape != (6, 2) or not np.isin(m, (0.0, 1.0)).all():
@@ -212,30 +232,40 @@ def record_mask(record: Mapping[str, Any], token: str) -> np.ndarray:
 
 
 def load_annotations(path: str | Path) -> list[dict[str, Any]]:
-    """Read a ``data_samples_*.json`` file: a JSON list, or concatenated (pretty-printed) JSON objects."""
+    """Read a ``data_samples_*.json`` file: a JSON list, or concatenated (pretty-printed) JSON objects.
+
+    The file must be UTF-8 without a BOM; a repeated key inside a record, invalid JSON or an empty list is a
+    ``ValueError`` naming the file (and line).
+    """
     p = Path(path)
-    text = p.read_text(encoding="utf-8")
+    text = read_text(p, "JSON")
     try:
-        obj = json.loads(text)
-    except json.JSONDecodeError:
+        obj = DECODER.decode(text)
+    except ValueError:  # not one document: concatenated objects, or an error located by the reader below
         obj = _concatenated_objects(text, p)
     if isinstance(obj, dict):
         obj = [obj]
     if not isinstance(obj, list) or not all(isinstance(r, dict) for r in obj):
         raise ValueError(f"{p}: expected a JSON list of records or concatenated JSON objects")
+    if not obj:
+        raise ValueError(f"{p}: no records (empty annotation list)")
     return obj
 
 
 def _concatenated_objects(text: str, p: Path) -> list[Any]:
-    decoder = json.JSONDecoder()
     out, pos = [], 0
     while True:
         while pos < len(text) and text[pos] in " \t\r\n,":
             pos += 1
         if pos >= len(text):
             return out
+        start = pos
         try:
-            obj, pos = decoder.raw_decode(text, pos)
+            obj, pos = DECODER.raw_decode(text, pos)
+        except DuplicateKeyError as exc:
+            line = line_of_duplicate(text, exc.key, start) or text.count("\n", 0, start) + 1
+            where = f"{p}:{line}" if text[start] == "[" else f"{p}:{line}: record {len(out)}"
+            raise ValueError(f"{where}: duplicate key {exc.key!r} (keys must be unique)") from None
         except json.JSONDecodeError as exc:
             line = text.count("\n", 0, exc.pos) + 1
             raise ValueError(f"{p}:{line}: invalid JSON in record {len(out)} ({exc.msg})") from None
@@ -245,10 +275,14 @@ def _concatenated_objects(text: str, p: Path) -> list[Any]:
 def load_split(path: str | Path) -> dict[str, list[str]]:
     """Read ``split.json`` (``{"train": [tokens], "val": [tokens], ...}``)."""
     p = Path(path)
-    obj = json.loads(p.read_text(encoding="utf-8"))
+    obj = load_json(p)
     if not isinstance(obj, dict) or not all(isinstance(v, list) for v in obj.values()):
         raise ValueError(f"{p}: expected an object split name -> list of tokens")
-    return {str(k): [str(t) for t in v] for k, v in obj.items()}
+    for name, tokens in obj.items():
+        bad = [t for t in tokens if not isinstance(t, str) or not t]
+        if bad:
+            raise ValueError(f"{p}: split {name!r}: tokens must be non-empty strings, got {bad[0]!r}")
+    return {k: list(v) for k, v in obj.items()}
 
 
 # ------------------------------------------------------------------------------------------------ report
@@ -423,11 +457,17 @@ def _box_tuples(frame: Any, token: str, i: int) -> list[tuple[float, float, floa
             isinstance(b, Mapping) and set(keys) <= set(b) for b in frame):
         raise ValueError(f"record {token!r}: field 'gt_boxes' frame {i}: expected null or a list of boxes with "
                          f"{', '.join(keys)}")
-    try:
-        return [(float(b["x"]), float(b["y"]), float(b["w"]), float(b["l"]), float(b["yaw"]), str(b["name"]))
-                for b in frame]
-    except (TypeError, ValueError):
-        raise ValueError(f"record {token!r}: field 'gt_boxes' frame {i}: non-numeric box geometry") from None
+    out = []
+    for j, b in enumerate(frame):
+        try:
+            geom = real_array([b[k] for k in keys[:5]])
+        except ValueError as exc:
+            raise ValueError(f"record {token!r}: field 'gt_boxes' frame {i} box {j}: {exc}") from None
+        if not np.isfinite(geom).all() or not isinstance(b["name"], str):
+            raise ValueError(f"record {token!r}: field 'gt_boxes' frame {i} box {j}: geometry must be finite and "
+                             f"'name' a string")
+        out.append((*(float(v) for v in geom), b["name"]))
+    return out
 
 
 # ------------------------------------------------------------------------------------------------ conversion
@@ -477,8 +517,7 @@ def _convert_one(token: str, record: Mapping[str, Any], image_fn: Callable[[str]
                  out_dir: Path, meta: Mapping[str, Any]) -> tuple[Demonstration, dict[str, str]]:
     action = record_action(record, token)
     primitives, absent = extract_primitives(record)
-    ego = record.get("ego")
-    text = parse_ego(ego).context_text() if isinstance(ego, str) else ""
+    text = parse_ego(record_ego(record, token)).context_text()
     images: tuple[str, ...] = ()
     if image_fn is not None:
         path = Path(image_fn(token))
@@ -579,6 +618,8 @@ def convert_nuscenes(annotations: str | Path, split_file: str | Path | None = No
     split_tokens = _split_tokens(split_file, split)
     skipped: list[dict[str, str]] = []
     items = _select(_tokens(records, src, skip_invalid, skipped), split_tokens, limit, seed)
+    if not items and split_tokens is not None:
+        raise ValueError(f"{src}: no record belongs to split {split!r} of {split_file} ({len(records)} records)")
     nusc = load_devkit(dataroot, version) if dataroot is not None else None
     image_fn = _image_source(images_dir, nusc)
     meta = {"source": Path(src).name, "split": split}

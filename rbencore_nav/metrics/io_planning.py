@@ -6,9 +6,10 @@ described in that module's docstring.
 
 from __future__ import annotations
 
-import json
 import os
 import tempfile
+import zipfile
+import zlib
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -16,7 +17,9 @@ from typing import Any
 
 import numpy as np
 
-from rbencore_nav.provenance import atomic_write_json
+from rbencore_nav.metrics.numbers import PLANNING_LIMIT_M, out_of_range
+from rbencore_nav.metrics.strict_json import load_json
+from rbencore_nav.provenance import atomic_write_json, umask_mode
 
 BUNDLE_FORMAT = "rbencore-planning-gt"
 BUNDLE_VERSION = 1
@@ -103,6 +106,8 @@ def _check_gt_arrays(where: str, tokens: Sequence[str], traj: np.ndarray, mask: 
             raise ValueError(f"{where}: field {name!r} must have shape {shape}, got {got}")
     if traj.dtype != np.float64 or not np.isfinite(traj).all():
         raise ValueError(f"{where}: field 'traj' must be finite float64 (dtype {traj.dtype})")
+    if out_of_range(traj, PLANNING_LIMIT_M):
+        raise ValueError(f"{where}: field 'traj' has values beyond ±{PLANNING_LIMIT_M:g} m")
     if mask.dtype != np.uint8 or not np.isin(mask, (0, 1)).all():
         raise ValueError(f"{where}: field 'mask' must be uint8 with values 0/1")
     for name in ("occ", "occ_stp3"):
@@ -167,25 +172,46 @@ def _atomic_savez(path: Path, arrays: Mapping[str, np.ndarray]) -> None:
     os.close(fd)
     try:
         np.savez_compressed(tmp, **arrays)
+        os.chmod(tmp, umask_mode())
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
 
 
+def _bundle_info(info_path: Path) -> None:
+    """Check ``bundle.json`` (format and version) when it exists."""
+    if not info_path.exists():
+        return
+    info = load_json(info_path)
+    if not isinstance(info, dict):
+        raise ValueError(f"{info_path}: expected a JSON object, got {type(info).__name__}")
+    version = info.get("version")
+    if info.get("format") != BUNDLE_FORMAT or isinstance(version, bool) or not isinstance(version, int) \
+            or version > BUNDLE_VERSION:
+        raise ValueError(f"{info_path}: field 'format'/'version' is {info.get('format')!r} v{version!r}, not "
+                         f"{BUNDLE_FORMAT!r} v<={BUNDLE_VERSION}")
+
+
+def _read_npz(npz_path: Path) -> dict[str, np.ndarray]:
+    """Every array of the bundle npz; a corrupt or truncated file is a ``ValueError`` naming it."""
+    try:
+        with np.load(npz_path, allow_pickle=False) as z:
+            return {k: z[k] for k in z.files}
+    except (zipfile.BadZipFile, zlib.error, EOFError, OSError, ValueError) as exc:
+        raise ValueError(f"{npz_path}: not a readable planning GT npz ({type(exc).__name__}: {exc})") from None
+
+
 def _load_bundle(npz_path: Path) -> PlanningGT:
     folder = npz_path.parent
-    info_path = folder / BUNDLE_JSON
-    if info_path.exists():
-        info = json.loads(info_path.read_text(encoding="utf-8"))
-        if info.get("format") != BUNDLE_FORMAT or int(info.get("version", -1)) > BUNDLE_VERSION:
-            raise ValueError(f"{info_path}: format {info.get('format')!r} v{info.get('version')} is not "
-                             f"{BUNDLE_FORMAT!r} v<={BUNDLE_VERSION}")
-    with np.load(npz_path, allow_pickle=False) as z:
-        missing = [k for k in ("tokens", "traj", "mask", "occ") if k not in z.files]
-        if missing:
-            raise ValueError(f"{npz_path}: missing arrays {missing} (has {z.files})")
-        arrays = {k: z[k] for k in z.files}
+    _bundle_info(folder / BUNDLE_JSON)
+    arrays = _read_npz(npz_path)
+    missing = [k for k in ("tokens", "traj", "mask", "occ") if k not in arrays]
+    if missing:
+        raise ValueError(f"{npz_path}: missing arrays {missing} (has {sorted(arrays)})")
+    if arrays["tokens"].dtype.kind != "U" or arrays["tokens"].ndim != 1:
+        raise ValueError(f"{npz_path}: field 'tokens' must be a 1-D string array, got dtype "
+                         f"{arrays['tokens'].dtype} shape {arrays['tokens'].shape}")
     return PlanningGT(tokens=tuple(str(t) for t in arrays["tokens"].tolist()), traj=arrays["traj"],
                       mask=arrays["mask"], occ=arrays["occ"], occ_stp3=arrays.get("occ_stp3"), source="bundle",
                       path=str(folder))

@@ -6,7 +6,6 @@ rules are described in that module's docstring.
 
 from __future__ import annotations
 
-import json
 import logging
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
@@ -15,9 +14,10 @@ from typing import Any
 
 import numpy as np
 
-from rbencore_nav.datasets.records import read_jsonl
 from rbencore_nav.metrics.io_planning import HORIZON, PlanningGT
 from rbencore_nav.metrics.io_reference import _read_pickle
+from rbencore_nav.metrics.numbers import NAVITRACE_LIMIT, PLANNING_LIMIT_M, out_of_range, real_array
+from rbencore_nav.metrics.strict_json import iter_jsonl, load_json
 
 logger = logging.getLogger("rbencore_nav.metrics.io")  # the pre-split name, so log records are unchanged
 
@@ -51,17 +51,21 @@ class PlanningPredictions:
 
 
 def _pred_array(value: Any, where: str) -> tuple[np.ndarray | None, str | None]:
+    """A (6, 2) trajectory, or ``(None, reason)`` for an unscorable row; a malformed value raises naming ``where``."""
     if value is None:
         return None, "no trajectory (null)"
     try:
-        arr = np.asarray(value, dtype=np.float64)
-    except (TypeError, ValueError) as exc:
-        raise ValueError(f"{where}: trajectory is not a numeric array ({exc})") from None
+        arr = real_array(value)
+    except ValueError as exc:
+        raise ValueError(f"{where}: field 'trajectory': {exc}") from None
     if arr.size != 2 * HORIZON or arr.shape[-1:] != (2,) and arr.ndim > 1:
-        raise ValueError(f"{where}: trajectory must be 6 (x, y) waypoints (12 numbers), got shape {arr.shape}")
+        raise ValueError(f"{where}: field 'trajectory' must be 6 (x, y) waypoints (12 numbers), got shape "
+                         f"{arr.shape}")
     arr = arr.reshape(HORIZON, 2)
     if not np.isfinite(arr).all():
         return None, "non-finite waypoint"
+    if out_of_range(arr, PLANNING_LIMIT_M):
+        return None, f"waypoint out of range (|x| or |y| > {PLANNING_LIMIT_M:g} m)"
     return arr, None
 
 
@@ -73,7 +77,12 @@ def load_planning_predictions(path: str | Path, *, allow_pickle: bool = False) -
         allow_pickle: Required for pickles.
 
     Returns:
-        :class:`PlanningPredictions` (duplicate tokens in a JSONL are an error naming the line).
+        :class:`PlanningPredictions`. Unscorable rows (null, non-finite, beyond
+        :data:`~rbencore_nav.metrics.numbers.PLANNING_LIMIT_M`, ``parse_failed``) are ``invalid`` with a reason.
+
+    Raises:
+        ValueError: Malformed file or value, naming the file, the line (JSONL), the token and the field:
+            duplicate keys or tokens, strings / booleans as coordinates, a wrong number of waypoints.
     """
     p = Path(path)
     if not p.is_file():
@@ -82,7 +91,7 @@ def load_planning_predictions(path: str | Path, *, allow_pickle: bool = False) -
     if suffix == ".jsonl":
         return _load_pred_jsonl(p)
     if suffix == ".json":
-        obj = json.loads(p.read_text(encoding="utf-8"))
+        obj = load_json(p)
         fmt = "json"
     elif suffix in (".pkl", ".pickle"):
         obj, fmt = _read_pickle(p, allow_pickle), "pickle"
@@ -94,7 +103,10 @@ def load_planning_predictions(path: str | Path, *, allow_pickle: bool = False) -
 
 
 def _from_mapping(p: Path, obj: Mapping[Any, Any], fmt: str) -> PlanningPredictions:
-    keys = [str(k) for k in obj]
+    bad = [k for k in obj if not isinstance(k, str) or not k]
+    if bad:
+        raise ValueError(f"{p}: keys must be non-empty token strings, got {bad[0]!r}")
+    keys = list(obj)
     notes: list[str] = []
     strip = bool(keys) and all(k.endswith(TRAJ_SUFFIX) for k in keys)
     if strip:
@@ -102,7 +114,7 @@ def _from_mapping(p: Path, obj: Mapping[Any, Any], fmt: str) -> PlanningPredicti
     trajs: dict[str, np.ndarray] = {}
     invalid: dict[str, str] = {}
     for key, value in obj.items():
-        tok = str(key)[: -len(TRAJ_SUFFIX)] if strip else str(key)
+        tok = key[: -len(TRAJ_SUFFIX)] if strip else key
         arr, reason = _pred_array(value, f"{p}: token {tok!r}")
         if arr is None:
             invalid[tok] = str(reason)
@@ -111,20 +123,31 @@ def _from_mapping(p: Path, obj: Mapping[Any, Any], fmt: str) -> PlanningPredicti
     return PlanningPredictions(trajs, invalid, str(p), fmt, tuple(notes))
 
 
+def _jsonl_token(row: Mapping[str, Any], where: str) -> str:
+    name = "token" if "token" in row else "sample_id"
+    tok = row.get(name)
+    if not isinstance(tok, str) or not tok:
+        raise ValueError(f"{where}: field 'token' (or 'sample_id') must be a non-empty string, got {tok!r}")
+    return tok
+
+
 def _load_pred_jsonl(p: Path) -> PlanningPredictions:
     trajs: dict[str, np.ndarray] = {}
     invalid: dict[str, str] = {}
-    for lineno, row in enumerate(read_jsonl(p), 1):
-        tok = row.get("token", row.get("sample_id")) if isinstance(row, dict) else None
-        if tok is None:
-            raise ValueError(f"{p}: row {lineno} has no 'token' or 'sample_id' field")
-        tok = str(tok)
+    for lineno, row in iter_jsonl(p):
+        where = f"{p}:{lineno}"
+        tok = _jsonl_token(row, where)
         if tok in trajs or tok in invalid:
-            raise ValueError(f"{p}: row {lineno}: duplicate token {tok!r}")
-        if row.get("parse_failed"):
+            raise ValueError(f"{where}: row {lineno}: duplicate token {tok!r}")
+        failed = row.get("parse_failed")
+        if failed is not None and not isinstance(failed, bool):
+            raise ValueError(f"{where}: token {tok!r}: field 'parse_failed' must be true/false, got {failed!r}")
+        if failed:
             invalid[tok] = "parse_failed" + (f": {row['error']}" if row.get("error") else "")
             continue
-        arr, reason = _pred_array(row.get("trajectory"), f"{p}: row {lineno} token {tok!r}")
+        if "trajectory" not in row:
+            raise ValueError(f"{where}: token {tok!r}: field 'trajectory' is missing (null marks an invalid row)")
+        arr, reason = _pred_array(row["trajectory"], f"{where}: token {tok!r}")
         if arr is None:
             invalid[tok] = str(reason)
         else:
@@ -202,18 +225,36 @@ def load_navitrace_predictions(path: str | Path, parse: Callable[[str], Any] | N
             ``error=None`` and their ``text``, for the scorer to parse with the preset's own parser.
 
     Returns:
-        ``{(sample_id, embodiment): prediction}``; an unparseable or malformed trace is an invalid row with
-        a reason, a duplicate key or a row without ids is an error naming the line.
+        ``{(sample_id, embodiment): prediction}``; an unparseable or malformed trace (wrong shape, strings or
+        booleans as coordinates, non-finite, beyond :data:`~rbencore_nav.metrics.numbers.NAVITRACE_LIMIT`) is
+        an invalid row with a reason.
+
+    Raises:
+        ValueError: Invalid JSON, a repeated key, a duplicate (sample_id, embodiment), a missing / non-string
+            ``sample_id``, an unknown ``embodiment`` or a non-string ``text``, naming the file, line and field.
     """
+    from rbencore_nav.metrics.navitrace import EMBODIMENTS
+
     p = Path(path)
+    if not p.is_file():
+        raise FileNotFoundError(f"{p}: prediction file not found")
     out: dict[tuple[str, str], NaviTracePrediction] = {}
-    for lineno, row in enumerate(read_jsonl(p), 1):
-        if not isinstance(row, dict) or "sample_id" not in row or "embodiment" not in row:
-            raise ValueError(f"{p}: row {lineno} needs 'sample_id' and 'embodiment'")
-        key = (str(row["sample_id"]), str(row["embodiment"]))
+    for lineno, row in iter_jsonl(p):
+        where = f"{p}:{lineno}"
+        if "sample_id" not in row or "embodiment" not in row:
+            raise ValueError(f"{where}: row {lineno} needs 'sample_id' and 'embodiment'")
+        sid, emb = row["sample_id"], row["embodiment"]
+        if not isinstance(sid, str) or not sid:
+            raise ValueError(f"{where}: field 'sample_id' must be a non-empty string, got {sid!r}")
+        if emb not in EMBODIMENTS:
+            raise ValueError(f"{where}: sample {sid!r}: field 'embodiment' must be one of {list(EMBODIMENTS)}, "
+                             f"got {emb!r}")
+        if row.get("text") is not None and not isinstance(row["text"], str):
+            raise ValueError(f"{where}: sample {sid!r}: field 'text' must be a string, got {row['text']!r}")
+        key = (sid, emb)
         if key in out:
-            raise ValueError(f"{p}: row {lineno}: duplicate prediction for {key}")
-        out[key] = _nav_row(row, key, parse, f"{p}: row {lineno}")
+            raise ValueError(f"{where}: row {lineno}: duplicate prediction for {key}")
+        out[key] = _nav_row(row, key, parse, where)
     return out
 
 
@@ -224,9 +265,9 @@ def _nav_row(row: Mapping[str, Any], key: tuple[str, str], parse: Callable[[str]
     error = None
     if value is None and text is not None:
         if parse is None:  # left to the scorer (e.g. navitrace.score_response with the preset's parser)
-            return NaviTracePrediction(key[0], key[1], None, str(text), None)
+            return NaviTracePrediction(key[0], key[1], None, text, None)
         try:
-            value = parse(str(text))
+            value = parse(text)
         except ValueError as exc:
             value, error = None, f"unparseable: {exc}"
         if value is None and error is None:
@@ -236,18 +277,20 @@ def _nav_row(row: Mapping[str, Any], key: tuple[str, str], parse: Callable[[str]
     trace = None
     if value is not None:
         trace, error = _nav_trace(value)
-    return NaviTracePrediction(key[0], key[1], trace, None if text is None else str(text), error)
+    return NaviTracePrediction(key[0], key[1], trace, text, error)
 
 
 def _nav_trace(value: Any) -> tuple[np.ndarray | None, str | None]:
     try:
-        arr = np.asarray(value, dtype=np.float64)
-    except (TypeError, ValueError):
-        return None, "trace is not a list of [x, y] pairs"
+        arr = real_array(value)
+    except ValueError as exc:
+        return None, f"trace is not a list of [x, y] number pairs ({exc})"
     if arr.size == 0:
         return None, "empty trace"
     if arr.ndim != 2 or arr.shape[1] != 2:
         return None, f"trace must be (n, 2), got {arr.shape}"
     if not np.isfinite(arr).all():
         return None, "non-finite trace point"
+    if out_of_range(arr, NAVITRACE_LIMIT):
+        return None, f"trace point out of range (|x| or |y| > {NAVITRACE_LIMIT:g} image sizes)"
     return arr, None

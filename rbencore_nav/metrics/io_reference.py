@@ -14,6 +14,7 @@ from typing import Any
 import numpy as np
 
 from rbencore_nav.metrics.io_planning import BUNDLE_NPZ, GRID, HORIZON, PlanningGT, _load_bundle
+from rbencore_nav.metrics.numbers import PLANNING_LIMIT_M, out_of_range, real_array
 
 PICKLE_REFUSAL = ("{path} is a pickle; unpickling can execute arbitrary code. Pass allow_pickle=True "
                   "(CLI: --allow-pickle) only for files you trust.")
@@ -57,10 +58,15 @@ def load_planning_gt(path: str | Path, *, allow_pickle: bool = False) -> Plannin
 
 
 def _read_pickle(path: Path, allow_pickle: bool) -> Any:
+    """Unpickle a reference dict; a truncated or invalid pickle is a ``ValueError`` naming the file."""
     if not allow_pickle:
         raise PermissionError(PICKLE_REFUSAL.format(path=path))
     with open(path, "rb") as fh:
-        obj = pickle.load(fh)  # noqa: S301 - opt-in, documented
+        try:
+            obj = pickle.load(fh)  # noqa: S301 - opt-in, documented
+        except Exception as exc:  # noqa: BLE001 - unpickling garbage raises almost any type; one message for all
+            raise ValueError(f"{path}: not a readable pickle ({type(exc).__name__}: {exc}); truncated or not a "
+                             "pickle file?") from None
     if not isinstance(obj, Mapping):
         raise ValueError(f"{path}: expected a dict token -> array, got {type(obj).__name__}")
     return obj
@@ -78,7 +84,10 @@ def _find(folder: Path, names: Sequence[str], required: bool) -> Path | None:
 def _load_reference(folder: Path, *, allow_pickle: bool) -> PlanningGT:
     files = {k: _find(folder, names, required=(k != "occ_stp3")) for k, names in REFERENCE_FILES.items()}
     raw = {k: _read_pickle(f, allow_pickle) for k, f in files.items() if f is not None}
-    tokens = tuple(str(t) for t in raw["traj"])
+    bad = [t for t in raw["traj"] if not isinstance(t, str) or not t]
+    if bad:
+        raise ValueError(f"{files['traj']}: keys must be non-empty token strings, got {bad[0]!r}")
+    tokens = tuple(raw["traj"])
     dropped = {"traj": 0, "mask": 0, "occ": 0, "occ_stp3": 0}
     trajs, masks, occs, occs3 = [], [], [], []
     for tok in tokens:
@@ -118,19 +127,26 @@ def _squeeze_lead(arr: np.ndarray, keep: int) -> np.ndarray:
 
 
 def _ref_traj(value: Any, where: str) -> tuple[np.ndarray, int]:
-    arr = _squeeze_lead(np.asarray(value, dtype=np.float64), 2)
-    if arr.shape == (HORIZON + 1, 2):
-        return arr[1:].copy(), 1
+    try:
+        arr = _squeeze_lead(real_array(value), 2)
+    except ValueError as exc:
+        raise ValueError(f"{where}: field 'gt_traj': {exc}") from None
+    dropped = int(arr.shape == (HORIZON + 1, 2))
+    arr = arr[dropped:].copy()
     if arr.shape != (HORIZON, 2):
         raise ValueError(f"{where}: field 'gt_traj' must be (6, 2) or (7, 2) with the current step, "
                          f"got {np.shape(value)}")
-    if not np.isfinite(arr).all():
-        raise ValueError(f"{where}: field 'gt_traj' has non-finite values")
-    return arr, 0
+    if not np.isfinite(arr).all() or out_of_range(arr, PLANNING_LIMIT_M):
+        raise ValueError(f"{where}: field 'gt_traj' has non-finite values or values beyond "
+                         f"±{PLANNING_LIMIT_M:g} m")
+    return arr, dropped
 
 
 def _ref_mask(value: Any, where: str) -> tuple[np.ndarray, int]:
-    arr = np.asarray(value, dtype=np.float64).reshape(-1)
+    try:
+        arr = real_array(value, allow_bool=True).reshape(-1)
+    except ValueError as exc:
+        raise ValueError(f"{where}: field 'gt_traj_mask': {exc}") from None
     if not np.isin(arr, (0.0, 1.0)).all():
         raise ValueError(f"{where}: field 'gt_traj_mask' must hold only 0/1")
     if arr.size == 2 * HORIZON:

@@ -62,6 +62,7 @@ from rbencore_nav.metrics.navitrace_presets import (
     get_preset,
 )
 from rbencore_nav.metrics.navitrace_summary import GroupStats, NaviTraceRow, NaviTraceSummary, TraceScore, aggregate
+from rbencore_nav.metrics.numbers import NAVITRACE_LIMIT, out_of_range
 from rbencore_nav.metrics.registry import MetricSpec, register_metric
 
 logger = logging.getLogger(__name__)
@@ -242,5 +243,8 @@ def score_response(text: str | None, gt_traces_px: Sequence[np.ndarray], segment
     if not np.all(np.isfinite(pts)):
         check_embodiment(embodiment)
         return _invalid("non_finite")
+    if out_of_range(pts, NAVITRACE_LIMIT):  # 1e308 would overflow to_pixels' int64 cast into garbage pixels
+        check_embodiment(embodiment)
+        return _invalid("out_of_range")
     return score_trace(to_pixels(pts, *image_size), gt_traces_px, segmentation_mask, embodiment, cfg)
 

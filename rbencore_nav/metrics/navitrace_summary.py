@@ -28,7 +28,7 @@ class TraceScore:
         penalty: Mean semantic penalty (0..800) against the selected GT.
         valid: True when ``score`` is finite.
         reason: ``""`` or why the row is invalid (``empty``, ``unparseable``, ``non_finite``, ``gt_off_image``,
-            ``single_point``, ``off_image``, ``nan_cost``).
+            ``single_point``, ``off_image``, ``nan_cost``, ``out_of_range``).
         best_gt: Index of the selected GT (-1 when none was scored).
     """
 

@@ -151,7 +151,7 @@ def test_thought_entries_zero_one_many():
 
 def test_missing_fields_are_counted(tmp_path):
     recs = [_record("a"), _record("b", reasoning=..., chain_of_thoughts=None),
-            _record("c", perception="*****Perception Results:*****\n", ego=...)]
+            _record("c", perception="*****Perception Results:*****\n", ego=EGO.replace("Mission Goal: FORWARD\n", ""))]
     report = convert_nuscenes(_write(tmp_path, recs), out_dir=tmp_path / "o")
     p = report.primitives
     assert report.n_converted == 3 and report.n_skipped == 0
@@ -159,7 +159,8 @@ def test_missing_fields_are_counted(tmp_path):
     assert p["Driving Plan"]["absent_reasons"] == {"field 'chain_of_thoughts' missing or null": 1}
     assert p["Perception"]["absent_reasons"] == {"not found in field 'perception'": 1}
     assert p["Mission Goal"]["absent_tokens"] == ["c"] and p["Experience"]["absent"] == 3
-    assert report.source_fields["reasoning"] == 2 and report.source_fields["ego"] == 2
+    assert p["Mission Goal"]["absent_reasons"] == {"not found in field 'ego'": 1}
+    assert report.source_fields["reasoning"] == 2 and report.source_fields["ego"] == 3
     assert report.eval_bundle["path"] is None and "3 of 3 records have no 'gt_boxes'" in report.eval_bundle["reason"]
 
 
