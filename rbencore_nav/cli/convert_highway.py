@@ -11,7 +11,8 @@ Writes ``demos.jsonl`` / ``train.jsonl`` / ``val.jsonl``, ``images/``, ``eval_bu
 from __future__ import annotations
 
 import argparse
-import json
+
+from rbencore_nav.cli.contract import unit_fraction
 
 HELP = "record highway-env expert demonstrations (embedded driving data)"
 
@@ -24,15 +25,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--workers", type=int, default=2, help="processes; output does not depend on it")
     parser.add_argument("--env-id", default="highway-fast-v0", help="highway-env id (default highway-fast-v0)")
     parser.add_argument("--env-config", default=None, help="JSON object of env config overrides")
-    parser.add_argument("--val-fraction", type=float, default=0.2, help="fraction of episodes held out (default 0.2)")
+    parser.add_argument("--val-fraction", type=unit_fraction, default=0.2, help="fraction of episodes held out (default 0.2)")
 
 
 def run(args: argparse.Namespace) -> int:
+    from rbencore_nav.metrics.staging import check_output_dir
+    from rbencore_nav.metrics.strict_json import loads
     from rbencore_nav.sim.highway_data import generate_highway_demos
 
-    config = json.loads(args.env_config) if args.env_config else None
+    config = loads(args.env_config, "--env-config", one_line=True) if args.env_config else None
     if config is not None and not isinstance(config, dict):
         raise SystemExit("--env-config must be a JSON object")
+    check_output_dir(args.out)
     report = generate_highway_demos(args.out, n_episodes=args.episodes, steps_per_episode=args.steps, seed=args.seed,
                                     workers=args.workers, env_id=args.env_id, config=config,
                                     val_fraction=args.val_fraction)

@@ -24,6 +24,8 @@ import json
 import logging
 from typing import Any
 
+from rbencore_nav.cli.contract import unit_fraction
+
 HELP = "NaviTrace parquet + VQA reasoning primitives -> demos.jsonl, images/, report.json"
 
 logger = logging.getLogger(__name__)
@@ -49,7 +51,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--batch-size", type=int, default=8, help="VQA requests per backend call (default: %(default)s)")
     p.add_argument("--cache", help="VQA answer cache folder (default: OUT/vqa_cache)")
     p.add_argument("--limit", type=int, help="read only the first N samples")
-    p.add_argument("--max-failed-frac", type=float, default=0.0,
+    p.add_argument("--max-failed-frac", type=unit_fraction, default=0.0,
                    help="exit 1 when more than this fraction of keys failed (default: %(default)s)")
 
 
@@ -73,12 +75,14 @@ def run(args: argparse.Namespace) -> int:
     """Run the conversion; returns the exit code."""
     from rbencore_nav.datasets.navitrace import convert_navitrace
     from rbencore_nav.datasets.vqa import make_vqa_backend
+    from rbencore_nav.metrics.staging import check_output_dir
 
+    check_output_dir(args.out)
     options = _backend_options(args)
     config = {"parquet": args.parquet, "split": args.split, "out": args.out, "backend": args.backend,
               "backend_options": options, "cache": args.cache, "limit": args.limit, "batch_size": args.batch_size,
               "max_failed_frac": args.max_failed_frac}
-    print(json.dumps({"convert navitrace": config}, indent=2))
+    logger.info("convert navitrace: %s", json.dumps(config, sort_keys=True))
     backend = make_vqa_backend(args.backend, **options)
     result = convert_navitrace(args.parquet, args.out, backend, split=None if args.split == "all" else args.split,
                                cache_dir=args.cache, limit=args.limit, batch_size=args.batch_size, config=config)

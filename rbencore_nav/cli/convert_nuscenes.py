@@ -8,15 +8,21 @@ Examples:
 
 Writes ``OUT/demos.jsonl`` (one Demonstration per line; image paths relative to OUT when inside it, else
 absolute), ``OUT/report.json`` (per-primitive present/absent counts, skipped records, provenance) and
-``OUT/eval_bundle/`` (planning GT) when every record has box annotations or ``--dataroot`` is given. Exits 1
-when the skipped fraction exceeds ``--max-invalid-fraction`` and 2 on a malformed record without
-``--skip-invalid``.
+``OUT/eval_bundle/`` (planning GT) when every record has box annotations or ``--dataroot`` is given.
+
+Every record needs a non-empty ``token``, a non-empty text ``ego`` (the context: current state and history)
+and a planned trajectory (``planning_target`` or ``ego_fut_traj``). Exit codes: 1 when the skipped fraction
+exceeds ``--max-invalid-fraction``; 2 on a malformed record without ``--skip-invalid`` (the message names the
+file, token and field), an empty annotation list, a split that selects no record, or an unusable ``--out``.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import sys
+
+from rbencore_nav.cli.contract import unit_fraction
 
 HELP = "convert Agent-Driver nuScenes language annotations"
 
@@ -33,30 +39,28 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--skip-invalid", action="store_true", help="skip and count malformed records")
     parser.add_argument("--limit", type=int, default=None, help="convert a seeded random subset of N records")
     parser.add_argument("--seed", type=int, default=0, help="seed of the --limit subset (default: 0)")
-    parser.add_argument("--max-invalid-fraction", type=float, default=0.05,
+    parser.add_argument("--max-invalid-fraction", type=unit_fraction, default=0.05,
                         help="exit 1 when more than this fraction of records is skipped (default: 0.05)")
     parser.add_argument("--json", action="store_true", help="print the full report as JSON")
 
 
 def run(args: argparse.Namespace) -> int:
     from rbencore_nav.datasets.nuscenes_lang import convert_nuscenes
+    from rbencore_nav.metrics.staging import check_output_dir
 
-    try:
-        report = convert_nuscenes(args.annotations, split_file=args.split_file, split=args.split,
-                                  images_dir=args.images_dir, dataroot=args.dataroot, out_dir=args.out,
-                                  skip_invalid=args.skip_invalid, limit=args.limit, seed=args.seed,
-                                  version=args.version)
-    except (ValueError, KeyError, FileNotFoundError, ImportError) as exc:
-        print(f"error: {exc}")
-        return 2
+    check_output_dir(args.out)
+    report = convert_nuscenes(args.annotations, split_file=args.split_file, split=args.split,
+                              images_dir=args.images_dir, dataroot=args.dataroot, out_dir=args.out,
+                              skip_invalid=args.skip_invalid, limit=args.limit, seed=args.seed,
+                              version=args.version)
     if args.json:
         print(json.dumps(report.to_dict(), indent=2))
     else:
         _print_summary(report)
     frac = report.n_skipped / max(report.n_selected, 1)
     if frac > args.max_invalid_fraction:
-        print(f"error: {report.n_skipped} of {report.n_selected} records skipped ({frac:.1%} > "
-              f"{args.max_invalid_fraction:.1%})")
+        print(f"rbencore-nav convert nuscenes: {report.n_skipped} of {report.n_selected} records skipped "
+              f"({frac:.1%} > --max-invalid-fraction {args.max_invalid_fraction:.1%})", file=sys.stderr)
         return 1
     return 0
 

@@ -21,6 +21,8 @@ import logging
 import sys
 from collections.abc import Sequence
 
+from rbencore_nav.cli.contract import EXIT_CODES_HELP, EXIT_INPUT, check_requirements, run_command, silence_stdout
+
 SUBCOMMANDS: dict[str, str] = {
     "eval": "rbencore_nav.cli.eval_cmd",
     "list-metrics": "rbencore_nav.cli.list_metrics_cmd",
@@ -49,38 +51,75 @@ def add_module_subparsers(sub: argparse._SubParsersAction, table: dict[str, str]
         p.set_defaults(**{run_key: mod.run})
 
 
+def _add_verbose_everywhere(parser: argparse.ArgumentParser, depth: int = 1) -> None:
+    """Accept ``-v`` / ``-vv`` after every (sub)command too; each level counts into its own attribute."""
+    for action in parser._actions:
+        if not isinstance(action, argparse._SubParsersAction):
+            continue
+        for sub in dict.fromkeys(action.choices.values()):
+            if not any("-v" in a.option_strings for a in sub._actions):
+                sub.add_argument("-v", "--verbose", action="count", default=0, dest=f"_verbose_{depth}",
+                                 help="more logging and tracebacks (-vv for debug); accepted anywhere")
+            _add_verbose_everywhere(sub, depth + 1)
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The top-level parser with one subparser per subcommand."""
-    parser = argparse.ArgumentParser(prog="rbencore-nav", description=__doc__,
+    parser = argparse.ArgumentParser(prog="rbencore-nav", description=__doc__, epilog=EXIT_CODES_HELP,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("-v", "--verbose", action="count", default=0, help="more logging (-vv for debug)")
+    parser.add_argument("-v", "--verbose", action="count", default=0,
+                        help="more logging and tracebacks (-vv for debug); accepted anywhere")
     add_module_subparsers(parser.add_subparsers(dest="command", metavar="COMMAND"), SUBCOMMANDS, "_run")
+    _add_verbose_everywhere(parser)
     return parser
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    """Parse ``argv`` and run the chosen subcommand; returns the exit code."""
-    parser = build_parser()
-    args = parser.parse_args(list(argv) if argv is not None else None)
-    level = logging.WARNING - 10 * min(args.verbose, 2)
+def _verbosity(args: argparse.Namespace) -> int:
+    return int(args.verbose) + sum(int(v) for k, v in vars(args).items() if k.startswith("_verbose_"))
+
+
+def _command_name(args: argparse.Namespace) -> str:
+    return " ".join(str(p) for p in (args.command, getattr(args, "source", None)) if p)
+
+
+def _configure_logging(verbose: int) -> None:
+    level = logging.WARNING - 10 * min(verbose, 2)
     logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")
     for handler in logging.getLogger().handlers:  # the console keeps `level`; stage log files get INFO
         handler.setLevel(level)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Parse ``argv`` and run the chosen subcommand under the exit-code contract; returns the exit code.
+
+    Usage errors exit through argparse (``SystemExit(2)``); everything else is a returned code
+    (:mod:`rbencore_nav.cli.contract`).
+    """
+    parser = build_parser()
+    args = parser.parse_args(list(argv) if argv is not None else None)
+    verbose = _verbosity(args)
+    args.verbose = verbose
+    _configure_logging(verbose)
     if not getattr(args, "_run", None):
         parser.print_help()
-        return 2
-    try:
+        return EXIT_INPUT
+    command = _command_name(args)
+
+    def work() -> int:
+        check_requirements(command)
         return int(args._run(args) or 0)
-    except (FileNotFoundError, ValueError, KeyError) as exc:  # bad input: a clear message, exit code 2
-        if args.verbose:
-            raise
-        print(f"rbencore-nav {args.command}: error: {exc} (-v for the traceback)", file=sys.stderr)
-        return 2
+
+    return run_command(work, command, verbose)
 
 
 def entrypoint() -> None:
-    """Console-script entry point."""
-    sys.exit(main())
+    """Console-script entry point (a closed stdout, e.g. ``| head``, ends quietly)."""
+    code = main()
+    try:
+        sys.stdout.flush()
+    except BrokenPipeError:
+        silence_stdout()
+    sys.exit(code)
 
 
 if __name__ == "__main__":

@@ -48,10 +48,12 @@ def run(args: argparse.Namespace) -> int:
         raise SystemExit("usage: rbencore-nav sim closed-loop --planner NAME --out DIR (see --help)")
     from pathlib import Path
 
+    from rbencore_nav.metrics.staging import check_output_dir
     from rbencore_nav.provenance import atomic_write_json, env_block
     from rbencore_nav.sim.closed_loop import format_table, run_closed_loop
     from rbencore_nav.sim.planners import get_planner
 
+    check_output_dir(args.out)
     names = args.planner or ([] if args.run_dir else ["expert"])
     planners = [get_planner(n) for n in names]
     if args.run_dir:

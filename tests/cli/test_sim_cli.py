@@ -30,8 +30,8 @@ def test_sim_run_dir_missing_is_a_clear_error(tmp_path, capsys):
 
 
 def test_sim_without_subcommand_and_help(capsys):
-    with pytest.raises(SystemExit, match="closed-loop"):
-        main(["sim"])
+    assert main(["sim"]) == 2  # a usage error: exit 2 with one line on stderr (was SystemExit -> exit 1)
+    assert "rbencore-nav sim: error: usage: rbencore-nav sim closed-loop" in capsys.readouterr().err
     with pytest.raises(SystemExit) as exc:
         main(["sim", "closed-loop", "--help"])
     assert exc.value.code == 0
