@@ -5,14 +5,32 @@ Examples:
     rbencore-nav fit-scaling runs.csv --k-col num_samples --y-col col_avg --plot fit.png --out fit.json
 
 Several rows with the same K (one per seed) enable a stratified bootstrap confidence interval.
+
+Degenerate fits (listed in the output JSON's ``fit.degenerate``, printed on stderr, exit code 1):
+    zero_variance   every y is equal (R2 undefined: null)
+    few_k           fewer than 4 distinct K (3 parameters interpolate 3 points exactly)
+    not_decreasing  y does not decrease with K (the law with a, b > 0 is strictly decreasing)
+    flat_fit        the fitted curve is constant over the data (R2 ~ 0)
+    at_bound        a or b at its lower bound, or a beyond 1e6 x max K (parameters not identified)
+    no_convergence  the optimiser failed (a, b, c, R2 null)
+The JSON is always strict JSON (no NaN tokens). Bad input (missing column, non-number, < 3 distinct K) exits 2.
 """
 
 from __future__ import annotations
 
 import argparse
 import csv
+import io
+import logging
+import math
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from rbencore_nav.metrics.scaling import ScalingFit
+
+logger = logging.getLogger(__name__)
 
 HELP = "fit y = (a/K)^b + c to a CSV of K vs metric (with bootstrap CI over repeated K)"
 
@@ -29,56 +47,92 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def read_k_y(path: Path, k_col: str, y_col: str) -> tuple[list[float], list[float]]:
-    """Read two numeric columns of a CSV; a missing column or a non-number names the file and row."""
-    with open(path, newline="", encoding="utf-8") as fh:
-        reader = csv.DictReader(fh)
-        cols = reader.fieldnames or []
-        for col in (k_col, y_col):
-            if col not in cols:
-                raise ValueError(f"{path}: no column {col!r}; columns: {cols}")
-        ks, ys = [], []
-        for lineno, row in enumerate(reader, 2):
+    """Read two numeric columns of a CSV; errors name the file, the line and the column.
+
+    The file must be UTF-8 text without a BOM, with unique column names; every K and y must be a finite number.
+    """
+    from rbencore_nav.metrics.strict_json import read_text
+
+    reader = csv.DictReader(io.StringIO(read_text(path, "CSV"), newline=""))
+    cols = reader.fieldnames or []
+    dup = sorted({c for c in cols if cols.count(c) > 1})
+    if dup:
+        raise ValueError(f"{path}: column names {dup} appear twice")
+    for col in (k_col, y_col):
+        if col not in cols:
+            raise ValueError(f"{path}: no column {col!r}; columns: {cols}")
+    ks, ys = [], []
+    for row in reader:
+        lineno = reader.line_num
+        for col, dest in ((k_col, ks), (y_col, ys)):
             try:
-                ks.append(float(row[k_col]))
-                ys.append(float(row[y_col]))
+                value = float(row[col])
             except (TypeError, ValueError):
-                raise ValueError(f"{path}:{lineno}: {k_col}={row[k_col]!r}, {y_col}={row[y_col]!r} "
-                                 "are not both numbers") from None
+                raise ValueError(f"{path}:{lineno}: column {col!r}: {row[col]!r} is not a number") from None
+            if not math.isfinite(value):
+                raise ValueError(f"{path}:{lineno}: column {col!r}: {row[col]!r} is not finite")
+            dest.append(value)
     return ks, ys
 
 
-def run(args: argparse.Namespace) -> int:
-    from rbencore_nav.metrics.scaling import fit_k_scaling
-    from rbencore_nav.provenance import atomic_write_json, env_block
+def _fit(args: argparse.Namespace, ks: list[float], ys: list[float]) -> ScalingFit:
+    from rbencore_nav.metrics.scaling import fit_k_scaling, unfitted
 
     try:
-        ks, ys = read_k_y(args.csv, args.k_col, args.y_col)
-        fit = fit_k_scaling(ks, ys, n_boot=args.n_boot, seed=args.seed, ci=args.ci)
-    except (OSError, ValueError, RuntimeError) as exc:
-        print(f"rbencore-nav fit-scaling: error: {exc}", file=sys.stderr)
-        return 2
-    print(fit.formula(digits=4))
-    print(f"a = {fit.a:.6g}  b = {fit.b:.6g}  c = {fit.c:.6g}  R2 = {fit.r2:.6f}  "
-          f"(n = {fit.n_points} points, {fit.n_k} distinct K)")
+        return fit_k_scaling(ks, ys, n_boot=args.n_boot, seed=args.seed, ci=args.ci)
+    except RuntimeError as exc:  # non-convergence: a degenerate (flagged) result, not a crash
+        logger.info("%s: %s", args.csv, exc)
+        return unfitted(ks)
+    except ValueError as exc:
+        raise ValueError(f"{args.csv}: {exc}") from None
+
+
+def _print_fit(fit: ScalingFit) -> None:
+    if "no_convergence" not in fit.degenerate:
+        print(fit.formula(digits=4))
+        r2 = "n/a" if not math.isfinite(fit.r2) else f"{fit.r2:.6f}"
+        print(f"a = {fit.a:.6g}  b = {fit.b:.6g}  c = {fit.c:.6g}  R2 = {r2}  "
+              f"(n = {fit.n_points} points, {fit.n_k} distinct K)")
     for name, (lo, hi) in fit.ci.items():
         print(f"  {name}: {fit.ci_level:.0%} CI [{lo:.6g}, {hi:.6g}]")
     print(f"CI: {fit.ci_method}")
+
+
+def run(args: argparse.Namespace) -> int:
+    from rbencore_nav.metrics.staging import check_output_dir
+    from rbencore_nav.provenance import atomic_write_json, env_block
+
+    for flag, path in (("--out", args.out), ("--plot", args.plot)):
+        if path is not None:
+            check_output_dir(path.parent, flag)
+    ks, ys = read_k_y(args.csv, args.k_col, args.y_col)
+    fit = _fit(args, ks, ys)
+    _print_fit(fit)
     config = {"csv": str(args.csv), "k_col": args.k_col, "y_col": args.y_col, "n_boot": args.n_boot,
               "seed": args.seed, "ci": args.ci}
     if args.out:
-        atomic_write_json(args.out, {"fit": fit.to_dict(), "config": config, "env": env_block(config)})
+        atomic_write_json(args.out, {"fit": fit.to_dict(), "config": config, "env": env_block(config)},
+                          allow_nan=False)
         print(f"wrote {args.out}")
-    if args.plot:
-        import matplotlib
-
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-
-        from rbencore_nav.viz.scaling import plot_scaling
-
-        fig, _ = plot_scaling(fit, ks, ys, y_label=args.y_col)
-        args.plot.parent.mkdir(parents=True, exist_ok=True)
-        fig.savefig(args.plot, bbox_inches="tight")
-        plt.close(fig)
-        print(f"wrote {args.plot}")
+    if args.plot and "no_convergence" not in fit.degenerate:
+        _plot(fit, ks, ys, args)
+    if fit.degenerate:
+        print(f"rbencore-nav fit-scaling: degenerate fit of {args.csv}: {', '.join(fit.degenerate)} "
+              "(see `rbencore-nav fit-scaling --help`)", file=sys.stderr)
+        return 1
     return 0
+
+
+def _plot(fit: ScalingFit, ks: list[float], ys: list[float], args: argparse.Namespace) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from rbencore_nav.viz.scaling import plot_scaling
+
+    fig, _ = plot_scaling(fit, ks, ys, y_label=args.y_col)
+    args.plot.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(args.plot, bbox_inches="tight")
+    plt.close(fig)
+    print(f"wrote {args.plot}")

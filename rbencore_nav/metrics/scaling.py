@@ -9,6 +9,20 @@ repeated on stratified bootstrap resamples — y values are resampled with repla
 (``scipy.stats.bootstrap`` with one sample per K, ``paired=False``, percentile method) — and the percentile
 interval of each parameter is reported. K values with a single y contribute that value unchanged to every
 resample. Without repeats no interval is computed (``ci`` is empty) because there is nothing to resample.
+
+Degenerate fits: a fit is returned whenever the optimiser converges, but :attr:`ScalingFit.degenerate` lists
+every reason not to trust it (the CLI exits 1 when it is non-empty):
+
+* ``zero_variance``: every y is equal, so R2 is undefined (``r2`` NaN, ``null`` in JSON);
+* ``few_k``: fewer than :data:`MIN_RELIABLE_K` (4) distinct K; three parameters interpolate three points
+  exactly, so R2 = 1 says nothing;
+* ``not_decreasing``: the per-K mean of y does not decrease with K (least-squares slope against log K >= 0),
+  while the law with ``a, b > 0`` is strictly decreasing;
+* ``flat_fit``: the fitted curve is constant over the data's K range (its spread is < 1e-6 of y's), i.e. the
+  law could not follow the data at all (R2 ~ 0);
+* ``at_bound``: ``a`` or ``b`` sits at its lower bound (<= 1e-9), or ``a`` ran off beyond 1e6 x max K (the
+  ``a -> inf, b -> 0`` logarithmic limit of the law), so the parameters are not identified;
+* ``no_convergence``: the optimiser failed from every initial guess (:func:`unfitted`; parameters NaN).
 """
 
 from __future__ import annotations
@@ -24,7 +38,11 @@ import numpy as np
 logger = logging.getLogger(__name__)
 
 PARAMS = ("a", "b", "c")
+MIN_RELIABLE_K = 4
 _EPS = 1e-12
+_AT_BOUND = 1e-9
+_A_RUNAWAY = 1e6
+_FLAT = 1e-6
 
 
 def scaling_law(k: np.ndarray | float, a: float, b: float, c: float) -> np.ndarray:
@@ -45,6 +63,7 @@ class ScalingFit:
         ci_level: Confidence level of ``ci``.
         ci_method: How ``ci`` was obtained (or why it is empty).
         boot_params: (n_boot, 3) bootstrap parameter draws (a, b, c) or None; not serialised.
+        degenerate: Why the fit should not be trusted (module docstring); empty for a sound fit.
     """
 
     a: float
@@ -57,6 +76,7 @@ class ScalingFit:
     ci_level: float = 0.95
     ci_method: str = "none: no repeated K"
     boot_params: np.ndarray | None = field(default=None, repr=False, compare=False)
+    degenerate: tuple[str, ...] = ()
 
     def predict(self, k: np.ndarray | float) -> np.ndarray:
         """Fitted y at ``k`` (> 0); same shape as ``k``."""
@@ -79,16 +99,28 @@ class ScalingFit:
         return f"y = ({self.a:.{digits}g}/K)^{self.b:.{digits}g} + {self.c:.{digits}g}"
 
     def to_dict(self) -> dict[str, Any]:
-        return {"form": "y = (a/K)^b + c", "a": self.a, "b": self.b, "c": self.c, "r2": self.r2,
-                "n_points": self.n_points, "n_k": self.n_k, "ci": {k: list(v) for k, v in self.ci.items()},
-                "ci_level": self.ci_level, "ci_method": self.ci_method}
+        """Strict-JSON-ready dict: non-finite numbers (undefined R2, failed fits, failed CIs) are None."""
+        return {"form": "y = (a/K)^b + c", "a": _num(self.a), "b": _num(self.b), "c": _num(self.c),
+                "r2": _num(self.r2), "n_points": self.n_points, "n_k": self.n_k,
+                "ci": {k: [_num(v[0]), _num(v[1])] for k, v in self.ci.items()}, "ci_level": self.ci_level,
+                "ci_method": self.ci_method, "degenerate": list(self.degenerate)}
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> ScalingFit:
-        return cls(a=float(d["a"]), b=float(d["b"]), c=float(d["c"]), r2=float(d["r2"]),
+        """Inverse of :meth:`to_dict` (None back to NaN)."""
+        return cls(a=_float(d["a"]), b=_float(d["b"]), c=_float(d["c"]), r2=_float(d["r2"]),
                    n_points=int(d["n_points"]), n_k=int(d["n_k"]),
-                   ci={k: (float(v[0]), float(v[1])) for k, v in dict(d.get("ci", {})).items()},
-                   ci_level=float(d.get("ci_level", 0.95)), ci_method=str(d.get("ci_method", "")))
+                   ci={k: (_float(v[0]), _float(v[1])) for k, v in dict(d.get("ci", {})).items()},
+                   ci_level=float(d.get("ci_level", 0.95)), ci_method=str(d.get("ci_method", "")),
+                   degenerate=tuple(str(x) for x in d.get("degenerate", ())))
+
+
+def _num(v: float) -> float | None:
+    return float(v) if np.isfinite(v) else None
+
+
+def _float(v: float | None) -> float:
+    return float("nan") if v is None else float(v)
 
 
 def _validate(k: Sequence[float] | np.ndarray, y: Sequence[float] | np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -207,4 +239,34 @@ def fit_k_scaling(k: Sequence[float] | np.ndarray, y: Sequence[float] | np.ndarr
         intervals, draws = _bootstrap(k, y, popt, n_boot, seed, ci)
         method = f"stratified bootstrap within K (scipy.stats.bootstrap, percentile, n={n_boot}, seed={seed})"
     return ScalingFit(a=float(popt[0]), b=float(popt[1]), c=float(popt[2]), r2=r2, n_points=int(k.size), n_k=n_k,
-                      ci=intervals, ci_level=ci, ci_method=method, boot_params=draws)
+                      ci=intervals, ci_level=ci, ci_method=method, boot_params=draws,
+                      degenerate=degeneracies(k, y, popt))
+
+
+def degeneracies(k: np.ndarray, y: np.ndarray, popt: Sequence[float]) -> tuple[str, ...]:
+    """The reasons (module docstring) not to trust the fit ``popt = (a, b, c)`` of the points ``(k, y)``."""
+    a, b, _ = (float(v) for v in popt)
+    ks = np.unique(k)
+    out = []
+    y_span = float(np.ptp(y))
+    if y_span == 0.0:
+        out.append("zero_variance")
+    if ks.size < MIN_RELIABLE_K:
+        out.append("few_k")
+    if y_span > 0.0:
+        means = np.array([y[k == v].mean() for v in ks])
+        if np.polyfit(np.log(ks), means, 1)[0] >= 0.0:
+            out.append("not_decreasing")
+        if float(np.ptp(scaling_law(ks, *popt))) < _FLAT * y_span:
+            out.append("flat_fit")
+    if a <= _AT_BOUND or b <= _AT_BOUND or a > _A_RUNAWAY * float(ks.max()):
+        out.append("at_bound")
+    return tuple(out)
+
+
+def unfitted(k: Sequence[float] | np.ndarray, reason: str = "no_convergence") -> ScalingFit:
+    """A placeholder :class:`ScalingFit` (NaN parameters) for points the optimiser could not fit."""
+    k = np.asarray(k, dtype=np.float64)
+    nan = float("nan")
+    return ScalingFit(a=nan, b=nan, c=nan, r2=nan, n_points=int(k.size), n_k=int(np.unique(k).size),
+                      ci_method="none: no fit", degenerate=(reason,))

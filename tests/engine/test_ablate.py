@@ -92,11 +92,13 @@ def test_fit_scaling_cli_accepts_the_csv(k_ablation: dict, capsys: pytest.Captur
     rc = main(["fit-scaling", str(out / "ablation.csv"), "--k-col", "k", "--y-col", "uniad_col_avg",
                "--n-boot", "0"])
     cap = capsys.readouterr()
-    # 3 distinct K satisfy fit_k_scaling's contract; it either fits or reports non-convergence (exit 2)
+    # 3 distinct K satisfy fit_k_scaling's input contract, but three parameters through three K is a degenerate
+    # fit (few_k), as is non-convergence: exit 1 with the reasons on stderr (exit-code contract)
+    assert rc == 1 and "degenerate fit" in cap.err
     if report.fit is not None:
-        assert rc == 0 and f"a = {report.fit['a']:.6g}  b = {report.fit['b']:.6g}" in cap.out
+        assert "few_k" in cap.err and f"a = {report.fit['a']:.6g}  b = {report.fit['b']:.6g}" in cap.out
     else:
-        assert rc == 2 and "did not converge" in cap.err and "did not converge" in report.fit_note
+        assert "no_convergence" in cap.err and "did not converge" in report.fit_note
     lines = (out / "ablation.csv").read_text().splitlines()
     two = tmp_path / "two_k.csv"
     two.write_text("\n".join(lines[:3]) + "\n")
