@@ -19,12 +19,26 @@ Inputs:
     --pred/--nav-pred repeat; NAME=FILE names a row of the table (default: the file stem).
     All planning metrics share the --pred files and one --gt, loaded once.
 
-Counting: GT rows without a prediction are an error unless --allow-missing (then counted as n_missing and
-excluded from the planning table / scored NaN in NaviTrace). Unscorable predictions are n_invalid. The exit
-code is 1 when (n_invalid + n_missing) / n_samples exceeds --max-invalid-frac for any table, 2 on bad input.
+Validation: input files must be UTF-8 JSON / JSONL without a BOM and without repeated keys; coordinates must
+be numbers (a string or a boolean is an error naming the file, line, token / sample and field). Rows that are
+well-formed but unscorable count as n_invalid with a reason in the per-sample CSV: null / parse_failed rows,
+non-finite values, planning waypoints beyond 1e4 m, NaviTrace points beyond 1e6 image sizes, malformed
+NaviTrace traces. A corrupt GT npz, an unreadable pickle or parquet is an error naming the file.
 
-Outputs (--out DIR or --out FILE.json): summary.json (preset name + parameters + version, counts, aggregates,
-the resolved config, package versions, git SHA, config hash) and per_sample_<metric>_<pred>.csv next to it.
+Counting: GT rows without a prediction are an error unless --allow-missing (then counted as n_missing and
+excluded from the planning table / scored NaN in NaviTrace). Exit codes: 0 ok; 1 when (n_invalid + n_missing)
+/ n_samples exceeds --max-invalid-frac (in [0, 1]) for any table; 2 on bad input or an unusable --out
+(checked before any work); 3 on an internal error.
+
+Outputs (--out DIR, or --out FILE.json for FILE.json / FILE.csv / FILE.md), written to a temporary folder and
+moved into place together at the end (a failure leaves the previous files untouched):
+    summary.json   preset name + parameters + version, counts, aggregates, the resolved config (paths as
+                   given), package versions, git SHA and a config hash that leaves out --out
+    summary.csv    tidy, one value per row: metric, kind, method, group (all | overall | embodiment:NAME |
+                   category:NAME), horizon (1s 2s 3s avg; empty for NaviTrace), quantity (l2_m,
+                   collision_pct | score), value (empty when undefined), n_rows, n_scored, n_unscored
+    summary.md     the tables as markdown
+    per_sample_<metric>_<pred>.csv   one row per GT row (sample_id, valid, metric columns, error)
 Without --out nothing is written.
 """
 
@@ -32,9 +46,14 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import sys
 from pathlib import Path
 from typing import Any
+
+from rbencore_nav.cli.contract import unit_fraction
+
+logger = logging.getLogger(__name__)
 
 HELP = "score predictions (uniad/stp3/navitrace/...); no arguments = the bundled samples"
 DEFAULT_MAX_INVALID_FRAC = 0.05
@@ -55,13 +74,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="score only these NaviTrace scenarios: comma-separated ids, or a file with one id per "
                              "line (e.g. a held-out subset); predictions for other scenarios count as n_extra")
     parser.add_argument("--out", type=Path, default=None, metavar="DIR_OR_FILE.json",
-                        help="write summary.json + per-sample CSVs")
+                        help="write summary.json, summary.csv, summary.md + per-sample CSVs (see Outputs)")
     parser.add_argument("--allow-pickle", action="store_true",
                         help="allow pickle inputs (reference GT/predictions); unpickling can run code")
     parser.add_argument("--allow-missing", action="store_true",
                         help="count GT rows without a prediction instead of failing")
-    parser.add_argument("--max-invalid-frac", type=float, default=DEFAULT_MAX_INVALID_FRAC, metavar="F",
-                        help=f"exit 1 when (invalid + missing) / samples > F (default: {DEFAULT_MAX_INVALID_FRAC})")
+    parser.add_argument("--max-invalid-frac", type=unit_fraction, default=DEFAULT_MAX_INVALID_FRAC, metavar="F",
+                        help=f"exit 1 when (invalid + missing) / samples > F, F in [0, 1] "
+                             f"(default: {DEFAULT_MAX_INVALID_FRAC})")
     parser.add_argument("--samples-root", type=Path, default=None,
                         help="folder laid out like rbencore_nav/data/samples (used when no inputs are given)")
     parser.add_argument("--list-metrics", action="store_true", help="list the metric presets and exit")
@@ -132,6 +152,18 @@ def parse_sample_ids(value: str | None) -> list[str] | None:
     return ids
 
 
+def check_out(out: Path | None) -> None:
+    """``--out`` must be usable before any work starts: a writable folder, or a ``.json`` path in one."""
+    from rbencore_nav.metrics.results import output_names
+    from rbencore_nav.metrics.staging import check_output_dir
+
+    if out is None:
+        return
+    if out.suffix == ".json" and out.is_dir():
+        raise ValueError(f"--out {out}: is a folder; give a folder without the .json suffix or a file path")
+    check_output_dir(output_names(out)[0])
+
+
 def run(args: argparse.Namespace) -> int:
     if args.list_metrics:
         from rbencore_nav.cli.list_metrics_cmd import render_metric_list
@@ -140,15 +172,12 @@ def run(args: argparse.Namespace) -> int:
         return 0
     from rbencore_nav.metrics.evaluate import render_tables, run_eval, write_results
 
-    try:
-        inputs = resolve_inputs(args)
-        config = _config(args, inputs)
-        print("config: " + json.dumps(config, sort_keys=True))
-        reports = run_eval(**inputs, allow_pickle=args.allow_pickle, allow_missing=args.allow_missing,
-                           split=args.split, sample_ids=parse_sample_ids(args.sample_ids))
-    except (ValueError, KeyError, FileNotFoundError, PermissionError) as exc:
-        print(f"rbencore-nav eval: error: {exc}", file=sys.stderr)
-        return 2
+    check_out(args.out)
+    inputs = resolve_inputs(args)
+    config = _config(args, inputs)
+    logger.info("eval config: %s", json.dumps(config, sort_keys=True))
+    reports = run_eval(**inputs, allow_pickle=args.allow_pickle, allow_missing=args.allow_missing,
+                       split=args.split, sample_ids=parse_sample_ids(args.sample_ids))
     print(render_tables(reports))
     if args.out:
         print(f"wrote {write_results(reports, args.out, config)}")

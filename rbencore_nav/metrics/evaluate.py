@@ -17,10 +17,12 @@ Counting rules (both kinds):
   split): every row of a selected sample counts as above, unselected samples are not GT rows at all (their
   predictions count in ``n_extra``). Unlike ``allow_missing`` this keeps ``n_missing`` honest.
 
-Outputs (:func:`write_results`): ``summary.json`` (every report's metric preset + parameters + version,
-counts, aggregates, notes; the resolved config; the ``env`` block with package versions, git SHA and config
-hash) and one ``per_sample_<metric>_<pred>.csv`` per report (``sample_id``, ``valid``, metric columns,
-``error``).
+Outputs (:func:`write_results`, all staged in a temporary folder and moved into place together):
+``summary.json`` (every report's metric preset + parameters + version, counts, aggregates, notes; the
+resolved config; the ``env`` block with package versions, git SHA and a config hash that leaves out output
+locations), ``summary.csv`` (tidy: one row per metric x method x group x horizon x quantity, see
+:mod:`rbencore_nav.metrics.results`), ``summary.md`` (the tables as markdown) and one
+``per_sample_<metric>_<pred>.csv`` per report (``sample_id``, ``valid``, metric columns, ``error``).
 """
 
 from __future__ import annotations
@@ -62,7 +64,7 @@ from rbencore_nav.metrics.results import results_dict as results_dict
 from rbencore_nav.metrics.results import write_results as write_results
 from rbencore_nav.metrics.tables import _esc as _esc
 from rbencore_nav.metrics.tables import _fmt as _fmt
-from rbencore_nav.metrics.tables import _render as _render
+from rbencore_nav.metrics.tables import render_markdown as render_markdown
 from rbencore_nav.metrics.tables import render_navitrace_table as render_navitrace_table
 from rbencore_nav.metrics.tables import render_planning_table as render_planning_table
 from rbencore_nav.metrics.tables import render_tables as render_tables
