@@ -91,7 +91,10 @@ def run(args: argparse.Namespace) -> int:
         return 2
     print(format_table(report))
     if report.fit is not None:
-        print(f"K scaling ({report.fit['y_col']}): {report.fit['formula']}  R2 = {report.fit['r2']:.4f}")
+        fit = report.fit
+        r2 = "n/a" if fit.get("r2") is None else f"{fit['r2']:.4f}"
+        flags = f"  (degenerate: {', '.join(fit['degenerate'])})" if fit.get("degenerate") else ""
+        print(f"K scaling ({fit['y_col']}): {fit['formula']}  R2 = {r2}{flags}")
     elif report.fit_note:
         print(report.fit_note)
     for f in report.files:

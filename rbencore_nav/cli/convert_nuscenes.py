@@ -57,9 +57,10 @@ def run(args: argparse.Namespace) -> int:
         print(json.dumps(report.to_dict(), indent=2))
     else:
         _print_summary(report)
-    frac = report.n_skipped / max(report.n_selected, 1)
+    attempted = report.n_converted + report.n_skipped  # records without a valid token are never "selected"
+    frac = report.n_skipped / max(attempted, 1)
     if frac > args.max_invalid_fraction:
-        print(f"rbencore-nav convert nuscenes: {report.n_skipped} of {report.n_selected} records skipped "
+        print(f"rbencore-nav convert nuscenes: {report.n_skipped} of {attempted} records skipped "
               f"({frac:.1%} > --max-invalid-fraction {args.max_invalid_fraction:.1%})", file=sys.stderr)
         return 1
     return 0

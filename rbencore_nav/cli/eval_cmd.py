@@ -174,6 +174,8 @@ def run(args: argparse.Namespace) -> int:
 
     check_out(args.out)
     inputs = resolve_inputs(args)
+    if args.out:
+        _check_csv_names(inputs)
     config = _config(args, inputs)
     logger.info("eval config: %s", json.dumps(config, sort_keys=True))
     reports = run_eval(**inputs, allow_pickle=args.allow_pickle, allow_missing=args.allow_missing,
@@ -188,6 +190,17 @@ def run(args: argparse.Namespace) -> int:
               f"n_samples={r.counts['n_samples']}) exceeds --max-invalid-frac {args.max_invalid_frac}",
               file=sys.stderr)
     return 1 if bad else 0
+
+
+def _check_csv_names(inputs: dict[str, Any]) -> None:
+    from rbencore_nav.metrics.registry import get_metric
+    from rbencore_nav.metrics.results import check_csv_names
+
+    pairs = []
+    for m in inputs["metric_names"]:
+        preds = inputs["pred"] if get_metric(m).kind == "planning" else inputs["nav_pred"]
+        pairs += [(m, name) for name, _ in preds]
+    check_csv_names(pairs)
 
 
 def _config(args: argparse.Namespace, inputs: dict[str, Any]) -> dict[str, Any]:

@@ -432,9 +432,7 @@ def boxes_occupancy(frames: Sequence[Sequence[Mapping[str, Any]] | None], token:
     """
     from rbencore_nav.metrics.occupancy import occupancy_from_boxes
 
-    if isinstance(frames, (str, bytes)) or not isinstance(frames, Sequence) or len(frames) != 7:
-        raise ValueError(f"record {token!r}: field 'gt_boxes' must hold 7 frames (current + 6 future)")
-    tuples = [None if f is None else _box_tuples(f, token, i) for i, f in enumerate(frames)]
+    tuples = check_boxes(frames, token)
     out = []
     for convention in ("uniad", "stp3"):
         try:
@@ -448,6 +446,13 @@ def boxes_occupancy(frames: Sequence[Sequence[Mapping[str, Any]] | None], token:
             raise ValueError(f"record {token!r}: field 'gt_boxes': {exc}") from None
         out.append(future)
     return out[0], out[1]
+
+
+def check_boxes(frames: Any, token: str) -> list[list[tuple[float, float, float, float, float, str]] | None]:
+    """The ``gt_boxes`` extension as box tuples per frame (None past the scene end); malformed is a ``ValueError``."""
+    if isinstance(frames, (str, bytes)) or not isinstance(frames, Sequence) or len(frames) != 7:
+        raise ValueError(f"record {token!r}: field 'gt_boxes' must hold 7 frames (current + 6 future)")
+    return [None if f is None else _box_tuples(f, token, i) for i, f in enumerate(frames)]
 
 
 def _box_tuples(frame: Any, token: str, i: int) -> list[tuple[float, float, float, float, float, str]]:
@@ -516,6 +521,9 @@ def _select(items: list[tuple[str, Mapping[str, Any]]], split_tokens: set[str] |
 def _convert_one(token: str, record: Mapping[str, Any], image_fn: Callable[[str], str] | None,
                  out_dir: Path, meta: Mapping[str, Any]) -> tuple[Demonstration, dict[str, str]]:
     action = record_action(record, token)
+    record_mask(record, token)  # the extension fields are checked per record, bundle or not
+    if record.get("gt_boxes") is not None:
+        check_boxes(record["gt_boxes"], token)
     primitives, absent = extract_primitives(record)
     text = parse_ego(record_ego(record, token)).context_text()
     images: tuple[str, ...] = ()

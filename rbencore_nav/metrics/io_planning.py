@@ -212,6 +212,8 @@ def _load_bundle(npz_path: Path) -> PlanningGT:
     if arrays["tokens"].dtype.kind != "U" or arrays["tokens"].ndim != 1:
         raise ValueError(f"{npz_path}: field 'tokens' must be a 1-D string array, got dtype "
                          f"{arrays['tokens'].dtype} shape {arrays['tokens'].shape}")
-    return PlanningGT(tokens=tuple(str(t) for t in arrays["tokens"].tolist()), traj=arrays["traj"],
+    tokens = tuple(str(t) for t in arrays["tokens"].tolist())
+    _check_gt_arrays(str(npz_path), tokens, arrays["traj"], arrays["mask"], arrays["occ"], arrays.get("occ_stp3"))
+    return PlanningGT(tokens=tokens, traj=arrays["traj"],
                       mask=arrays["mask"], occ=arrays["occ"], occ_stp3=arrays.get("occ_stp3"), source="bundle",
                       path=str(folder))

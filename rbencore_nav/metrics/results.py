@@ -50,8 +50,22 @@ def _clean(value: Any) -> Any:
 
 def csv_name(report: EvalReport) -> str:
     """File name of a report's per-sample CSV."""
-    safe = re.sub(r"[^A-Za-z0-9_.-]+", "_", f"{report.metric}_{report.pred_name}")
+    return csv_file_name(report.metric, report.pred_name)
+
+
+def csv_file_name(metric: str, pred_name: str) -> str:
+    """``per_sample_<metric>_<pred>.csv`` with every run of other characters than ``[A-Za-z0-9_.-]`` as ``_``."""
+    safe = re.sub(r"[^A-Za-z0-9_.-]+", "_", f"{metric}_{pred_name}")
     return f"per_sample_{safe}.csv"
+
+
+def check_csv_names(pairs: Sequence[tuple[str, str]]) -> None:
+    """Raise ``ValueError`` when two ``(metric, prediction name)`` pairs would write the same per-sample CSV."""
+    names = [csv_file_name(m, p) for m, p in pairs]
+    clash = sorted({n for n in names if names.count(n) > 1})
+    if clash:
+        raise ValueError(f"per-sample CSV names clash: {clash} (prediction names that differ only in characters "
+                         "replaced by '_'); rename the predictions with NAME=FILE")
 
 
 def per_sample_csv(report: EvalReport) -> str:
@@ -139,11 +153,7 @@ def write_results(reports: Sequence[EvalReport], out: str | Path, config: Mappin
         OSError: A file could not be written; nothing of this call is left in ``out`` (old files restored).
     """
     folder, stem = output_names(out)
-    names = [csv_name(r) for r in reports]
-    clash = sorted({n for n in names if names.count(n) > 1})
-    if clash:
-        raise ValueError(f"per-sample CSV names clash: {clash} (two metric/prediction names differ only in "
-                         "characters replaced by '_'); rename the predictions with NAME=FILE")
+    check_csv_names([(r.metric, r.pred_name) for r in reports])
     text = json.dumps(_jsonable(results_dict(reports, config)), indent=2, allow_nan=False) + "\n"
     with StagedOutputs(folder) as stage:
         for r in reports:

@@ -88,10 +88,13 @@ class StagedOutputs:
             raise RuntimeError("StagedOutputs.write_text outside the with block")
         if Path(name).name != name or name in self.names:
             raise ValueError(f"staged file name {name!r} is not a plain, new file name")
-        with open(self._tmp / name, "w", encoding="utf-8", newline="") as fh:
-            fh.write(text)
-            fh.flush()
-            os.fsync(fh.fileno())
+        try:
+            with open(self._tmp / name, "w", encoding="utf-8", newline="") as fh:
+                fh.write(text)
+                fh.flush()
+                os.fsync(fh.fileno())
+        except OSError as exc:  # e.g. ENOSPC: name the destination, not the hidden staging file
+            raise OSError(exc.errno, f"could not write {self.dest / name}: {exc.strerror or exc}") from None
         self.names.append(name)
         return self.dest / name
 

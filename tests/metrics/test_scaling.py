@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from rbencore_nav.metrics.scaling import ScalingFit, fit_k_scaling, scaling_law
+from rbencore_nav.metrics.scaling import ScalingFit, degeneracies, fit_k_scaling, scaling_law, unfitted
 
 K_PAPER = np.array([1, 2, 4, 8, 12, 16, 32], dtype=float)
 
@@ -65,3 +65,37 @@ def test_inputs_unchanged():
     fit_k_scaling(k, y)
     np.testing.assert_array_equal(k, K_PAPER)
     np.testing.assert_array_equal(y, y0)
+
+
+K5 = np.array([1.0, 2.0, 4.0, 8.0, 16.0])
+
+
+@pytest.mark.parametrize(("y", "popt", "flags"), [
+    (np.full(5, 2.0), (1.0, 1.0, 2.0), ("zero_variance",)),
+    (K5.copy(), (1.0, 1.0, 0.0), ("not_decreasing",)),  # y = K rises; popt is only judged, not fitted here
+    (1.0 / K5, (1e-12, 1.0, 0.0), ("flat_fit", "at_bound")),  # (1e-12/K)^1 spans < 1e-6 of y's 0.94 range
+    (1.0 / K5, (1.0, 1e-10, 0.0), ("flat_fit", "at_bound")),  # b at its bound: the curve is constant
+    (1.0 / K5, (1.7e7, 0.01, 0.0), ("at_bound",)),  # a > 1e6 * max K = 1.6e7
+    (1.0 / K5, (1.0, 1.0, 0.0), ()),  # the exact law
+])
+def test_degeneracies_by_hand(y, popt, flags):
+    assert degeneracies(K5, y, popt) == flags
+
+
+def test_few_distinct_k_and_failed_fits_are_flagged():
+    assert degeneracies(np.array([1.0, 2.0, 4.0]), np.array([1.0, 0.5, 0.25]), (1.0, 1.0, 0.0)) == ("few_k",)
+    fit = fit_k_scaling([1, 2, 4], [3.0, 2.0, 1.5])  # 3 points, 3 parameters: exact (R2 = 1) and meaningless
+    assert fit.r2 == pytest.approx(1.0) and fit.degenerate == ("few_k",)
+    failed = unfitted([1, 2, 4, 4])
+    assert (failed.n_points, failed.n_k, failed.degenerate) == (4, 3, ("no_convergence",))
+    d = failed.to_dict()
+    assert (d["a"], d["b"], d["c"], d["r2"]) == (None, None, None, None)
+
+
+def test_constant_y_serialises_r2_as_null():
+    fit = fit_k_scaling(K5, np.full(5, 1.0))
+    assert np.isnan(fit.r2) and fit.degenerate == ("zero_variance",)
+    d = fit.to_dict()
+    assert d["r2"] is None and d["degenerate"] == ["zero_variance"]
+    back = ScalingFit.from_dict(d)
+    assert np.isnan(back.r2) and back.degenerate == ("zero_variance",)
