@@ -112,6 +112,7 @@ def write_predictions(preds: Sequence[Prediction], demos: Sequence[Demonstration
     atomic_write_text(out / "per_sample.jsonl", "".join(json.dumps(p.to_dict()) + "\n" for p in preds))
     n = max(len(preds), 1)
     summary = {"n_samples": len(preds), "n_parse_failed": sum(p.parse_failed for p in preds),
+               "n_hit_cap": sum(p.hit_cap for p in preds),
                "mean_tokens": sum(p.n_tokens for p in preds) / n,
                "mean_latency_s": sum(p.latency_s for p in preds) / n, **meta}
     atomic_write_json(out / "predict.json", {**summary, "env": env_block(meta)})

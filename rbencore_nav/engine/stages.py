@@ -34,35 +34,38 @@ STAGE_FILE = "stage.json"
 
 @dataclass(frozen=True)
 class StageSpec:
-    """A training stage: how its sequences are built from the data (and, for bootstrap, the refined set)."""
+    """A training stage: how its sequences (and facts about them, recorded in ``stage.json``) are built from the
+    data (and, for bootstrap, the refined set)."""
 
     name: str
     description: str
-    build: Callable[[RecipeConfig, DataBundle, str | None], list]
+    build: Callable[[RecipeConfig, DataBundle, str | None], tuple[list, dict[str, Any]]]
 
 
-def _warmstart_sequences(cfg: RecipeConfig, data: DataBundle, _refined: str | None) -> list:
+def _warmstart_sequences(cfg: RecipeConfig, data: DataBundle, _refined: str | None) -> tuple[list, dict[str, Any]]:
     from rbencore_nav.encore.dropout import build_warmstart
 
     ws = build_warmstart(data.train, data.types, cfg.warmstart.d, cfg.warmstart.m, cfg.seed,
                          shuffle=cfg.warmstart.shuffle)
     log.info("warmstart keep rates: %s", {k: round(v, 3) for k, v in ws.keep_rate.items()})
-    return ws.to_sequences(data.train)
+    n_traces = len(ws.prior) + len(ws.posterior)
+    return ws.to_sequences(data.train), {"keep_rate": dict(ws.keep_rate), "n_traces": n_traces,
+                                         "n_prior": len(ws.prior), "n_posterior": len(ws.posterior)}
 
 
-def _all_sequences(cfg: RecipeConfig, data: DataBundle, _refined: str | None) -> list:
+def _all_sequences(cfg: RecipeConfig, data: DataBundle, _refined: str | None) -> tuple[list, dict[str, Any]]:
     from rbencore_nav.encore.dropout import all_primitives_sequences
 
-    return all_primitives_sequences(data.train, data.types, "prior")
+    return all_primitives_sequences(data.train, data.types, "prior"), {}
 
 
-def _noreason_sequences(cfg: RecipeConfig, data: DataBundle, _refined: str | None) -> list:
+def _noreason_sequences(cfg: RecipeConfig, data: DataBundle, _refined: str | None) -> tuple[list, dict[str, Any]]:
     from rbencore_nav.encore.dropout import no_reasoning
 
-    return no_reasoning(data.train)
+    return no_reasoning(data.train), {}
 
 
-def _bootstrap_sequences(cfg: RecipeConfig, data: DataBundle, refined: str | None) -> list:
+def _bootstrap_sequences(cfg: RecipeConfig, data: DataBundle, refined: str | None) -> tuple[list, dict[str, Any]]:
     """The prior sequences of the drawn candidates: a well-formed one in its canonical rendering (identical to its
     text), one that is not well formed as its sampled text (exact SIR keeps what was sampled)."""
     from rbencore_nav.encore.runner import read_refined
@@ -82,7 +85,10 @@ def _bootstrap_sequences(cfg: RecipeConfig, data: DataBundle, refined: str | Non
     if n_malformed:
         log.warning("bootstrap: %d of %d refined traces are not well formed and are trained as sampled text",
                     n_malformed, len(seqs))
-    return seqs
+    n_empty = sum(1 for q in seqs if not q.reasoning)
+    if n_empty == len(seqs):
+        log.warning("bootstrap: every refined trace is empty; the policy is trained without reasoning")
+    return seqs, {"n_malformed": n_malformed, "n_empty": n_empty}
 
 
 STAGES: dict[str, StageSpec] = {
@@ -154,7 +160,7 @@ def _run_train_stage(cfg: RecipeConfig, stage: str, run_dir: Path, data: DataBun
     if finished(run_dir, resolved):
         log.info("stage %s already finished in %s; skipping", stage, run_dir)
         return json.loads((run_dir / STAGE_FILE).read_text())
-    seqs = STAGES[stage].build(cfg, data, refined)
+    seqs, facts = STAGES[stage].build(cfg, data, refined)
     if not seqs:
         raise ValueError(f"stage {stage!r}: no training sequences (no training demonstrations?)")
     reasoner = create_reasoner(cfg, base, data.types)
@@ -166,7 +172,7 @@ def _run_train_stage(cfg: RecipeConfig, stage: str, run_dir: Path, data: DataBun
     kinds: dict[str, int] = {}
     for s in seqs:
         kinds[s.kind] = kinds.get(s.kind, 0) + 1
-    record = {"stage": stage, "run_dir": str(run_dir), "n_sequences": len(seqs), "sequence_kinds": kinds,
+    record = {"stage": stage, "run_dir": str(run_dir), "n_sequences": len(seqs), "sequence_kinds": kinds, **facts,
               "train": report.to_dict(), "device": str(reasoner.device), "dtype": str(reasoner.dtype),
               "config": resolved, "config_hash": config_hash(resolved), "env": env_block(resolved)}
     atomic_write_json(run_dir / STAGE_FILE, record)

@@ -27,3 +27,6 @@ BEV_MARGIN_M = 8.0  # view margin around the trajectories
 BEV_MIN_HALF_SPAN_M = 12.0
 BEV_FOOTPRINT_ALPHA = 0.25
 BEV_COLLISION_MARKER = {"marker": "x", "s": 90, "linewidths": 2.5, "zorder": 6}
+
+# --- primitive-frequency bars (rbencore_nav.viz.primitives) ------------------------------------------------
+PRIMITIVE_BAR_COLORS = ("#b0bec5", "#9aa5b1", "#1f77b4", "#ff7f0e", "#2ca02c")  # warm start, candidates, refined, answers
