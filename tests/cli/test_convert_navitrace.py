@@ -90,11 +90,41 @@ def test_convert_usage_errors(tmp_path, dataset):
         _run(_argv(dataset, tmp_path / "t", "--split", "test"))
     parser = argparse.ArgumentParser()
     convert_navitrace.add_arguments(parser)
-    assert "--model-path" in parser.format_help() and convert_navitrace.HELP
+    assert "--model-path" in parser.format_help() and "--responses" in parser.format_help()
 
 
 def test_convert_via_main(tmp_path, dataset):
+    import pyarrow.parquet as pq
+
     from rbencore_nav.cli.main import main
 
     assert main(["convert", "navitrace", *_argv(dataset, tmp_path / "m", "--limit", "1")]) == 0
-    assert (tmp_path / "m" / "demos.jsonl").is_file()
+    first = pq.read_table(dataset.parquet).slice(0, 1).to_pylist()[0]  # the parquet row, read directly
+    ids = [d["id"] for d in read_jsonl(tmp_path / "m" / "demos.jsonl")]
+    assert ids == [f"{first['sample_id']}|{e}" for e in first["embodiments"]]
+    report = json.loads((tmp_path / "m" / "report.json").read_text())
+    assert (report["n_samples"], report["n_demos"]) == (1, len(first["embodiments"]))
+
+
+def test_convert_hand_instance_fields(tmp_path, hand_navitrace):
+    """One scenario, two embodiments, hand-written responses: every value of the demos is known."""
+    from rbencore_nav.cli.main import main
+
+    h = hand_navitrace
+    out = tmp_path / "conv"
+    assert main(["convert", "navitrace", "--parquet", str(h.root), "--out", str(out), "--backend", "precomputed",
+                 "--responses", str(h.responses), "--max-failed-frac", "0"]) == 0
+    demos = [Demonstration.from_dict(d) for d in read_jsonl(out / "demos.jsonl")]
+    assert [d.id for d in demos] == ["hand_000|Human", "hand_000|Bicycle"]
+    # action = GT #1 of the embodiment / (W, H) = / (100, 80): Human's first GT is the far one (x = 10 px)
+    np.testing.assert_allclose(demos[0].action, [[0.1, 0.875], [0.1, 0.125]], rtol=0, atol=1e-15)
+    np.testing.assert_allclose(demos[1].action, [[0.5, 0.875], [0.5, 0.125]], rtol=0, atol=1e-15)
+    assert demos[0].primitives == {"Terrain": "Flat Human.", "Plan": "Step 1: Go."}
+    assert demos[1].primitives == {"Terrain": "Flat Bicycle.", "Plan": "Step 1: Go."}
+    assert (demos[0].context.embodiment, demos[0].context.task) == ("Human", "Go straight")
+    report = json.loads((out / "report.json").read_text())
+    assert (report["n_samples"], report["n_demos"], report["vqa"]["n_failed"]) == (1, 2, 0)
+    per = report["vqa"]["per_primitive"]
+    assert per["Terrain"]["present"] == per["Plan"]["present"] == 2
+    assert [per[n]["missing"] for n in ("Obstacles", "Affordances", "Move", "Social", "Counterfactuals",
+                                        "Weather")] == [2] * 6

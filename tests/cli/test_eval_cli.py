@@ -100,27 +100,36 @@ def _nav_root(tmp_path):
     return make_navitrace_samples(tmp_path / "navitrace", n=2, seed=0)
 
 
-def test_navitrace_end_to_end_matches_direct_scoring(tmp_path, capsys):
-    from rbencore_nav.datasets.navitrace import iter_navitrace
-    from rbencore_nav.metrics.io import load_navitrace_predictions
-    from rbencore_nav.metrics.navitrace import score_trace, to_pixels
-
-    files = _nav_root(tmp_path)
-    pred = files.preds["straight_forward"]
-    rc = main(["eval", "--metric", "navitrace", "--metric", "navitrace-strict", "--nav-pred", str(pred),
-               "--nav-gt", str(files.root), "--out", str(tmp_path / "out")])
+def test_navitrace_end_to_end_hand_scored(hand_navitrace, tmp_path, capsys):
+    """One scenario scored by hand (derivation in conftest ``_hand_costs``): both presets, trace and text rows."""
+    h = hand_navitrace
+    rc = main(["eval", "--metric", "navitrace", "--metric", "navitrace-strict", "--nav-pred", f"m={h.pred}",
+               "--nav-pred", f"txt={h.text_pred}", "--nav-gt", str(h.root), "--out", str(tmp_path / "out")])
     out = capsys.readouterr().out
     assert rc == 0 and "Overall" in out and "embodiment: Human" in out and "valid/invalid" in out
     res = json.loads((tmp_path / "out" / "summary.json").read_text())["results"]
-    assert [r["metric"] for r in res] == ["navitrace", "navitrace-strict"]
-    assert res[0]["spec"]["parameters"]["reference_commit"] == "2a7bfcb"
-    preds = load_navitrace_predictions(pred)
-    scores = [score_trace(to_pixels(preds[(s.sample_id, e)].trace, s.width, s.height), s.gt_traces(e),
-                          s.segmentation_mask, e, "navitrace").score
-              for s in iter_navitrace(files.root) for e in s.embodiments]
-    assert res[0]["counts"]["n_samples"] == len(scores) and res[0]["counts"]["n_valid"] == len(scores)
-    assert res[0]["summary"]["overall"]["mean"] == pytest.approx(float(np.mean(scores)), abs=1e-12)
-    assert f"{np.mean(scores):.2f}" in out
+    assert [(r["metric"], r["pred_name"]) for r in res] == [("navitrace", "m"), ("navitrace", "txt"),
+                                                            ("navitrace-strict", "m"), ("navitrace-strict", "txt")]
+    human, bicycle = h.score("Human"), h.score("Bicycle")
+    assert human == pytest.approx(89.94787, abs=1e-5) and bicycle == pytest.approx(90.26698, abs=1e-5)
+    for r in res:
+        assert r["spec"]["parameters"]["reference_commit"] == "2a7bfcb"
+        assert r["counts"]["n_samples"] == 2 and r["counts"]["n_valid"] == 2 and r["counts"]["n_scenarios"] == 1
+        s = r["summary"]
+        assert s["overall"]["mean"] == pytest.approx((human + bicycle) / 2, abs=1e-9)
+        assert s["per_embodiment"]["Human"]["mean"] == pytest.approx(human, abs=1e-9)
+        assert s["per_embodiment"]["Bicycle"]["mean"] == pytest.approx(bicycle, abs=1e-9)
+        assert s["per_category"]["Accessibility"]["mean"] == pytest.approx((human + bicycle) / 2, abs=1e-9)
+        with open(tmp_path / "out" / r["per_sample_csv"], newline="") as fh:
+            rows = {row["embodiment"]: row for row in csv.DictReader(fh)}
+        hu = rows["Human"]
+        assert (float(hu["dtw"]), float(hu["fde"])) == (pytest.approx(120.0, abs=1e-9), pytest.approx(40.0, abs=1e-9))
+        assert float(hu["penalty"]) == pytest.approx(10240 / 62, abs=1e-9) and hu["best_gt"] == "1"
+        assert float(hu["cost"]) == pytest.approx(h.costs["Human"], abs=1e-9)
+        assert h.costs["Human"] < h.costs["Human_far"]  # so GT #1 (the near one) is the minimum
+        assert float(rows["Bicycle"]["penalty"]) == pytest.approx(9600 / 62, abs=1e-9)
+        assert float(rows["Bicycle"]["cost"]) == pytest.approx(h.costs["Bicycle"], abs=1e-9)
+    assert f"{(human + bicycle) / 2:.2f}" in out
 
 
 def test_navitrace_same_flags_and_missing_rows(tmp_path, capsys):
@@ -146,7 +155,7 @@ def test_bundled_layout_without_arguments(tmp_path, capsys):
     out = capsys.readouterr().out
     for title in ("uniad (metric v1)", "stp3 (metric v1)", "navitrace (metric v1"):
         assert title in out
-    assert out.count("straight_forward") >= 1 and "shift" in out
+    assert out.count("straight_forward") == 1 and "shift" in out
 
 
 def test_list_metrics(capsys):
@@ -181,15 +190,18 @@ def test_sample_ids_restrict_navitrace_rows(tmp_path, capsys):
 
     files = make_navitrace_samples(tmp_path / "nav", n=3, seed=0)
     root = tmp_path / "nav"
-    pred = sorted((root / "preds").glob("noisy_gt.jsonl"))[0]
-    ids = sorted({json.loads(x)["sample_id"] for x in pred.read_text().splitlines()})
+    pred = files.preds["noisy_gt"]
+    rows = [json.loads(x) for x in pred.read_text().splitlines()]
+    ids = sorted({r["sample_id"] for r in rows})
+    assert len(ids) == 3
     out = tmp_path / "res"
     rc = main(["eval", "--metric", "navitrace", "--nav-pred", str(pred), "--nav-gt", str(root),
                "--sample-ids", ids[0], "--out", str(out)])
-    assert rc == 0 and files is not None
+    assert rc == 0
     rep = json.loads((out / "summary.json").read_text())["results"][0]
-    n_rows = sum(1 for x in pred.read_text().splitlines() if json.loads(x)["sample_id"] == ids[0])
-    assert rep["counts"]["n_samples"] == n_rows and rep["counts"]["n_extra"] > 0
+    n_rows = sum(1 for r in rows if r["sample_id"] == ids[0])
+    assert rep["counts"]["n_scenarios"] == 1
+    assert rep["counts"]["n_samples"] == n_rows and rep["counts"]["n_extra"] == len(rows) - n_rows
     (tmp_path / "ids.txt").write_text(f"{ids[0]}\n{ids[1]}\n")
     assert main(["eval", "--metric", "navitrace", "--nav-pred", str(pred), "--nav-gt", str(root),
                  "--sample-ids", str(tmp_path / "ids.txt")]) == 0

@@ -1,53 +1,133 @@
-"""``rbencore-nav plot`` writes PNGs (BEV per token / grid, NaviTrace overlays)."""
+"""``rbencore-nav plot`` end to end: PNG pixel sizes, titles, legends, collision marks and scores as drawn.
+
+Each figure is inspected just before ``plot`` writes and closes it (a spy on ``plot_cmd._save``); the PNG on
+disk is read back with PIL. Sizes: BEV figures are 5 x 5 in at 100 dpi (500 x 500 px, ``viz.style``); NaviTrace
+overlays are 8 in wide at 100 dpi and ``8 * H / W + 0.4`` in high (the image's aspect plus a title strip).
+"""
 
 from __future__ import annotations
 
 import json
 
 import numpy as np
+import pytest
+from matplotlib.colors import to_rgb
 from PIL import Image
 
 from rbencore_nav.cli.main import main
 from rbencore_nav.metrics.io import save_planning_bundle
 
+COLLISION_RGB = to_rgb("#d50000")  # viz.style.COLLISION_COLOR
+
+
+@pytest.fixture
+def figures(monkeypatch: pytest.MonkeyPatch) -> list[dict]:
+    """What each saved figure shows: per axes its title, legend texts, collision-mark offsets, lines, images."""
+    from rbencore_nav.cli import plot_cmd
+
+    seen: list[dict] = []
+    save = plot_cmd._save
+
+    def spy(fig, path):
+        axes = []
+        for ax in fig.axes:
+            if not ax.get_visible():
+                continue
+            legend = ax.get_legend()
+            marks = [c.get_offsets().tolist() for c in ax.collections
+                     if len(c.get_offsets()) and np.allclose(c.get_facecolor()[0][:3], COLLISION_RGB)]
+            axes.append({"title": ax.get_title(), "legend": [t.get_text() for t in legend.get_texts()] if legend
+                         else [], "marks": marks, "lines": {ln.get_label(): ln.get_xydata().tolist()
+                                                             for ln in ax.get_lines()},
+                         "images": [im.get_array() for im in ax.get_images()]})
+        seen.append({"name": path.name, "axes": axes})
+        return save(fig, path)
+
+    monkeypatch.setattr(plot_cmd, "_save", spy)
+    return seen
+
+
+def _png_size(path) -> tuple[int, int]:
+    with Image.open(path) as im:
+        return im.size
+
 
 def _bundle(tmp_path):
+    """Three tokens; a box on rows 110..113, cols 96..103 (x in [-2, 2), y in [5, 7) m) in every frame.
+
+    GT: x = 10 m, y = 1..6 m (footprint cols trunc(98..101 + 20) = 118..121: clear of the box).
+    Prediction m: x = 0, y = 1..6 m. Its footprint rows trunc(97..104 + 2y) are 99..106, 101..108, 103..110,
+    105..112, 107..114, 109..116 and cols 98..101: it first reaches row 110 at y = 3, so steps 2, 3, 4, 5 collide
+    (counted: the GT is clear) -> red marks at (0, 3), (0, 4), (0, 5), (0, 6).
+    """
     occ = np.zeros((3, 6, 200, 200), np.uint8)
     occ[:, :, 110:114, 96:104] = 1
-    traj = np.cumsum(np.tile([[0.0, 1.0]], (3, 6, 1)), axis=1)
-    save_planning_bundle(tmp_path / "gt", ["t0", "t1", "t2"], traj, np.ones((3, 6, 2), np.uint8), occ)
-    (tmp_path / "p.json").write_text(json.dumps({f"t{i}": (traj[i] + [2.0, 0.0]).tolist() for i in range(3)}))
+    steps = np.arange(1, 7, dtype=float)
+    gt = np.tile(np.stack([np.full(6, 10.0), steps], axis=1), (3, 1, 1))
+    save_planning_bundle(tmp_path / "gt", ["t0", "t1", "t2"], gt, np.ones((3, 6, 2), np.uint8), occ)
+    pred = np.stack([np.zeros(6), steps], axis=1)
+    (tmp_path / "p.json").write_text(json.dumps({f"t{i}": pred.tolist() for i in range(3)}))
     return tmp_path / "gt"
 
 
-def test_plot_bev_per_token_and_grid(tmp_path, capsys):
+def test_plot_bev_per_token_and_grid(tmp_path, capsys, figures):
     gt = _bundle(tmp_path)
     rc = main(["plot", "bev", "--gt", str(gt), "--pred", f"m={tmp_path / 'p.json'}", "--first", "2",
                "--out", str(tmp_path / "out")])
     assert rc == 0
-    pngs = sorted(p.name for p in (tmp_path / "out").glob("*.png"))
-    assert pngs == ["t0.png", "t1.png"]
-    with Image.open(tmp_path / "out" / "t0.png") as im:
-        assert im.size[0] > 100 and im.size[1] > 100
-    assert main(["plot", "bev", "--gt", str(gt), "--pred", f"m={tmp_path / 'p.json'}", "--tokens", "t2",
+    assert sorted(p.name for p in (tmp_path / "out").glob("*.png")) == ["t0.png", "t1.png"]
+    assert [f["name"] for f in figures] == ["t0.png", "t1.png"]
+    for fig, token in zip(figures, ("t0", "t1"), strict=True):
+        assert _png_size(tmp_path / "out" / f"{token}.png") == (500, 500)
+        (ax,) = fig["axes"]
+        assert ax["title"] == token and ax["legend"] == ["GT", "m"]
+        assert ax["marks"] == [[[0.0, 3.0], [0.0, 4.0], [0.0, 5.0], [0.0, 6.0]]]
+        assert ax["lines"]["m"] == [[0.0, 0.0]] + [[0.0, y] for y in range(1, 7)]  # drawn from the origin
+    assert capsys.readouterr().out.count("wrote ") == 2
+    figures.clear()
+    assert main(["plot", "bev", "--gt", str(gt), "--pred", f"m={tmp_path / 'p.json'}", "--tokens", "t2", "t0",
                  "--grid", "--out", str(tmp_path / "grid")]) == 0
-    assert (tmp_path / "grid" / "bev_grid.png").exists()
+    assert _png_size(tmp_path / "grid" / "bev_grid.png") == (1500, 500)  # 3 columns x 1 row of 500 px panels
+    (fig,) = figures
+    assert [a["title"] for a in fig["axes"]] == ["t2", "t0"]  # the unused third panel is hidden
+    assert all(a["marks"] == [[[0.0, 3.0], [0.0, 4.0], [0.0, 5.0], [0.0, 6.0]]] for a in fig["axes"])
     assert main(["plot", "bev", "--gt", str(gt), "--tokens", "nope", "--out", str(tmp_path / "x")]) == 2
-    assert "tokens not in the GT" in capsys.readouterr().err
+    assert "tokens not in the GT: ['nope']" in capsys.readouterr().err
 
 
-def test_plot_navitrace(tmp_path, capsys):
-    from rbencore_nav.datasets.samples_navitrace import make_navitrace_samples
+def test_plot_bev_without_collisions_has_no_marks(tmp_path, figures):
+    gt = _bundle(tmp_path)
+    (tmp_path / "replay.json").write_text(json.dumps({f"t{i}": [[10.0, y] for y in range(1, 7)] for i in range(3)}))
+    assert main(["plot", "bev", "--gt", str(gt), "--pred", f"replay={tmp_path / 'replay.json'}", "--tokens", "t1",
+                 "--out", str(tmp_path / "out")]) == 0
+    (ax,) = figures[0]["axes"]
+    assert ax["legend"] == ["GT", "replay"] and ax["marks"] == []
 
-    files = make_navitrace_samples(tmp_path / "nav", n=2, seed=1)
-    rc = main(["plot", "navitrace", "--gt", str(files.root), "--pred", f"sf={files.preds['straight_forward']}",
-               "--pred", f"txt={files.preds['noisy_gt_text']}", "--first", "1", "--penalty-mask",
-               "--out", str(tmp_path / "out")])
+
+def test_plot_navitrace_hand_scored(hand_navitrace, tmp_path, capsys, figures):
+    h = hand_navitrace
+    rc = main(["plot", "navitrace", "--gt", str(h.root), "--pred", f"m={h.pred}", "--pred", f"txt={h.text_pred}",
+               "--penalty-mask", "--out", str(tmp_path / "out")])
     assert rc == 0
-    pngs = sorted((tmp_path / "out").glob("*.png"))
-    assert pngs and all(p.name.startswith(pngs[0].name.split("_")[0]) for p in pngs)
-    with Image.open(pngs[0]) as im:
-        assert im.size[0] > 100
-    assert main(["plot", "navitrace", "--gt", str(files.root), "--samples", "missing-id",
+    assert sorted(p.name for p in (tmp_path / "out").glob("*.png")) == ["hand_000_Bicycle.png", "hand_000_Human.png"]
+    by_name = {f["name"]: f["axes"][0] for f in figures}
+    for emb, legend in (("Human", ["GT 0", "GT 1", "m", "txt"]), ("Bicycle", ["GT", "m", "txt"])):
+        # 100 x 80 image: 8 in x 100 dpi = 800 px wide, (8 * 80 / 100 + 0.4) in x 100 dpi = 680 px high
+        assert _png_size(tmp_path / "out" / f"hand_000_{emb}.png") == (800, 680)
+        ax = by_name[f"hand_000_{emb}.png"]
+        score = f"{h.score(emb):.2f}"  # Human 89.95, Bicycle 90.27 (conftest: derived by hand)
+        assert ax["title"] == f"hand_000 / {emb}  |  m: {score}  |  txt: {score}"
+        assert ax["legend"] == legend
+        assert ax["lines"]["m"] == ax["lines"]["txt"] == [[90.0, 70.0], [90.0, 40.0], [90.0, 10.0]]
+    # Human's penalty mask of GT #1 (x = 10): Road (rows 40..79) pays 0.8 x 400 = 320 beyond 35 px, the
+    # Sidewalk (rows 0..39) costs a Human 0, so only Road pixels are shaded and all at 320.
+    image, mask = by_name["hand_000_Human.png"]["images"]
+    shaded = ~np.ma.getmaskarray(mask)
+    assert image.shape == (80, 100, 3) and not shaded[:40].any()
+    assert set(np.unique(mask.compressed()).tolist()) == {320.0}
+    # distance from the GT raster (column 10, rows 10..70) is > 35 px on row 40 from column 46 on
+    assert shaded[40].tolist() == [False] * 46 + [True] * 54
+    assert capsys.readouterr().out.count("wrote ") == 2
+    assert main(["plot", "navitrace", "--gt", str(h.root), "--samples", "missing-id",
                  "--out", str(tmp_path / "o2")]) == 2
-    assert "samples not found" in capsys.readouterr().err
+    assert f"samples not found in {h.root}: ['missing-id']" in capsys.readouterr().err
