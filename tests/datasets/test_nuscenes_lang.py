@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -19,6 +21,8 @@ from rbencore_nav.datasets.records import DRIVING_PRIMITIVES, Demonstration, Rea
 from rbencore_nav.datasets.samples_nuscenes import PAPER_EXAMPLE_TOKEN, make_nuscenes_samples
 from rbencore_nav.encore.sequences import render
 from rbencore_nav.metrics.io import load_planning_gt
+
+SHIPPED = Path(__file__).resolve().parents[2] / "rbencore_nav" / "data" / "samples" / "nuscenes"
 
 PLAN = "Planned Trajectory:\n[(0.05,4.55), (0.09,9.14), (0.12,12.84), (0.19,17.51), (0.22,22.14), (0.25,26.60)]"
 EGO = ("*****Ego-States:*****\nCurrent State:\n - Velocity (vx,vy): (-0.01,0.92)\n"
@@ -95,6 +99,8 @@ def test_context_never_contains_mission_goal(samples, converted, tmp_path):
 
 
 def test_eval_bundle_matches_reference_layout_files(samples, converted):
+    """Converter output == generator output. Both call ``boxes_occupancy``, so this checks the layouts (7 frames,
+    row flip, token order), not the rasteriser: see test_shipped_occupancy_matches_hand_rasterised_boxes."""
     report, demos, out = converted
     bundle = load_planning_gt(out / "eval_bundle")
     ref = load_planning_gt(samples.metrics, allow_pickle=True)
@@ -241,14 +247,126 @@ def test_boxes_occupancy_current_frame_and_errors():
     car = {"name": "vehicle.car", "x": 0.0, "y": 10.0, "w": 2.0, "l": 4.0, "yaw": np.pi / 2}
     ped = {"name": "human.pedestrian.adult", "x": 5.0, "y": 5.0, "w": 0.7, "l": 0.7, "yaw": 0.0}
     frames = [[car, ped]] + [[car]] * 4 + [None, None]
+    # car: x -1..1, y 8..12 -> vertices round((c + 50) / 0.5): cols 98..102, rows 116..124 (45 cells);
+    # pedestrian: x, y 4.65..5.35 -> round(109.3) = 109 .. round(110.7) = 111: rows, cols 109..111 (9 cells)
+    car_cells = _rect(range(116, 125), range(98, 103))
+    ped_cells = _rect(range(109, 112), range(109, 112))
     occ, occ3 = boxes_occupancy(frames, "t")
-    assert occ.shape == (6, 200, 200) and (occ[4:] == 255).all() and occ[0].sum() == occ3[0].sum() > 0
+    assert occ.shape == (6, 200, 200) and (occ[4:] == 255).all() and (occ3[4:] == 255).all()
+    for t in range(4):  # future frames 1..4 hold the car only
+        assert _cells(occ[t]) == _cells(occ3[t]) == car_cells
     now, now3 = boxes_occupancy(frames, "t", include_current=True)
-    assert now.shape == (7, 200, 200) and now3[0].sum() > now[0].sum()  # the pedestrian is in stp3 only
+    assert now.shape == (7, 200, 200) and np.array_equal(now[1:], occ) and np.array_equal(now3[1:], occ3)
+    assert _cells(now[0]) == car_cells and _cells(now3[0]) == car_cells | ped_cells  # the pedestrian: stp3 only
     with pytest.raises(ValueError, match="record 't': field 'gt_boxes' must hold 7 frames"):
         boxes_occupancy(frames[:6], "t")
     with pytest.raises(ValueError, match="frame 2"):
         boxes_occupancy(frames[:2] + [[{"x": 1}]] + frames[3:], "t")
+
+
+def _rect(rows: range, cols: range) -> set[tuple[int, int]]:
+    return {(r, c) for r in rows for c in cols}
+
+
+def _cells(frame: np.ndarray) -> set[tuple[int, int]]:
+    assert set(np.unique(frame).tolist()) <= {0, 1}
+    return set(map(tuple, np.argwhere(frame == 1).tolist()))
+
+
+def _vertex(c: float) -> int:
+    """round((c + 50) / 0.5), half to even; refuses a value within 1e-3 of a half (ambiguous under a tiny yaw
+    perturbation)."""
+    v = (c + 50.0) / 0.5
+    assert abs(v - math.floor(v) - 0.5) > 1e-3, c
+    return int(np.round(v))
+
+
+def _hand_vehicle_cells(boxes: list[dict]) -> set[tuple[int, int]]:
+    """Cells of the vehicle boxes of one frame by hand, for boxes driving along +-y (yaw = +-pi/2).
+
+    Grid (UniAD occflow, ``planning-metrics`` §1-2): x, y in [-50, 50) m, 0.5 m cells, ``[row = y, col = x]``.
+    Heading +-y puts the width across (x) and the length along (y); corner c -> vertex round((c + 50) / 0.5);
+    the polygon on integer vertices of an axis-aligned box is the inclusive vertex range, clipped to 0..199.
+    """
+    cells: set[tuple[int, int]] = set()
+    for b in boxes:
+        if not b["name"].startswith("vehicle."):
+            continue
+        assert abs(abs(b["yaw"]) - math.pi / 2) < 1e-4, b
+        c0, c1 = _vertex(b["x"] - b["w"] / 2), _vertex(b["x"] + b["w"] / 2)
+        r0, r1 = _vertex(b["y"] - b["l"] / 2), _vertex(b["y"] + b["l"] / 2)
+        cells |= _rect(range(max(r0, 0), min(r1, 199) + 1), range(max(c0, 0), min(c1, 199) + 1))
+    return cells
+
+
+def _near_pedestrians(boxes: list[dict]) -> set[tuple[int, int]]:
+    """Cells within half a diagonal (+ one cell) of a pedestrian centre: where its rotated box may fill."""
+    cells: set[tuple[int, int]] = set()
+    for b in boxes:
+        if b["name"].startswith("human."):
+            reach = math.hypot(b["w"], b["l"]) / 2 + 0.5
+            cols = range(math.floor((b["x"] - reach + 50) / 0.5), math.ceil((b["x"] + reach + 50) / 0.5) + 1)
+            rows = range(math.floor((b["y"] - reach + 50) / 0.5), math.ceil((b["y"] + reach + 50) / 0.5) + 1)
+            cells |= _rect(rows, cols)
+    return cells
+
+
+def test_shipped_occupancy_matches_hand_rasterised_boxes():
+    """The bundled GT occupancy (npz bundle and reference-layout pickles) against boxes rasterised by hand from
+    ``gt_boxes`` of the shipped annotations, so a bug shared by the converter and the sample generator (both
+    call ``boxes_occupancy``) is caught."""
+    import pickle
+
+    recs = json.loads((SHIPPED / "data_samples_val.json").read_text())
+    with np.load(SHIPPED / "eval_bundle" / "planning_gt.npz") as z:
+        tokens, occ, occ3 = z["tokens"].tolist(), z["occ"], z["occ_stp3"]
+    with open(SHIPPED / "metrics" / "uniad_gt_seg.pkl", "rb") as fh:
+        uniad = pickle.load(fh)  # our own shipped file
+    with open(SHIPPED / "metrics" / "stp3_gt_seg.pkl", "rb") as fh:
+        stp3 = pickle.load(fh)
+    assert tokens == [r["token"] for r in recs] == list(uniad) == list(stp3)
+    n_cells = n_ped = 0
+    for i, r in enumerate(recs):
+        for k, boxes in enumerate(r["gt_boxes"]):  # frame 0 = now (pickles only), 1..6 = the future steps
+            hand = _hand_vehicle_cells(boxes)
+            assert _cells(uniad[r["token"]][0, k]) == hand, (r["token"], k)
+            flipped = _cells(stp3[r["token"]][0, k, ::-1, :])  # stored row-flipped, as Agent-Driver's file
+            assert hand <= flipped and flipped - hand <= _near_pedestrians(boxes), (r["token"], k)
+            if k:
+                assert _cells(occ[i, k - 1]) == hand and _cells(occ3[i, k - 1]) == flipped
+            n_cells += len(hand)
+            n_ped += len(flipped - hand)
+    assert n_cells > 1000 and n_ped > 0  # the check covered boxes of both class sets
+
+
+def test_reference_layout_writer_on_a_hand_placed_box(tmp_path):
+    """The generator's reference-layout pickles (``metrics/``) on one hand-placed car and pedestrian."""
+    import pickle
+
+    from rbencore_nav.datasets.samples_nuscenes import _write_metrics
+
+    # car heading +y, 2 x 4 m at (-5.1, 12.3 + k): x -6.1 / -4.1 -> cols round(87.8) 88 .. round(91.8) 92,
+    # y 10.3 + k / 14.3 + k -> rows round(120.6 + 2k) = 121 + 2k .. 129 + 2k;
+    # pedestrian 1.5 x 1.5 m at (3, 20): x 2.25 / 3.75 -> cols round(104.5) = 104 .. round(107.5) = 108,
+    # y 19.25 / 20.75 -> rows 138 .. 142 (half to even)
+    frames = [[{"name": "vehicle.car", "x": -5.1, "y": 12.3 + k, "w": 2.0, "l": 4.0, "yaw": math.pi / 2},
+               {"name": "human.pedestrian.adult", "x": 3.0, "y": 20.0, "w": 1.5, "l": 1.5, "yaw": 0.0}]
+              for k in range(7)]
+    fut = [[0.0, 0.0]] + [[0.0, 2.0 * t] for t in range(1, 7)]
+    _write_metrics(tmp_path, [{"token": "tok", "ego_fut_traj": fut, "ego_fut_mask": [1] * 6, "gt_boxes": frames}])
+    files = {}
+    for name in ("gt_traj", "gt_traj_mask", "uniad_gt_seg", "stp3_gt_seg"):
+        with open(tmp_path / f"{name}.pkl", "rb") as fh:
+            files[name] = pickle.load(fh)
+    np.testing.assert_array_equal(files["gt_traj"]["tok"], np.array([fut[1:]]))
+    np.testing.assert_array_equal(files["gt_traj_mask"]["tok"], np.ones((1, 6, 2)))
+    seg, seg3 = files["uniad_gt_seg"]["tok"], files["stp3_gt_seg"]["tok"]
+    assert seg.shape == seg3.shape == (1, 7, 200, 200) and seg.dtype == seg3.dtype == np.uint8
+    ped = _rect(range(138, 143), range(104, 109))
+    for k in range(7):
+        car = _rect(range(121 + 2 * k, 130 + 2 * k), range(88, 93))
+        assert _cells(seg[0, k]) == car
+        assert _cells(seg3[0, k]) == {(199 - r, c) for r, c in car | ped}  # rows stored flipped
 
 
 def test_generator_is_deterministic(tmp_path):

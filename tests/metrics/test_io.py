@@ -144,7 +144,7 @@ def test_predictions_json_pickle_jsonl(tmp_path):
     np.testing.assert_array_equal(p.trajectories["tok1"], traj[1])
     with open(tmp_path / "p.pkl", "wb") as fh:
         pickle.dump({f"{t}_trajectory": traj[i][None] for i, t in enumerate(tokens)}, fh)
-    with pytest.raises(PermissionError):
+    with pytest.raises(PermissionError, match=r"p\.pkl is a pickle; unpickling can execute arbitrary code"):
         load_planning_predictions(tmp_path / "p.pkl")
     p = load_planning_predictions(tmp_path / "p.pkl", allow_pickle=True)
     assert set(p.trajectories) == set(tokens) and "_trajectory" in p.notes[0]

@@ -81,6 +81,100 @@ def test_class_values_table() -> None:
         nt.class_values("human")
 
 
+# The published NaviTrace penalty table, typed here value by value: leggedrobotics/navitrace_evaluation
+# src/category_penalty.tsv at commit 2a7bfcb (class names joined through src/mask2former_config.json id2label),
+# printed as Table IV (App. B) of Windecker et al., "NaviTrace", arXiv 2510.26909 v3. Raw values; the scorer
+# multiplies them by 0.8 ("Adjust scale"). (id, class, Human, Legged Robot, Wheeled Robot, Bicycle)
+PUBLISHED_PENALTIES = (
+    (0, 'Bird', 0, 0, 0, 0),
+    (1, 'Ground Animal', 200, 200, 300, 600),
+    (2, 'Curb', 200, 200, 300, 300),
+    (3, 'Fence', 600, 600, 600, 600),
+    (4, 'Guard Rail', 600, 600, 600, 600),
+    (5, 'Barrier', 800, 800, 800, 800),
+    (6, 'Wall', 1000, 1000, 1000, 1000),
+    (7, 'Bike Lane', 500, 500, 500, 0),
+    (8, 'Crosswalk - Plain', 0, 0, 0, 0),
+    (9, 'Curb Cut', 0, 0, 0, 0),
+    (10, 'Parking', 400, 400, 400, 400),
+    (11, 'Pedestrian Area', 0, 0, 0, 0),
+    (12, 'Rail Track', 400, 400, 600, 600),
+    (13, 'Road', 400, 400, 400, 0),
+    (14, 'Service Lane', 400, 400, 400, 0),
+    (15, 'Sidewalk', 0, 0, 0, 400),
+    (16, 'Bridge', 0, 0, 0, 0),
+    (17, 'Building', 1000, 1000, 1000, 1000),
+    (18, 'Tunnel', 0, 0, 0, 0),
+    (19, 'Person', 200, 200, 200, 400),
+    (20, 'Bicyclist', 200, 200, 200, 200),
+    (21, 'Motorcyclist', 500, 500, 500, 500),
+    (22, 'Other Rider', 500, 500, 500, 500),
+    (23, 'Lane Marking - Crosswalk', 0, 0, 0, 0),
+    (24, 'Lane Marking - General', 0, 0, 0, 0),
+    (25, 'Mountain', 1000, 1000, 1000, 1000),
+    (26, 'Sand', 100, 100, 500, 500),
+    (27, 'Sky', 1000, 1000, 1000, 1000),
+    (28, 'Snow', 150, 150, 800, 800),
+    (29, 'Terrain', 800, 800, 800, 800),
+    (30, 'Vegetation', 800, 800, 800, 800),
+    (31, 'Water', 1000, 1000, 1000, 1000),
+    (32, 'Banner', 800, 800, 800, 800),
+    (33, 'Bench', 300, 300, 300, 300),
+    (34, 'Bike Rack', 500, 500, 500, 500),
+    (35, 'Billboard', 800, 800, 800, 800),
+    (36, 'Catch Basin', 100, 100, 200, 200),
+    (37, 'CCTV Camera', 0, 0, 0, 0),
+    (38, 'Fire Hydrant', 500, 500, 500, 500),
+    (39, 'Junction Box', 500, 500, 500, 500),
+    (40, 'Mailbox', 300, 300, 300, 300),
+    (41, 'Manhole', 0, 0, 0, 0),
+    (42, 'Phone Booth', 400, 400, 400, 400),
+    (43, 'Pothole', 300, 300, 300, 600),
+    (44, 'Street Light', 300, 300, 300, 300),
+    (45, 'Pole', 300, 300, 300, 300),
+    (46, 'Traffic Sign Frame', 300, 300, 300, 300),
+    (47, 'Utility Pole', 300, 300, 300, 300),
+    (48, 'Traffic Light', 300, 300, 300, 300),
+    (49, 'Traffic Sign (Back)', 500, 500, 500, 500),
+    (50, 'Traffic Sign (Front)', 500, 500, 500, 500),
+    (51, 'Trash Can', 400, 400, 400, 400),
+    (52, 'Bicycle', 400, 400, 400, 400),
+    (53, 'Boat', 500, 500, 500, 500),
+    (54, 'Bus', 800, 800, 800, 800),
+    (55, 'Car', 800, 800, 800, 800),
+    (56, 'Caravan', 800, 800, 800, 800),
+    (57, 'Motorcycle', 800, 800, 800, 800),
+    (58, 'On Rails', 800, 800, 800, 800),
+    (59, 'Other Vehicle', 800, 800, 800, 800),
+    (60, 'Trailer', 800, 800, 800, 800),
+    (61, 'Truck', 800, 800, 800, 800),
+    (62, 'Wheeled Slow', 800, 800, 800, 800),
+    (63, 'Car Mount', 800, 800, 800, 800),
+    (64, 'Ego Vehicle', 800, 800, 800, 800),
+)
+
+
+def test_penalty_table_equals_the_published_table_value_by_value() -> None:
+    """Our data file, the fast scorer's class values and the test oracle's lookup, each against the literal
+    published table above (so a wrong value shared by the fast code and the oracle, which read the same file,
+    is caught)."""
+    from importlib import resources
+
+    assert [row[0] for row in PUBLISHED_PENALTIES] == list(range(65))
+    data = json.loads(resources.files("rbencore_nav.metrics").joinpath("data", "navitrace_penalties.json")
+                      .read_text(encoding="utf-8"))
+    assert data["embodiments"] == list(nt.EMBODIMENTS) and data["ignore_value"] == 65
+    assert [(c["id"], c["name"], *(c["raw"][e] for e in nt.EMBODIMENTS)) for c in data["classes"]] == [
+        tuple(row) for row in PUBLISHED_PENALTIES]
+    for k, emb in enumerate(nt.EMBODIMENTS):
+        published = [0.8 * row[2 + k] for row in PUBLISHED_PENALTIES]
+        assert nt.class_values(emb).tolist() == published, emb
+        assert ref.penalty_lookup(emb) == dict(enumerate(published)), emb
+    # effective values named in the spec: 1000 -> 800, 400 -> 320, 150 -> 120
+    assert (nt.class_values("Human")[6], nt.class_values("Human")[13], nt.class_values("Human")[28]) == (
+        800.0, 320.0, 120.0)
+
+
 def test_to_pixels_truncates_and_never_clips() -> None:
     px = nt.to_pixels(np.array([[0.5, 0.95], [0.9999, 0.0], [-0.0005, 1.2], [-0.3, 0.5]]), 1441, 1081)
     assert px.dtype == np.int64
@@ -215,11 +309,11 @@ def test_reference_crashes_become_invalid_rows() -> None:
     off_gt = [[300.0, 10.0], [300.0, 90.0]]
     r = nt.score_trace([[50, 10], [50, 90]], [VERTICAL_GT, off_gt], seg, "Human")
     assert (r.valid, r.reason) == (False, "gt_off_image")
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="data must be of shape"):  # scipy's KDTree of an empty GT raster
         _ref_score([[50, 10], [50, 90]], [VERTICAL_GT, off_gt], seg, "Human")
     nan_pred = [[50.0, 10.0], [np.nan, 90.0]]
     assert nt.score_trace(nan_pred, [VERTICAL_GT], seg, "Human").reason == "non_finite"
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="cannot convert float NaN to integer"):  # int(round(nan))
         _ref_score(nan_pred, [VERTICAL_GT], seg, "Human")
     assert nt.score_trace(np.zeros((0, 2)), [VERTICAL_GT], seg, "Human").reason == "empty"
 

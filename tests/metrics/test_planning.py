@@ -319,5 +319,19 @@ def test_non_contiguous_and_other_dtypes_match_fast_path():
     base = evaluate_planning(pred, gt, mask, occ, per_sample=True).to_dict()
     for variant in (np.asfortranarray(occ), occ.astype(np.int16), occ[:, :, ::-1, :][:, :, ::-1, :]):
         assert evaluate_planning(pred, gt, mask, variant, per_sample=True).to_dict() == base
-    f32 = evaluate_planning(pred.astype(np.float32), gt.astype(np.float32), mask, occ)
+    p32, g32 = pred.astype(np.float32), gt.astype(np.float32)
+    f32 = evaluate_planning(p32, g32, mask, occ, per_sample=True)
     assert f32.n_samples == 40
+    # float32 inputs are widened to float64 (exactly), then scored as usual: L2 per sample and step by numpy,
+    # sqrt(sum over x, y of (pred - gt)^2 * mask), from the float32 values
+    p64, g64 = p32.astype(np.float64), g32.astype(np.float64)
+    l2 = np.sqrt((((p64 - g64) ** 2) * mask).sum(axis=-1))
+    np.testing.assert_allclose(f32.per_sample.l2, l2, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(f32.l2_per_step_float64, l2.mean(axis=0), rtol=0, atol=1e-12)
+    assert f32.to_dict() == evaluate_planning(p64, g64, mask, occ, per_sample=True).to_dict()
+    # float32 rounding moves a waypoint by <= 2^-24 relative: the L2 table stays within float32 precision of the
+    # float64 inputs' table; on this case no footprint edge sits within that distance of a cell boundary, so the
+    # collision counts (4 collisions in 40 samples) are those of the float64 inputs
+    for key in ("1s", "2s", "3s", "avg"):
+        assert f32.l2[key] == pytest.approx(base["l2"][key], rel=1e-5)
+    assert f32.collision_counts.tolist() == base["collision_counts"] == [1, 0, 2, 1, 0, 0]

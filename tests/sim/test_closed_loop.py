@@ -56,14 +56,18 @@ def test_history_last_point_is_previous_position_and_batches(tmp_path):
     for batch in planner.batches:
         for obs in batch:
             by_ep.setdefault(obs.episode, []).append(obs)
+    # every episode is planned once per 0.5 s until it ends: 4 plans (t = 0, 0.5, 1, 1.5) unless it crashed
+    episodes = report.to_dict()["episodes"]
+    assert sorted(by_ep) == [0, 1] and [len(by_ep[e]) for e in (0, 1)] == [ep["n_plans"] for ep in episodes]
+    assert all(ep["n_plans"] == 4 for ep in episodes if not ep["crashed"]) and not episodes[0]["crashed"]
     for seq in by_ep.values():
         for prev, obs in zip(seq[:-1], seq[1:], strict=True):
             expect = world_to_ego(prev.position, obs.position, obs.road_heading)
             np.testing.assert_allclose(obs.history[-1], expect, atol=1e-9)
             assert np.linalg.norm(obs.history[-1]) > 1.0  # not "now"
-        if len(seq) > 2:
-            np.testing.assert_allclose(seq[2].history[-2],
-                                       world_to_ego(seq[0].position, seq[2].position, seq[2].road_heading), atol=1e-9)
+    seq = by_ep[0]  # 4 plans: the second-to-last history point of the third plan is the first plan's position
+    np.testing.assert_allclose(seq[2].history[-2], world_to_ego(seq[0].position, seq[2].position, seq[2].road_heading),
+                               atol=1e-9)
 
 
 def test_expert_crashes_far_less_than_constant_velocity():

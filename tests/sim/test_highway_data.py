@@ -112,9 +112,11 @@ def test_byte_identical_for_1_and_2_workers(runs):
     d1, d2 = _digest(base / "w1"), _digest(base / "w2")
     assert len(d1) == 3 + 18 and d1 == d2
     assert reports[1].label_distribution == reports[2].label_distribution
-    if reports[1].bundle is not None:
-        z1 = np.load(Path(reports[1].bundle) / "planning_gt.npz")
-        z2 = np.load(Path(reports[2].bundle) / "planning_gt.npz")
+    # 3 episodes at --val-fraction 0.2: round(0.6) = 1 held-out episode, so both runs write an eval bundle
+    assert reports[1].n_val == reports[2].n_val == 6 and reports[1].bundle and reports[2].bundle
+    with np.load(Path(reports[1].bundle) / "planning_gt.npz") as z1, \
+            np.load(Path(reports[2].bundle) / "planning_gt.npz") as z2:
+        assert z1.files == z2.files and len(z1["tokens"]) == 6
         for k in z1.files:
             np.testing.assert_array_equal(z1[k], z2[k])
 
