@@ -209,12 +209,15 @@ class _TrainingMixin:
         return report
 
     def _save_after_training(self, trainer: Any, adapter_dir: Path) -> Path:
-        """Save on rank 0; under FSDP gather a full state dict first (a collective call on every rank)."""
+        """Save on rank 0. Under FSDP every rank calls peft's ``save_pretrained``: it gathers only the sharded adapter
+        tensors (a collective every rank must join) and rank 0 writes them. ``Trainer.save_model`` is not used there:
+        its non-writer ranks return before that gather (the writer then waits forever), and it would gather the
+        whole base model for a state dict of which only the adapter is kept."""
         if getattr(trainer, "is_fsdp_enabled", False):
-            trainer.accelerator.state.fsdp_plugin.set_state_dict_type("FULL_STATE_DICT")
-            trainer.save_model(str(adapter_dir))
+            self.model.save_pretrained(str(adapter_dir), is_main_process=trainer.is_world_process_zero())
             if trainer.is_world_process_zero():
                 self._save_meta(adapter_dir)
+            trainer.accelerator.wait_for_everyone()
         elif trainer.is_world_process_zero():
             self.save(adapter_dir)
         return adapter_dir
