@@ -7,6 +7,7 @@ Examples:
         --gt data/metrics/ --allow-pickle --out results.json
     rbencore-nav eval --metric navitrace --nav-pred model.jsonl --nav-gt navitrace/ --allow-missing
     rbencore-nav eval --metric navitrace --pred model.jsonl --gt navitrace/   # same flags, NaviTrace only
+    rbencore-nav eval --metric navitrace --nav-pred model.jsonl --nav-gt navitrace/ --sample-ids runs/nt/split.json
     rbencore-nav eval --list-metrics
 
 Inputs:
@@ -71,8 +72,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--nav-gt", type=Path, default=None, help="NaviTrace parquet folder or file")
     parser.add_argument("--split", default="validation", help="NaviTrace split (default: validation)")
     parser.add_argument("--sample-ids", default=None, metavar="IDS_OR_FILE",
-                        help="score only these NaviTrace scenarios: comma-separated ids, or a file with one id per "
-                             "line (e.g. a held-out subset); predictions for other scenarios count as n_extra")
+                        help="score only these NaviTrace scenarios: a split.json from `convert navitrace --holdout` "
+                             "(its test side; SPLIT.json:train for the train side), a file with one id per line, or "
+                             "comma-separated ids; predictions for other scenarios count as n_extra")
     parser.add_argument("--out", type=Path, default=None, metavar="DIR_OR_FILE.json",
                         help="write summary.json, summary.csv, summary.md + per-sample CSVs (see Outputs)")
     parser.add_argument("--allow-pickle", action="store_true",
@@ -141,15 +143,16 @@ def resolve_inputs(args: argparse.Namespace) -> dict[str, Any]:
 
 
 def parse_sample_ids(value: str | None) -> list[str] | None:
-    """``--sample-ids``: a file with one id per line, or a comma-separated list (None when not given)."""
+    """``--sample-ids``: a ``split.json`` (its test side; ``split.json:train`` for the other), a file with one id
+    per line, or a comma-separated list (None when not given)."""
+    from rbencore_nav.datasets.navitrace_split import parse_id_list
+
     if value is None:
         return None
-    path = Path(value)
-    items = path.read_text(encoding="utf-8").splitlines() if path.is_file() else value.split(",")
-    ids = [x.strip() for x in items if x.strip()]
-    if not ids:
-        raise ValueError(f"--sample-ids {value!r}: no ids")
-    return ids
+    try:
+        return parse_id_list(value)
+    except ValueError as exc:
+        raise ValueError(f"--sample-ids {exc}") from None
 
 
 def check_out(out: Path | None) -> None:

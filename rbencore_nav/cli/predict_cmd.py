@@ -4,6 +4,8 @@ Examples:
     rbencore-nav predict --run-dir runs/boot --demos runs/data_cache/data/highway/val.jsonl --out runs/boot/pred
     rbencore-nav predict --run-dir runs/boot --demos val.jsonl --out pred_forced --mode forced
     rbencore-nav eval --metric uniad --metric stp3 --pred runs/boot/pred/predictions.json --gt <eval bundle>
+    rbencore-nav predict --run-dir runs/nt/bootstrap --demos runs/navitrace/demos.jsonl \\
+        --sample-ids runs/navitrace/split.json --out runs/nt/pred     # NaviTrace: the held-out scenes only
 
 Writes ``predictions.json`` (driving, eval input) or ``predictions.jsonl`` (NaviTrace), ``per_sample.jsonl``
 (text, generated tokens, latency, parse failure) and ``predict.json``.
@@ -27,6 +29,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--max-new-tokens", type=int, default=None)
     p.add_argument("--batch-size", type=int, default=16)
     p.add_argument("--limit", type=int, default=0, help="predict only the first N demonstrations")
+    p.add_argument("--sample-ids", default=None, metavar="IDS_OR_FILE",
+                   help="navigation: predict only demonstrations of these samples (meta.sample_id): a split.json "
+                        "(its test side; SPLIT.json:train for the other), a file with one id per line, or a,b,c")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -34,6 +39,13 @@ def run(args: argparse.Namespace) -> int:
     from rbencore_nav.engine.predict import predict_run
 
     demos = load_demos_jsonl(args.demos)
+    if args.sample_ids:
+        from rbencore_nav.datasets.navitrace_split import parse_id_list
+
+        wanted = set(parse_id_list(args.sample_ids))
+        demos = [d for d in demos if d.meta.get("sample_id") in wanted]
+        if not demos:
+            raise ValueError(f"--sample-ids {args.sample_ids}: no demonstration of {args.demos} belongs to them")
     if args.limit:
         demos = demos[: args.limit]
     summary = predict_run(args.run_dir, demos, args.out, mode=args.mode, max_new_tokens=args.max_new_tokens,

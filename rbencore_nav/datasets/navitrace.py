@@ -28,6 +28,7 @@ from typing import Any
 
 import numpy as np
 
+from rbencore_nav.datasets.navitrace_split import scene_id
 from rbencore_nav.datasets.records import Context, Demonstration
 from rbencore_nav.metrics.navitrace import EMBODIMENTS  # the scorer's embodiment names (one definition)
 
@@ -376,15 +377,33 @@ def _writing_images(samples: Iterable[NaviTraceSample], image_dir: Path) -> Iter
         yield s
 
 
+def _write_holdout(out: Path, scene_of: Mapping[str, str], holdout: float | None, seed: int, scene_key: str
+                   ) -> dict[str, Any] | None:
+    """``out/split.json`` for ``holdout`` (None: nothing written, a stale split removed); returns its summary."""
+    from rbencore_nav.datasets.navitrace_split import scene_holdout, write_split
+
+    path = out / "split.json"
+    if holdout is None:
+        path.unlink(missing_ok=True)  # never leave a split of an earlier conversion next to new demos
+        return None
+    split = scene_holdout(scene_of, holdout, seed, scene_key)
+    write_split(path, split)
+    logger.info("scene holdout %.2f (seed %d): %s", holdout, seed, split.summary())
+    return {"split_file": str(path), **split.summary()}
+
+
 def convert_navitrace(parquet: str | Path, out_dir: str | Path, backend: Any, *, split: str | None = "validation",
                       cache_dir: str | Path | None = None, limit: int | None = None,
                       primitive_types: Any = None, batch_size: int = 8,
-                      config: Mapping[str, Any] | None = None) -> ConvertResult:
+                      config: Mapping[str, Any] | None = None, holdout: float | None = None,
+                      holdout_seed: int = 0, scene_key: str = "image") -> ConvertResult:
     """NaviTrace parquet + VQA backend -> ``images/``, ``demos.jsonl``, ``vqa.jsonl``, ``report.json``.
 
     Two streaming passes over the parquet: VQA (cached in ``cache_dir``, default ``<out>/vqa_cache``), then
     images and demonstrations. The ground truth stays in the parquet; ``report.json["eval"]`` records its path
-    and split for scoring.
+    and split for scoring. Every demonstration's meta carries its ``scene_id``
+    (:func:`rbencore_nav.datasets.navitrace_split.scene_id`); with ``holdout`` a scene-grouped, seeded holdout of
+    the samples read is written to ``split.json`` (:mod:`rbencore_nav.datasets.navitrace_split`).
 
     Args:
         parquet: Dataset folder or parquet file.
@@ -396,6 +415,9 @@ def convert_navitrace(parquet: str | Path, out_dir: str | Path, backend: Any, *,
         primitive_types: xml primitives (default: ``NAVIGATION_PRIMITIVES``).
         batch_size: VQA requests per backend call.
         config: The resolved CLI config, echoed in the report.
+        holdout: Fraction of scenes held out for testing (None: no ``split.json``).
+        holdout_seed: Seed of the holdout.
+        scene_key: How scenes are identified (``"image"`` bytes or decoded ``"pixels"``).
     """
     from rbencore_nav.datasets.records import NAVIGATION_PRIMITIVES, write_jsonl
     from rbencore_nav.datasets.vqa import run_vqa
@@ -408,23 +430,26 @@ def convert_navitrace(parquet: str | Path, out_dir: str | Path, backend: Any, *,
     by_key = {(r.sample_id, r.embodiment): r for r in vqa.results}
     failed = {(s, e) for s, e, _ in vqa.failures}
     demos = []
-    n_samples = 0
+    scene_of: dict[str, str] = {}
     for s in _writing_images(_limited(parquet, split, limit), out / "images"):
-        n_samples += 1
+        scene_of[s.sample_id] = scene_id(s, scene_key)
         for d in navitrace_demos([s], vqa.primitives_by_key()):
             key = (d.meta["sample_id"], d.meta["embodiment"])
             if key in failed:
                 continue
             parse = by_key[key].parse
-            meta = {**d.meta, "vqa": {k: v for k, v in parse.to_dict().items() if k != "texts"}}
+            meta = {**d.meta, "scene_id": scene_of[s.sample_id],
+                    "vqa": {k: v for k, v in parse.to_dict().items() if k != "texts"}}
             demos.append(Demonstration(d.id, d.domain, d.context, d.action, d.primitives, meta))
+    n_samples = len(scene_of)
+    holdout_info = _write_holdout(out, scene_of, holdout, holdout_seed, scene_key)
     write_jsonl(out / "demos.jsonl", demos)
     write_jsonl(out / "vqa.jsonl", vqa.results)
     report = {"config": dict(config or {}), "env": env_block(dict(config or {})),
               "parquet": str(Path(parquet).resolve()), "split": split, "n_samples": n_samples,
               "n_demos": len(demos), "primitives": [t.to_dict() for t in types], "vqa": vqa.to_dict(),
               "eval": {"gt_parquet": str(Path(parquet).resolve()), "split": split, "limit": limit,
-                       "demo_ids": [d.id for d in demos]}}
+                       "demo_ids": [d.id for d in demos]}, "holdout": holdout_info}
     atomic_write_json(out / "report.json", report)
     logger.info("wrote %d demos from %d samples to %s (%d VQA failures)", len(demos), n_samples, out, len(failed))
     return ConvertResult(out_dir=out, n_samples=n_samples, n_demos=len(demos), n_failed=len(failed), report=report)

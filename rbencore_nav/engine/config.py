@@ -31,6 +31,9 @@ class DataConfig:
                      "precomputed VQA), or 'jsonl' (train/val paths below)")
     train: str = _f("", "train demonstrations JSONL (source 'jsonl')")
     val: str = _f("", "evaluation demonstrations JSONL (source 'jsonl')")
+    split: str = _f("", "NaviTrace scene split (split.json of `convert navitrace --holdout`; source 'jsonl'): "
+                    "data.train holds every demonstration, the split's train side trains and its test side is "
+                    "evaluated (data.val stays empty)")
     eval_gt: str = _f("", "planning eval bundle / reference GT folder, or NaviTrace parquet folder")
     primitives: list = _f([], "restrict to these primitive names (empty = all of the domain)")
     extra_primitives: list = _f([], "user primitives: list of {name, tag, style, description}")

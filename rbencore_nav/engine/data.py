@@ -171,6 +171,30 @@ def _navitrace_sample(cfg: RecipeConfig, root: Path) -> DataBundle:
     return DataBundle(train_c, val_c, _types(cfg), str(src), "navitrace-sample", samples)
 
 
+def _jsonl(cfg: RecipeConfig) -> DataBundle:
+    """User JSONL files: ``data.train`` (+ ``data.val``), or ``data.train`` divided by the scene split ``data.split``
+    (then ``eval_samples`` are the split's held-out sample ids)."""
+    if not cfg.data.train:
+        raise ValueError("config data.source 'jsonl' needs data.train (and data.val or data.split for evaluation)")
+    demos = load_demos_jsonl(cfg.data.train)
+    if not cfg.data.split:
+        val = load_demos_jsonl(cfg.data.val) if cfg.data.val else []
+        return DataBundle(_cap(demos, cfg.data.max_train), _cap(val, cfg.data.max_val), _types(cfg),
+                          cfg.data.eval_gt, "jsonl")
+    from rbencore_nav.datasets.navitrace_split import read_split, split_demos
+
+    if cfg.data.val:
+        raise ValueError(f"config data.split ({cfg.data.split}) and data.val ({cfg.data.val}) are exclusive: the "
+                         "split's test side is the evaluation set")
+    split = read_split(cfg.data.split)
+    train, val = split_demos(demos, split, cfg.data.split)
+    train_c, val_c = _cap(train, cfg.data.max_train), _cap(val, cfg.data.max_val)
+    samples = tuple(sorted({d.meta["sample_id"] for d in val_c}))
+    log.info("scene split %s: %d train / %d test demonstrations (%d test samples, %d test scenes)", cfg.data.split,
+             len(train_c), len(val_c), len(samples), len(split.scenes("test")))
+    return DataBundle(train_c, val_c, _types(cfg), cfg.data.eval_gt, "jsonl", samples)
+
+
 def prepare_data(cfg: RecipeConfig, root: str | Path) -> DataBundle:
     """Load (generating or converting first when needed) the demonstrations of ``cfg`` under ``root``."""
     root = Path(root)
@@ -184,9 +208,5 @@ def prepare_data(cfg: RecipeConfig, root: str | Path) -> DataBundle:
                              f"got {cfg.data.domain!r}")
         return _navitrace_sample(cfg, root)
     if cfg.data.source == "jsonl":
-        if not cfg.data.train:
-            raise ValueError("config data.source 'jsonl' needs data.train (and data.val for evaluation)")
-        val = load_demos_jsonl(cfg.data.val) if cfg.data.val else []
-        return DataBundle(_cap(load_demos_jsonl(cfg.data.train), cfg.data.max_train), _cap(val, cfg.data.max_val),
-                          _types(cfg), cfg.data.eval_gt, "jsonl")
+        return _jsonl(cfg)
     raise ValueError(f"config data.source must be one of {', '.join(map(repr, SOURCES))}, got {cfg.data.source!r}")

@@ -18,6 +18,12 @@ def test_paper_settings_match_the_configuration_table() -> None:
     nav = load_config(REPO / "configs" / "navitrace.yaml")
     assert (nav.warmstart.d, nav.warmstart.m, nav.refine.k, nav.refine.temperature) == (0.5, 8, 4, 0.7)
     assert "30B-A3B" in nav.model.base_path and nav.data.domain == "navigation"
+    seven = ["Terrain", "Obstacles", "Affordances", "Plan", "Move", "Social", "Counterfactuals"]
+    assert nav.data.primitives == seven and nav.data.split.endswith("split.json") and not nav.data.val  # Q5
+    q6 = load_config(REPO / "configs" / "navitrace_weather.yaml")
+    assert q6.data.primitives == [*seven, "Weather"]  # Q6: the Weather distractor added
+    assert {k: v for k, v in q6.to_dict().items() if k not in ("name", "data")} == \
+        {k: v for k, v in nav.to_dict().items() if k not in ("name", "data")}
 
 
 @pytest.mark.parametrize("name", ["tiny_highway.yaml", "tiny_highway_long.yaml", "tiny_driving.yaml", "tiny_navitrace.yaml"])
