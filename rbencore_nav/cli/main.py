@@ -8,6 +8,7 @@ Examples:
     rbencore-nav fit-scaling k_vs_collision.csv --plot fit.png
     rbencore-nav convert nuscenes --annotations data_samples_val.json --out runs/nusc_val
     rbencore-nav train --stage warmstart --config configs/tiny_driving.yaml
+    rbencore-nav check-model --config configs/nuscenes_av.yaml   # real model sizes and memory, no weights
 
 Each subcommand lives in its own module exposing ``HELP``, ``add_arguments(parser)`` and ``run(args) -> int``.
 Heavy imports (torch, transformers, highway-env) happen inside ``run`` so ``--help`` stays fast.
@@ -35,6 +36,7 @@ SUBCOMMANDS: dict[str, str] = {
     "demo": "rbencore_nav.cli.demo_cmd",
     "sim": "rbencore_nav.cli.sim_cmd",
     "ablate": "rbencore_nav.cli.ablate_cmd",
+    "check-model": "rbencore_nav.cli.check_model_cmd",
 }
 
 
