@@ -60,6 +60,7 @@ PRIMITIVE_SOURCES: dict[str, str] = {
 TEXT_FIELDS = ("ego", "perception", "commonsense", "experiences", "reasoning", "chain_of_thoughts",
                "planning_target")
 ROUND_TOL = 0.0051  # %.2f rounding of the text vs the numeric array
+DEVKIT_IMPORTS = "pyquaternion cachetools opencv-python-headless scikit-learn"  # what nuscenes-devkit 1.2.0 imports
 
 _MISSION_RE = re.compile(r"^\s*-?\s*mission\s+goal\s*:\s*(.*?)\s*$", re.IGNORECASE)
 _NOTABLE_RE = re.compile(r"^\s*-?\s*notable\s+objects\b", re.IGNORECASE)
@@ -363,8 +364,9 @@ def load_devkit(dataroot: str | Path, version: str) -> Any:
     try:
         from nuscenes.nuscenes import NuScenes
     except ImportError as exc:
-        raise ImportError("--dataroot needs nuscenes-devkit (optional extra 'nuscenes'): "
-                          "pip install --no-deps nuscenes-devkit==1.2.0 pyquaternion") from exc
+        raise ImportError(f"--dataroot needs nuscenes-devkit (optional extra 'nuscenes') and the modules it imports: "
+                          f"pip install --no-deps nuscenes-devkit==1.2.0 && pip install {DEVKIT_IMPORTS} "
+                          f"(import failed: {exc})") from exc
     return NuScenes(version=version, dataroot=str(dataroot), verbose=False)
 
 
@@ -378,7 +380,10 @@ def devkit_front_image(nusc: Any, token: str) -> str:
 
 
 def devkit_boxes(nusc: Any, token: str, n_future: int = 6) -> list[list[dict[str, Any]] | None]:
-    """The ``gt_boxes`` extension (module docstring) built from the devkit tables. UNTESTED (needs real data).
+    """The ``gt_boxes`` extension (module docstring) built from the devkit tables.
+
+    Tested on a synthetic dataroot against boxes transformed independently (tests/datasets/test_nuscenes_devkit.py);
+    never run on the real nuScenes tables here.
 
     Frames: the current keyframe and the next ``n_future`` ones via ``sample['next']`` (None past the scene end).
     Every annotation box comes from ``nusc.get_box`` in the **global** frame and is moved into the **current**
