@@ -1,0 +1,42 @@
+"""scripts/gpu_smoke.sh: its CPU --tiny mode end to end, and the refusal without a GPU (the GPU mode is not run here)."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+def _smoke(*args: str, timeout: int = 240) -> subprocess.CompletedProcess:
+    env = {**os.environ, "PYTHON": sys.executable, "OMP_NUM_THREADS": "2", "TQDM_DISABLE": "1"}
+    return subprocess.run(["bash", str(REPO / "scripts" / "gpu_smoke.sh"), *args], env=env, capture_output=True,
+                          text=True, timeout=timeout)
+
+
+@pytest.mark.slow
+def test_tiny_mode_runs_every_phase(tmp_path: Path) -> None:
+    res = _smoke("--tiny", "--json", str(tmp_path / "smoke.json"))
+    assert res.returncode == 0, res.stderr[-3000:]
+    out = json.loads((tmp_path / "smoke.json").read_text())
+    ph = out["phases"]
+    assert ph["warmstart"]["steps"] == 2 and ph["warmstart"]["tokens"] > 0 and len(ph["warmstart"]["loss"]) == 2
+    assert 0 < ph["refine"]["generated_tokens"] <= 2 * 2 * 8  # demos x K x new tokens (end token included)
+    assert 0 < ph["predict"]["generated_tokens"] <= 2 * 8 and ph["predict"]["rows"] == 2
+    assert all(ph[k]["tokens_per_s"] > 0 for k in ("warmstart", "refine", "predict"))
+    assert out["trainable"] > 0 and out["parameters"] > out["trainable"]
+    for name in ("warmstart", "refine", "predict"):
+        assert f"  {name}" in res.stdout and "tokens/s" in res.stdout and "peak GPU memory" in res.stdout
+
+
+def test_gpu_mode_refuses_without_cuda() -> None:
+    torch = pytest.importorskip("torch")
+    if torch.cuda.is_available():
+        pytest.skip("a GPU is present: the refusal path does not apply")
+    res = _smoke(timeout=120)
+    assert res.returncode == 1 and "no CUDA device (use --tiny" in res.stderr
