@@ -1,30 +1,33 @@
-# The embedded demo (`rbencore-nav demo`): highway-env expert data and the tiny random-init Qwen3-VL on CPU.
-# Sized for <= 10 minutes on 2 cores; `rbencore-nav demo --long` uses configs/tiny_highway_long.yaml.
-# Every training stage (warmstart, bootstrap, and the baselines) gets the same budget: train.max_steps optimizer
-# steps at the same batch size (no time budget, so the run is deterministic).
-# A tiny model checks the pipeline and the refinement mechanism; it does not out-drive constant velocity.
+# The embedded demo (`rbencore-nav demo`): highway-env expert data and a tiny Qwen3-VL on CPU, <= 10 minutes on 2 cores.
+# The tiny base is language-pretrained on the training demonstrations' plain texts (pretrain:, cached), standing in
+# for a pretrained VLM; every stage then starts from it with a fresh LoRA adapter. The warm start gets its own step
+# budget (warmstart.steps: it learns prior and posterior from M traces per demonstration); bootstrap and the trained
+# baselines share train.max_steps at the same batch size (no time budget, so the run is deterministic).
 name: demo_highway
 seed: 0
 data:
   domain: driving
   source: highway
-  highway_episodes: 12
-  highway_steps: 16
+  highway_episodes: 24
+  highway_steps: 20
   highway_val_fraction: 0.25
-  max_train: 96
-  max_val: 32
+  max_train: 0
+  max_val: 64
 model:
   tiny_hidden: 64
   tiny_layers: 2
+  tiny_heads: 2
   tiny_vocab: 1024
+  tiny_tag_tokens: true
   lora_r: 32
   lora_alpha: 64
-  train_embeddings: true   # the tiny base is random: LoRA alone cannot adapt its random embeddings and head
+  train_embeddings: true   # the tiny base never saw the tags: its embeddings and head train in full (never vision)
   min_pixels: 1024
   max_pixels: 4096
-warmstart: {d: 0.5, m: 4, shuffle: false}
-train: {epochs: 100, max_steps: 160, lr: 3.0e-3, batch_size: 8, time_budget_s: 0}
-refine: {k: 16, temperature: 1.0, max_new_tokens: 160}
-predict: {max_new_tokens: 448, batch_size: 16, action_forcing: true}
+pretrain: {steps: 250, batch_size: 16, lr: 3.0e-3, block_size: 256, paired_primitives: [Mission Goal, Driving Plan]}
+warmstart: {d: 0.5, m: 4, shuffle: false, steps: 850}
+train: {epochs: 100, max_steps: 350, lr: 5.0e-3, batch_size: 8, warmup_steps: 0.05, group_by_length: false, time_budget_s: 0}
+refine: {k: 16, temperature: 1.0, max_new_tokens: 192, batch_size: 32, weighting: joint, malformed: keep}
+predict: {max_new_tokens: 320, batch_size: 32, action_forcing: true}
 closed_loop: {episodes: 3, duration_s: 8}
 baselines: [noreason, all, random]

@@ -40,7 +40,7 @@ REASONING_ACTION_SEPARATOR = "\n\n"
 """Text between the reasoning and the action in a prior completion (part of the action segment)."""
 
 _INSTRUCTION = {
-    "driving": "Plan 6 ego waypoints for the next 3 s, one every 0.5 s (x right, y forward, metres, ego at (0,0)).",
+    "driving": "Plan 6 ego waypoints, one per 0.5 s (x right, y forward, metres).",
     "navigation": ("Plan the path in the first-person image for the embodiment and task, as normalised image "
                    "coordinates [[x, y], ...] ([0,0] top-left, [1,1] bottom-right), starting near [0.5, 0.95]."),
 }

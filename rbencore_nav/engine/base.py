@@ -48,17 +48,26 @@ def tag_tokens(types: Sequence[PrimitiveType]) -> list[str]:
     return out
 
 
-def domain_texts(demos: Sequence[Demonstration], types: Sequence[PrimitiveType]) -> list[str]:
+def domain_texts(demos: Sequence[Demonstration], types: Sequence[PrimitiveType], paired: Sequence[str] = ()
+                 ) -> list[str]:
     """The plain-text pretraining documents of ``demos``: each context text, task, primitive text and action
-    list on its own (no prompts, tags or headers; see :mod:`rbencore_nav.models.pretrain`)."""
+    list on its own (no prompts, tags or headers; see :mod:`rbencore_nav.models.pretrain`), plus, for each primitive
+    named in ``paired`` that describes the motion (e.g. the driving plan), its text followed by the demonstration's
+    action list: what "change lane left" looks like as a trajectory, the kind of knowledge a pretrained VLM brings
+    and a random tiny model lacks. The context is never paired with the action."""
     from rbencore_nav.encore.sequences import action_list_text
 
     names = [t.name for t in types]
+    unknown = sorted(set(paired) - set(names))
+    if unknown:
+        raise KeyError(f"config pretrain.paired_primitives: unknown primitives {unknown}; valid: {names}")
     texts: list[str] = []
     for d in demos:
+        action = action_list_text(d.action, d.domain)
         texts += [t for t in (d.context.text, d.context.task) if t]
         texts += [d.primitives[n] for n in names if d.primitives.get(n)]
-        texts.append(action_list_text(d.action, d.domain))
+        texts.append(action)
+        texts += [f"{d.primitives[n]}\n{action}" for n in paired if d.primitives.get(n)]
     return texts
 
 
@@ -114,7 +123,7 @@ def resolve_base(cfg: RecipeConfig, root: str | Path, demos: Sequence[Demonstrat
     p = cfg.pretrain
     if p.steps <= 0:
         return tiny
-    texts = domain_texts(demos, types)
+    texts = domain_texts(demos, types, p.paired_primitives)
     pspec = {"tiny": tiny.name, "steps": p.steps, "batch_size": p.batch_size, "lr": p.lr,
              "block_size": p.block_size, "seed": cfg.seed, "texts": config_hash(texts)}
 

@@ -68,6 +68,8 @@ class PretrainConfig:
     batch_size: int = _f(16, "tiny base pretraining: blocks per step")
     lr: float = _f(3e-3, "tiny base pretraining: peak learning rate")
     block_size: int = _f(256, "tiny base pretraining: tokens per block")
+    paired_primitives: list = _f([], "tiny base pretraining: primitives that describe the motion (e.g. Driving Plan), "
+                                 "each also shown followed by its demonstration's action list")
 
 
 @dataclass(frozen=True)
@@ -75,6 +77,9 @@ class WarmstartConfig:
     d: float = _f(0.5, "reasoning dropout rate (each primitive dropped with probability d)")
     m: int = _f(4, "warmstart traces per demonstration (paper: AV 32, navigation 8)")
     shuffle: bool = _f(False, "shuffle primitive order per trace (canonical order otherwise)")
+    steps: int = _f(0, "optimizer steps of the warm start (0 = train.max_steps); it trains prior AND posterior on M "
+                    "traces per demonstration, so it usually gets more steps than the single-format stages, which "
+                    "all share train.max_steps")
 
 
 @dataclass(frozen=True)

@@ -165,8 +165,9 @@ def _run_train_stage(cfg: RecipeConfig, stage: str, run_dir: Path, data: DataBun
         raise ValueError(f"stage {stage!r}: no training sequences (no training demonstrations?)")
     reasoner = create_reasoner(cfg, base, data.types)
     t = cfg.train
+    steps = cfg.warmstart.steps if stage == "warmstart" and cfg.warmstart.steps > 0 else t.max_steps
     report = reasoner.train(seqs, output_dir=run_dir, epochs=t.epochs, lr=t.lr, batch_size=t.batch_size,
-                            grad_accum=t.grad_accum, max_steps=t.max_steps, seed=cfg.seed,
+                            grad_accum=t.grad_accum, max_steps=steps, seed=cfg.seed,
                             time_budget_s=t.time_budget_s or None, group_by_length=t.group_by_length,
                             warmup_steps=t.warmup_steps)
     kinds: dict[str, int] = {}

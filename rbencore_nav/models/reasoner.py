@@ -280,7 +280,10 @@ class Qwen3VLReasoner(_TrainingMixin):
             base_path: Override the recorded base checkpoint path (e.g. on another machine).
             device, dtype: Placement (default: CUDA/bf16 when available, else CPU/float32).
             image_root: Override the recorded image root.
-            trainable: Keep the adapter trainable (needed to continue training, e.g. the bootstrap stage).
+            trainable: Keep the adapter trainable (needed to continue training, e.g. the bootstrap stage). An
+                inference-only load (``False``) merges the LoRA weights into the base (peft ``merge_adapter``): the
+                same function with one matrix product per projection instead of three, about twice as fast to sample
+                and score on a CPU; such a reasoner cannot train or be saved.
         """
         from peft import PeftModel
 
@@ -293,14 +296,23 @@ class Qwen3VLReasoner(_TrainingMixin):
                                      max_pixels=cfg.max_pixels)
         pm = PeftModel.from_pretrained(model, str(adapter_dir), is_trainable=trainable)
         pm.eval()
+        if not trainable:
+            pm.merge_adapter()
         changes: dict[str, Any] = {"base_path": str(base), "device": str(pm.device),
                                    "dtype": str(pm.dtype).replace("torch.", "")}
         if image_root is not None:
             changes["image_root"] = str(image_root)
         return cls(pm, processor, replace(cfg, **changes))
 
+    @property
+    def merged(self) -> bool:
+        """True when the LoRA weights are merged into the base (an inference-only load)."""
+        return bool(getattr(self.model, "merged", False))
+
     def save(self, adapter_dir: str | Path) -> Path:
         """Write the adapter, tokenizer, image processor, chat template and ``reasoner.json`` to ``adapter_dir``."""
+        if self.merged:
+            raise ValueError("save: this reasoner was loaded for inference (LoRA merged); load it with trainable=True")
         out = Path(adapter_dir)
         out.mkdir(parents=True, exist_ok=True)
         self.model.save_pretrained(str(out))
@@ -568,20 +580,99 @@ class Qwen3VLReasoner(_TrainingMixin):
             return []
         post = [self._head(render(d, None, "posterior", self.types)) for d in demos]
         samples = self._sample(post, k, temperature, combine_seeds(seeds), max_new_tokens)
-        return [self._score_proposal(d, post[i], samples[i * k:(i + 1) * k], temperature)
-                for i, d in enumerate(demos)]
+        return [self._score_proposal(d, samples[i * k:(i + 1) * k]) for i, d in enumerate(demos)]
 
     def _sample(self, heads: list[_Prompt], k: int, temperature: float, seed: int,
-                max_new_tokens: int | None) -> list[tuple[list[int], bool]]:
-        """``(ids through the end token, ended)`` for K samples of each head (rows head-major)."""
+                max_new_tokens: int | None) -> list[tuple[list[int], bool, float]]:
+        """``(ids through the end token, ended, log q at T)`` for K samples of each head (rows head-major), from
+        :func:`~rbencore_nav.models.sampling.sample_rows` (exact tempered sampling, finished rows dropped)."""
+        from rbencore_nav.models.sampling import sample_rows
+
         rows = [h for h in heads for _ in range(k)]
         batch, _ = self._batch(rows, [[]] * len(rows), "left")
-        gc = self._generation_config(max_new_tokens or self.config.max_new_tokens, temperature)
         self.model.eval()
-        with _seeded(seed, self.device):
-            out = self.model.generate(**batch, generation_config=gc)
-        new = out[:, batch["input_ids"].shape[1]:].tolist()
-        return [self._cut(r) for r in new]
+        return sample_rows(self.model, batch, self._next_positions(batch), temperature=temperature, seed=seed,
+                           max_new_tokens=int(max_new_tokens or self.config.max_new_tokens),
+                           eos_ids=self._eos_ids, suppress=self._suppress_ids)
+
+    def _next_positions(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
+        """``(B,)`` M-RoPE position of the first token after each (left-padded) row of ``batch``."""
+        pos, _ = self.model.get_base_model().model.get_rope_index(
+            batch["input_ids"], batch["mm_token_type_ids"], image_grid_thw=batch.get("image_grid_thw"),
+            attention_mask=batch["attention_mask"])
+        return pos.max(dim=0).values.max(dim=-1).values + 1
+
+    def _score_proposal(self, demo: Demonstration, samples: list[tuple[list[int], bool, float]]) -> Proposal:
+        """log p and the action term of the sampled ids under the prior (module docstring); log q was recorded
+        by the sampler."""
+        prior_head = self._head(render(demo, None, "prior", self.types))
+        action = format_action(demo.action, demo.domain)
+        leads = {after: self._text_ids(action_segments(action, after)[0]) for after in (False, True)}
+        tail = self._text_ids(action_segments(action, False)[1]) + list(self._end_ids)
+        bodies = [ids[:-1] if ended else ids for ids, ended, _ in samples]
+        p_targets = [b + leads[bool(b)] + tail for b in bodies]
+        splits = [len(b) + len(leads[bool(b)]) for b in bodies]
+        log_p, log_a = self.score_continuations(prior_head, p_targets, splits=splits)
+        cands = tuple(self._candidate(ids, ended) for ids, ended, _ in samples)
+        return Proposal(cands, log_p, np.array([lq for _, _, lq in samples]), log_a)
+
+    @torch.no_grad()
+    def score_continuations(self, head: _Prompt, targets: Seq[Seq[int]], *, temperature: float = 1.0,
+                            splits: Seq[int] | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`score_rows` for many targets after ONE head, encoding the head once and re-using its key/value
+        cache for every row (the same numbers up to float rounding; about 2x cheaper for the prior scoring of K
+        candidates, whose prompt is longer than their completion).
+
+        Returns:
+            ``(total (R,), tail (R,))`` in nats (float64).
+        """
+        if not targets:
+            return np.zeros(0), np.zeros(0)
+        if any(len(t) == 0 for t in targets):
+            raise ValueError("score_continuations: empty target token sequence")
+        for t in targets:
+            self._check_length("<scored row>", len(head.input_ids) + len(t))
+        splits = [0] * len(targets) if splits is None else list(splits)
+        self.model.eval()
+        pre, _ = self._batch([head], [[]], "right")
+        out = self.model(**pre, use_cache=True, logits_to_keep=1)
+        start, n_head = int(self._next_positions(pre)[0]), pre["input_ids"].shape[1]
+        first = out.logits[0, -1]
+        total, tail = np.zeros(len(targets)), np.zeros(len(targets))
+        bs = max(1, int(self.config.score_batch_size))
+        for s in range(0, len(targets), bs):
+            rows = [list(t) for t in targets[s:s + bs]]
+            lp = self._continuation_logprobs(out.cache, first, rows, start, n_head, temperature)
+            for i, (row_lp, sp) in enumerate(zip(lp, splits[s:s + bs], strict=True)):
+                total[s + i], tail[s + i] = row_lp.sum(), row_lp[sp:].sum()
+        return total, tail
+
+    def _continuation_logprobs(self, cache: Any, first: torch.Tensor, rows: list[list[int]], start: int, n_head: int,
+                               temperature: float) -> list[np.ndarray]:
+        """Per-token log-probs of ``rows`` continuing a cached head (``first``: the head's last logits)."""
+        cache = copy.deepcopy(cache)
+        cache.batch_repeat_interleave(len(rows))
+        dev = self.device
+        ids, _ = pad_rows(rows, self._pad_id)
+        mask, _ = pad_rows([[1] * len(r) for r in rows], 0)
+        n = ids.shape[1]
+        attn = torch.cat([torch.ones((len(rows), n_head), dtype=torch.long), mask], dim=1)
+        positions = (start + torch.arange(n)).view(1, 1, n).expand(3, len(rows), n)
+        keep = torch.zeros_like(ids, dtype=torch.bool)
+        for i, r in enumerate(rows):
+            keep[i, :len(r) - 1] = True
+        logits = self.model(input_ids=ids.to(dev), attention_mask=attn.to(dev), position_ids=positions.to(dev),
+                            cache=cache, logits_to_keep=keep.to(dev)).logits
+        heads = first[None].expand(len(rows), -1)
+        first_lp = token_logprobs(heads, torch.tensor([r[0] for r in rows], device=dev), temperature,
+                                  self._suppress_ids).cpu().numpy()
+        rest = token_logprobs(logits, torch.tensor([x for r in rows for x in r[1:]], dtype=torch.long, device=dev),
+                              temperature, self._suppress_ids).cpu().numpy()
+        out, pos = [], 0
+        for i, r in enumerate(rows):
+            out.append(np.concatenate([[first_lp[i]], rest[pos:pos + len(r) - 1]]))
+            pos += len(r) - 1
+        return out
 
     def _cut(self, ids: list[int]) -> tuple[list[int], bool]:
         """Generated ids through the first end token (inclusive), and whether one was produced (rows that end
@@ -590,22 +681,6 @@ class Qwen3VLReasoner(_TrainingMixin):
             if t in self._eos_ids:
                 return ids[:j + 1], True
         return ids, False
-
-    def _score_proposal(self, demo: Demonstration, post_head: _Prompt, samples: list[tuple[list[int], bool]],
-                        temperature: float) -> Proposal:
-        """Exact log q (at T), log p and the action term of the sampled ids (module docstring)."""
-        prior_head = self._head(render(demo, None, "prior", self.types))
-        action = format_action(demo.action, demo.domain)
-        leads = {after: self._text_ids(action_segments(action, after)[0]) for after in (False, True)}
-        tail = self._text_ids(action_segments(action, False)[1]) + list(self._end_ids)
-        bodies = [ids[:-1] if ended else ids for ids, ended in samples]
-        q_targets = [ids for ids, _ in samples]
-        p_targets = [b + leads[bool(b)] + tail for b in bodies]
-        splits = [len(b) + len(leads[bool(b)]) for b in bodies]
-        log_q, _ = self.score_rows([post_head] * len(samples), q_targets, temperature=temperature)
-        log_p, log_a = self.score_rows([prior_head] * len(samples), p_targets, splits=splits)
-        cands = tuple(self._candidate(ids, ended) for ids, ended in samples)
-        return Proposal(cands, log_p, log_q, log_a)
 
     def _candidate(self, ids: list[int], ended: bool) -> Candidate:
         """The parsed candidate of sampled ids (through the end token when ``ended``).
@@ -626,10 +701,11 @@ class Qwen3VLReasoner(_TrainingMixin):
         """The checkpoint's generation config with every decoding knob set explicitly (pure q, no penalties)."""
         gc = copy.deepcopy(self.model.generation_config)
         sampling = temperature > 0
-        gc.update(do_sample=sampling, temperature=float(temperature) if sampling else None,
-                  top_k=0 if sampling else None, top_p=1.0 if sampling else None, repetition_penalty=None,
-                  max_new_tokens=int(max_new_tokens), eos_token_id=self._eos_ids, pad_token_id=self._pad_id,
-                  max_length=None, suppress_tokens=list(self._suppress_ids) or None, **extra)
+        knobs = dict(do_sample=sampling, temperature=float(temperature) if sampling else None,
+                     top_k=0 if sampling else None, top_p=1.0 if sampling else None, repetition_penalty=None,
+                     max_new_tokens=int(max_new_tokens), eos_token_id=self._eos_ids, pad_token_id=self._pad_id,
+                     max_length=None, suppress_tokens=list(self._suppress_ids) or None)
+        gc.update(**{**knobs, **extra})
         return gc
 
     @torch.no_grad()

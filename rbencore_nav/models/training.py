@@ -8,8 +8,15 @@ Two things keep a CPU / small-GPU step cheap without leaving the Trainer:
   (``transformers``' ``slice_logits_to_keep``) and :func:`completion_loss`, the Trainer's ``compute_loss_func``,
   takes the cross-entropy over exactly those rows. Prompt, image and padding positions never reach the LM head.
   The loss equals the model's own shifted cross-entropy over the labels (tested).
-* **Length-grouped batches.** ``group_by_length`` uses ``transformers``' ``LengthGroupedSampler`` over the exact
-  row lengths (computed once from the cached prompt encodings), so a batch pads to a similar length.
+* **Length-grouped batches, in random order.** ``group_by_length`` cuts a random permutation into mega-batches of
+  50 batches, sorts each by exact row length (computed once from the cached prompt encodings) and cuts it into
+  batches, so a batch pads to a similar length -- then shuffles the ORDER of all batches
+  (:class:`ShuffledLengthGroupedSampler`). ``transformers``' ``LengthGroupedSampler`` keeps each mega-batch in
+  decreasing length order instead; on the recipe's warm-start mixture, where a row's length tells how many
+  primitives it holds, that ordering biased a small model's trace statistics (measured on the demo: after the
+  Mission Goal the posterior opened the Perception block with probability 0.28 to 0.35 instead of the data's 0.50,
+  every primitive's sampled frequency fell to 0.29-0.45 instead of 0.50; with shuffled batch order 0.50 and
+  0.42-0.52).
 
 Both run unchanged under ``torchrun`` / ``accelerate`` (DDP, FSDP): the mask travels in the batch and the model's
 forward does the slicing, so no submodule is called outside the wrapped model.
@@ -27,7 +34,6 @@ from typing import Any
 
 import torch
 from transformers import PrinterCallback, Trainer, TrainerCallback
-from transformers.trainer_pt_utils import LengthGroupedSampler
 
 from rbencore_nav.encore.sequences import Sequence
 from rbencore_nav.models.records import TrainReport
@@ -117,8 +123,39 @@ def completion_loss(outputs: Any, labels: torch.Tensor, num_items_in_batch: torc
     return total / num_items_in_batch
 
 
+class ShuffledLengthGroupedSampler(torch.utils.data.Sampler):
+    """Indices in batches of similar length, the batches in random order (module docstring).
+
+    Args:
+        lengths: Token length of every row.
+        batch_size: Rows per batch (the DataLoader's batch size).
+        generator: Seeded generator; every ``__iter__`` call (one per epoch) draws a new order from it.
+        mega_batches: Batches per sorted mega-batch (a larger value pads less and mixes less).
+    """
+
+    def __init__(self, lengths: Seq[int], batch_size: int, generator: torch.Generator, mega_batches: int = 50) -> None:
+        self.lengths = torch.as_tensor(list(lengths), dtype=torch.long)
+        self.batch_size = int(batch_size)
+        self.generator = generator
+        self.mega = int(mega_batches) * self.batch_size
+
+    def __len__(self) -> int:
+        return len(self.lengths)
+
+    def __iter__(self):  # noqa: D105
+        perm = torch.randperm(len(self.lengths), generator=self.generator)
+        batches = []
+        for s in range(0, len(perm), self.mega):
+            mb = perm[s:s + self.mega]
+            mb = mb[torch.argsort(self.lengths[mb], descending=True, stable=True)]
+            batches += [mb[i:i + self.batch_size] for i in range(0, len(mb), self.batch_size)]
+        for b in torch.randperm(len(batches), generator=self.generator).tolist():
+            yield from batches[b].tolist()
+
+
 class _CompletionTrainer(Trainer):
-    """``Trainer`` with a length-grouped sampler over precomputed row lengths (``lengths=None``: the default)."""
+    """``Trainer`` with :class:`ShuffledLengthGroupedSampler` over precomputed row lengths (``lengths=None``:
+    the default uniform shuffling)."""
 
     def __init__(self, *args: Any, lengths: list[int] | None = None, **kwargs: Any) -> None:
         super().__init__(*args, **kwargs)
@@ -129,8 +166,7 @@ class _CompletionTrainer(Trainer):
             return super()._get_train_sampler(train_dataset)
         gen = torch.Generator().manual_seed(int(self.args.data_seed if self.args.data_seed is not None
                                                 else self.args.seed))
-        return LengthGroupedSampler(self.args.train_batch_size * self.args.gradient_accumulation_steps,
-                                    lengths=self._lengths, generator=gen)
+        return ShuffledLengthGroupedSampler(self._lengths, self.args.per_device_train_batch_size, gen)
 
 
 class _TrainingMixin:
@@ -170,7 +206,7 @@ class _TrainingMixin:
 
         if not sequences:
             raise ValueError("train: no sequences")
-        if not self.trainable_parameters():
+        if not self.trainable_parameters() or getattr(self, "merged", False):
             raise ValueError("train: the reasoner has no trainable parameters (loaded with trainable=False?)")
         out = Path(output_dir)
         budget = TimeBudgetCallback(time_budget_s) if time_budget_s is not None else None

@@ -3,11 +3,12 @@
 All positions in the texts are in the ego frame of :mod:`rbencore_nav.sim.frames` (x right, y forward,
 metres, origin at the ego now); speeds in m/s. The mission goal never appears in the context text.
 
-Length matters on the embedded CPU demo (attention cost grows with the square of the sequence): the texts keep
-Agent-Driver's block structure (ego-state block, ``- Notable Objects / Potential Effects`` blocks, the
-experience trajectory) but drop redundant lines, list at most two nearby cars and write the retrieved
-experience with one decimal. With the tiny tokenizer (digits split one by one) the all-primitives completion
-is about 280 tokens including the 75-token trajectory.
+Length matters on the embedded CPU demo: attention cost grows with the square of the sequence, and every sampled
+token is a chance for a small model to derail a posterior candidate. The texts keep Agent-Driver's block
+structure (ego-state block, ``- Notable Objects / Potential Effects`` blocks, the experience trajectory) but drop
+redundant lines, name only the nearest car, round positions to whole metres and write the retrieved experience
+at 1, 2 and 3 s with one decimal. With the tiny tokenizer (digits split one by one) the all-primitives reasoning
+is about 130 tokens; the trajectory adds 75.
 """
 
 from __future__ import annotations
@@ -68,7 +69,8 @@ def context_text(state: EgoState, history: np.ndarray) -> str:
 
     Velocity is in metres per 0.5 s and the (ax, ay) acceleration is the difference of the last two history
     displacements, as in GPT-Driver / Agent-Driver; Can Bus is (lateral, longitudinal) acceleration in m/s^2.
-    Agent-Driver's Heading Speed (= vy here) and Steering (a function of the heading rate) lines are left out.
+    Agent-Driver's "Current State:" header, Heading Speed (= vy here) and Steering (a function of the heading rate)
+    lines are left out and the history has one decimal.
 
     Args:
         state: The current ego state.
@@ -78,14 +80,14 @@ def context_text(state: EgoState, history: np.ndarray) -> str:
     steps = np.diff(np.vstack([h, np.zeros((1, 2))]), axis=0)
     ax, ay = steps[-1] - steps[-2]
     vx, vy = 0.5 * state.speed * np.sin(state.yaw), 0.5 * state.speed * np.cos(state.yaw)
+    hist = "[" + ", ".join(f"({x:.1f},{y:.1f})" for x, y in h) + "]"
     return "\n".join([
         "*****Ego States:*****",
-        "Current State:",
         f" - Velocity (vx,vy): ({vx:.2f},{vy:.2f})",
         f" - Heading Angular Velocity (v_yaw): ({state.yaw_rate:.2f})",
         f" - Acceleration (ax,ay): ({ax:.2f},{ay:.2f})",
         f" - Can Bus: ({state.speed * state.yaw_rate:.2f},{state.accel:.2f})",
-        f"Historical Trajectory (last 2 seconds): {_pts(h)}",
+        f"Historical Trajectory (last 2 seconds): {hist}",
     ])
 
 
@@ -122,9 +124,8 @@ def _relative_lane(d: int) -> str:
 
 
 def perception_text(lane: int, n_lanes: int, left_m: float, right_m: float, cars: np.ndarray,
-                    car_lanes: np.ndarray, max_cars: int = 2, radius: float = 40.0) -> str:
-    """Lane, shoulder distances and the (at most ``max_cars``) nearest cars (positions and speeds rounded to
-    whole metres and m/s).
+                    car_lanes: np.ndarray, max_cars: int = 1, radius: float = 40.0) -> str:
+    """Lane, shoulder distances and the (at most ``max_cars``) nearest cars (positions rounded to whole metres).
 
     Args:
         lane: Ego lane index (0 = leftmost).
@@ -136,13 +137,13 @@ def perception_text(lane: int, n_lanes: int, left_m: float, right_m: float, cars
         max_cars: Cars listed at most.
         radius: Only cars closer than this are listed [m].
     """
-    lines = [f"Lane {lane + 1} of {n_lanes}; distance to left shoulder {left_m:.1f}m, right shoulder {right_m:.1f}m"]
+    lines = [f"Lane {lane + 1} of {n_lanes}; shoulders {left_m:.0f}m left, {right_m:.0f}m right"]
     cars = np.asarray(cars, dtype=np.float64).reshape(-1, 3)
     dist = np.hypot(cars[:, 0], cars[:, 1])
     order = [i for i in np.argsort(dist, kind="stable") if dist[i] < radius][:max_cars]
     for i in order:
-        x, y, v = cars[i]
-        lines.append(f" - car in {_relative_lane(int(car_lanes[i]) - lane)} at ({x:.0f},{y:.0f}), {v:.0f}m/s")
+        x, y, _v = cars[i]
+        lines.append(f" - car in {_relative_lane(int(car_lanes[i]) - lane)} at ({x:.0f},{y:.0f})")
     return "\n".join(lines)
 
 
@@ -162,15 +163,12 @@ def notable_text(leader: Sequence[float] | None, ego_speed: float, max_gap: floa
         return _objects_block(None, None)
     x, y, v, gap = (float(a) for a in leader)
     closing = ego_speed - v
-    obj = f"car ahead, gap {gap:.1f}m, closing speed {closing:.1f}m/s"
-    if closing > 0.5 and gap / closing < 6.0:
-        effect = "closing in; slow down or change lane"
-    else:
-        effect = "keep a safe distance"
+    obj = f"car ahead, gap {gap:.0f}m, closing {closing:.1f}m/s"
+    effect = "slow down or change lane" if closing > 0.5 and gap / closing < 6.0 else "keep distance"
     return _objects_block(obj, effect)
 
 
-def collidable_text(hits: Sequence[tuple[np.ndarray, np.ndarray, float]], max_objects: int = 2) -> str:
+def collidable_text(hits: Sequence[tuple[np.ndarray, np.ndarray, float]], max_objects: int = 1) -> str:
     """Cars whose future boxes overlap the (headway-inflated) constant-speed ego path.
 
     Args:
@@ -181,15 +179,16 @@ def collidable_text(hits: Sequence[tuple[np.ndarray, np.ndarray, float]], max_ob
         return _objects_block(None, None)
     blocks = []
     for now, _then, t in list(hits)[:max_objects]:
-        obj = f"car at ({now[0]:.1f},{now[1]:.1f})"
-        blocks.append(_objects_block(obj, f"within the safe zone at {t:.1f}s"))
+        obj = f"car at ({now[0]:.0f},{now[1]:.0f})"
+        blocks.append(_objects_block(obj, f"in the safe zone at {t:.1f}s"))
     return "\n".join(blocks)
 
 
 def experience_text(confidence: float, future: np.ndarray) -> str:
-    """Agent-Driver's retrieved-experience block, shortened (one header line, one decimal)."""
-    pts = "[" + ", ".join(f"({x:.1f},{y:.1f})" for x, y in np.asarray(future, dtype=np.float64)) + "]"
-    return f"Most similar experience, confidence {confidence:.2f}:\n{pts}"
+    """Agent-Driver's retrieved-experience block, shortened: its confidence and the retrieved future at 1, 2 and
+    3 s (one decimal)."""
+    pts = "[" + ", ".join(f"({x:.1f},{y:.1f})" for x, y in np.asarray(future, dtype=np.float64)[1::2]) + "]"
+    return f"Similar experience (confidence {confidence:.2f}): {pts}"
 
 
 _CONDITIONS = ("clear sky", "sunny", "overcast", "light rain", "heavy rain", "fog", "drizzle", "light snow")
