@@ -21,8 +21,9 @@ from typing import Any
 
 import numpy as np
 
-from rbencore_nav.metrics import _reference_navitrace as ref
-from rbencore_nav.metrics.navitrace import EMBODIMENTS, score_trace
+from rbencore_nav.metrics.navitrace import reference as ref
+from rbencore_nav.metrics.navitrace.presets import EMBODIMENTS
+from rbencore_nav.metrics.navitrace.scoring import score_trace
 
 HEIGHT, WIDTH = 1080, 1440
 

@@ -19,9 +19,9 @@ import time
 
 import numpy as np
 
-from rbencore_nav.metrics._reference_planning import reference_planning
-from rbencore_nav.metrics.occupancy import BoxBEV, occupancy_from_boxes
-from rbencore_nav.metrics.planning import evaluate_planning
+from rbencore_nav.metrics.planning.occupancy import BoxBEV, occupancy_from_boxes
+from rbencore_nav.metrics.planning.reference import reference_planning
+from rbencore_nav.metrics.planning.scoring import evaluate_planning
 
 _CLASSES = ("car", "car", "car", "truck", "bus", "pedestrian", "bicycle", "trailer")
 

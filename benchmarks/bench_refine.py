@@ -35,7 +35,7 @@ def synthetic_demos(n: int, image_dir: Path, seed: int) -> tuple[list, tuple]:
     """``n`` driving demonstrations with seven primitives of the embedded demo's lengths, and their types."""
     from PIL import Image
 
-    from rbencore_nav.datasets.records import Context, Demonstration
+    from rbencore_nav.core.records import Context, Demonstration
     from rbencore_nav.sim.texts import HIGHWAY_PRIMITIVES
 
     rng = np.random.default_rng(seed)
@@ -66,9 +66,9 @@ def synthetic_demos(n: int, image_dir: Path, seed: int) -> tuple[list, tuple]:
 
 def tiny_reasoner(tmp: Path, demos: list, types: tuple, seed: int = 0):
     """A fresh LoRA reasoner on a tiny base (hidden 64, 2 layers, 2 heads, tags as tokens) built in ``tmp``."""
-    from rbencore_nav.engine.base import tag_tokens, tokenizer_corpus
     from rbencore_nav.models.reasoner import Qwen3VLReasoner
     from rbencore_nav.models.tiny import build_tiny_checkpoint
+    from rbencore_nav.recipe.base import tag_tokens, tokenizer_corpus
 
     ckpt = tmp / "base"
     if not (ckpt / "config.json").is_file():
@@ -110,7 +110,7 @@ def run_raw(reasoner, demos, k: int, batch: int, max_new_tokens: int, seed: int)
 def run_naive(reasoner, demos, k: int, max_new_tokens: int, seed: int) -> tuple[float, int]:
     import torch
 
-    from rbencore_nav.datasets.records import ReasoningTrace
+    from rbencore_nav.core.records import ReasoningTrace
     from rbencore_nav.encore.sequences import render
 
     t0, tokens = time.perf_counter(), 0
@@ -150,9 +150,9 @@ def main(argv: list[str] | None = None) -> int:
 
     import torch
 
+    from rbencore_nav.core.provenance import env_block
     from rbencore_nav.encore.dropout import build_warmstart
     from rbencore_nav.models.reasoner import Qwen3VLReasoner
-    from rbencore_nav.provenance import env_block
 
     torch.set_num_threads(args.threads)
     with tempfile.TemporaryDirectory() as tmp:

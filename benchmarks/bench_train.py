@@ -90,8 +90,8 @@ def main(argv: list[str] | None = None) -> int:
 
     import torch
 
+    from rbencore_nav.core.provenance import env_block
     from rbencore_nav.encore.dropout import build_warmstart
-    from rbencore_nav.provenance import env_block
 
     torch.set_num_threads(args.threads)
     with tempfile.TemporaryDirectory() as tmp:

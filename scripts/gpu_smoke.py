@@ -53,8 +53,8 @@ def demos_with_images(work: Path, size: tuple[int, int], n: int) -> tuple[list, 
     import numpy as np
     from PIL import Image
 
-    from rbencore_nav.engine.config import load_config
-    from rbencore_nav.engine.data import prepare_data
+    from rbencore_nav.recipe.config import load_config
+    from rbencore_nav.recipe.data import prepare_data
 
     data = prepare_data(load_config(REPO / "configs" / "tiny_driving.yaml"), work)
     rng = np.random.default_rng(0)
@@ -73,12 +73,12 @@ def build_reasoner(types: tuple, tiny: bool, min_pixels: int, max_pixels: int):
     from peft import LoraConfig, get_peft_model
     from transformers import Qwen2VLImageProcessorPil, Qwen3VLForConditionalGeneration
 
-    from rbencore_nav.engine.base import tag_tokens
     from rbencore_nav.models.arch import SHIPPED_DIR, load_arch_config
     from rbencore_nav.models.loading import ImageOnlyQwen3VLProcessor
     from rbencore_nav.models.reasoner import Qwen3VLReasoner
     from rbencore_nav.models.records import TARGET_REGEX, ReasonerConfig
     from rbencore_nav.models.tiny import CHAT_TEMPLATE, build_tokenizer, default_corpus, tiny_config
+    from rbencore_nav.recipe.base import tag_tokens
 
     tok = build_tokenizer(default_corpus(), 512, tag_tokens(types))
     ids = {k: tok.convert_tokens_to_ids(t) for k, t in (("image_token_id", "<|image_pad|>"),
@@ -178,8 +178,8 @@ def run(args: argparse.Namespace, work: Path) -> dict:
 
 def estimate_gib(batch_size: int) -> float:
     """check-model's training-step estimate for this shape (nuscenes_av, single GPU, the given batch)."""
-    from rbencore_nav.engine.config import load_config
-    from rbencore_nav.models.check import RunShape, check_model
+    from rbencore_nav.recipe.check import RunShape, check_model
+    from rbencore_nav.recipe.config import load_config
 
     cfg = load_config(REPO / "configs" / "nuscenes_av.yaml", [f"train.batch_size={batch_size}"])
     return check_model(cfg, shape=RunShape(strategy="single", gpus=1)).estimates[0].total_bytes / 2 ** 30

@@ -18,9 +18,9 @@ from pathlib import Path
 
 import numpy as np
 
-from rbencore_nav.datasets.samples_navitrace import make_navitrace_samples
-from rbencore_nav.datasets.samples_nuscenes import make_nuscenes_samples
-from rbencore_nav.metrics.io import load_planning_gt
+from rbencore_nav.datasets.navitrace.samples import make_navitrace_samples
+from rbencore_nav.datasets.nuscenes.samples import make_nuscenes_samples
+from rbencore_nav.evaluation.reference_files import load_planning_gt
 
 DEFAULT_OUT = Path(__file__).resolve().parents[1] / "rbencore_nav" / "data" / "samples"
 

@@ -22,7 +22,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from rbencore_nav.cli._recipe_args import show_config
+from rbencore_nav.cli.recipe_args import show_config
 
 HELP = "ablate refine.k (K-scaling fit) or warmstart.d: train, predict and evaluate per value"
 
@@ -79,8 +79,8 @@ def run(args: argparse.Namespace) -> int:
     if missing:
         print(f"rbencore-nav ablate: error: {', '.join(missing)} required", file=sys.stderr)
         return 2
-    from rbencore_nav.engine.ablate import run_ablation
-    from rbencore_nav.engine.config import load_config
+    from rbencore_nav.recipe.config import load_config
+    from rbencore_nav.recipe.study import run_ablation
 
     try:
         cfg = load_config(args.config, args.overrides)

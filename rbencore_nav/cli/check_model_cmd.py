@@ -45,8 +45,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from rbencore_nav.engine.config import load_config
-    from rbencore_nav.models.check import RunShape, check_model
+    from rbencore_nav.recipe.check import RunShape, check_model
+    from rbencore_nav.recipe.config import load_config
 
     if args.gpus < 1 or args.prompt_tokens < 0 or (args.completion_tokens is not None and args.completion_tokens < 1):
         raise ValueError("--gpus must be >= 1, --prompt-tokens >= 0 and --completion-tokens >= 1")
@@ -66,7 +66,7 @@ def _gib(n: float) -> str:
 
 
 def render(result, config: Path) -> list[str]:  # noqa: ANN001 - ModelCheck, imported lazily
-    """The human-readable report of a :class:`~rbencore_nav.models.check.ModelCheck`."""
+    """The human-readable report of a :class:`~rbencore_nav.recipe.check.ModelCheck`."""
     inv, src = result.inventory, result.source
     out = [f"check-model {config}: {src.name} ({result.model_class}; {src.origin} config {src.path})",
            f"built on the meta device + LoRA in {result.build_s:.1f} s (no weights)",

@@ -29,8 +29,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from rbencore_nav.metrics.staging import check_output_dir
-    from rbencore_nav.metrics.strict_json import loads
+    from rbencore_nav.core.staging import check_output_dir
+    from rbencore_nav.core.strict_json import loads
     from rbencore_nav.sim.highway_data import generate_highway_demos
 
     config = loads(args.env_config, "--env-config", one_line=True) if args.env_config else None

@@ -29,7 +29,7 @@ import logging
 from typing import Any
 
 from rbencore_nav.cli.contract import unit_fraction
-from rbencore_nav.datasets.navitrace_split import SCENE_KEYS
+from rbencore_nav.datasets.navitrace.split import SCENE_KEYS
 
 HELP = "NaviTrace parquet + VQA reasoning primitives -> demos.jsonl, images/, report.json"
 
@@ -92,9 +92,9 @@ def _backend_options(args: argparse.Namespace) -> dict[str, Any]:
 
 def run(args: argparse.Namespace) -> int:
     """Run the conversion; returns the exit code."""
-    from rbencore_nav.datasets.navitrace import convert_navitrace
-    from rbencore_nav.datasets.vqa import make_vqa_backend
-    from rbencore_nav.metrics.staging import check_output_dir
+    from rbencore_nav.core.staging import check_output_dir
+    from rbencore_nav.datasets.navitrace.convert import convert_navitrace
+    from rbencore_nav.vqa.backends import make_vqa_backend
 
     check_output_dir(args.out)
     options = _backend_options(args)

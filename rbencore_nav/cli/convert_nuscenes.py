@@ -45,8 +45,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from rbencore_nav.datasets.nuscenes_lang import convert_nuscenes
-    from rbencore_nav.metrics.staging import check_output_dir
+    from rbencore_nav.core.staging import check_output_dir
+    from rbencore_nav.datasets.nuscenes.convert import convert_nuscenes
 
     check_output_dir(args.out)
     report = convert_nuscenes(args.annotations, split_file=args.split_file, split=args.split,

@@ -30,7 +30,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from rbencore_nav.engine.demo import run_demo
+    from rbencore_nav.recipe.demo import run_demo
 
     s = run_demo(args.out, long=args.long, config=args.config, overrides=args.overrides,
                  closed_loop=not args.no_closed_loop)

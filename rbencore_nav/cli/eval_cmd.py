@@ -89,7 +89,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--list-metrics", action="store_true", help="list the metric presets and exit")
 
 
-def _named(values: list[str]) -> list[tuple[str, Path]]:
+def named_paths(values: list[str]) -> list[tuple[str, Path]]:
     out = []
     for v in values:
         name, sep, path = v.partition("=")
@@ -121,7 +121,7 @@ def resolve_inputs(args: argparse.Namespace) -> dict[str, Any]:
     """Turn the flags into ``run_eval`` keyword arguments (metrics, pred, gt, nav_pred, nav_gt)."""
     from rbencore_nav.metrics.registry import get_metric
 
-    pred, nav_pred = _named(args.pred), _named(args.nav_pred)
+    pred, nav_pred = named_paths(args.pred), named_paths(args.nav_pred)
     gt, nav_gt = args.gt, args.nav_gt
     metrics = list(args.metric or [])
     kinds = {m: get_metric(m).kind for m in metrics}
@@ -145,7 +145,7 @@ def resolve_inputs(args: argparse.Namespace) -> dict[str, Any]:
 def parse_sample_ids(value: str | None) -> list[str] | None:
     """``--sample-ids``: a ``split.json`` (its test side; ``split.json:train`` for the other), a file with one id
     per line, or a comma-separated list (None when not given)."""
-    from rbencore_nav.datasets.navitrace_split import parse_id_list
+    from rbencore_nav.datasets.navitrace.split import parse_id_list
 
     if value is None:
         return None
@@ -157,8 +157,8 @@ def parse_sample_ids(value: str | None) -> list[str] | None:
 
 def check_out(out: Path | None) -> None:
     """``--out`` must be usable before any work starts: a writable folder, or a ``.json`` path in one."""
-    from rbencore_nav.metrics.results import output_names
-    from rbencore_nav.metrics.staging import check_output_dir
+    from rbencore_nav.core.staging import check_output_dir
+    from rbencore_nav.evaluation.results import output_names
 
     if out is None:
         return
@@ -173,7 +173,9 @@ def run(args: argparse.Namespace) -> int:
 
         print(render_metric_list())
         return 0
-    from rbencore_nav.metrics.evaluate import render_tables, run_eval, write_results
+    from rbencore_nav.evaluation.planning import run_eval
+    from rbencore_nav.evaluation.results import write_results
+    from rbencore_nav.evaluation.tables import render_tables
 
     check_out(args.out)
     inputs = resolve_inputs(args)
@@ -196,8 +198,8 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _check_csv_names(inputs: dict[str, Any]) -> None:
+    from rbencore_nav.evaluation.results import check_csv_names
     from rbencore_nav.metrics.registry import get_metric
-    from rbencore_nav.metrics.results import check_csv_names
 
     pairs = []
     for m in inputs["metric_names"]:

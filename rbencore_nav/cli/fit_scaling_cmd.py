@@ -51,7 +51,7 @@ def read_k_y(path: Path, k_col: str, y_col: str) -> tuple[list[float], list[floa
 
     The file must be UTF-8 text without a BOM, with unique column names; every K and y must be a finite number.
     """
-    from rbencore_nav.metrics.strict_json import read_text
+    from rbencore_nav.core.strict_json import read_text
 
     reader = csv.DictReader(io.StringIO(read_text(path, "CSV"), newline=""))
     cols = reader.fieldnames or []
@@ -99,8 +99,8 @@ def _print_fit(fit: ScalingFit) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from rbencore_nav.metrics.staging import check_output_dir
-    from rbencore_nav.provenance import atomic_write_json, env_block
+    from rbencore_nav.core.provenance import atomic_write_json, env_block
+    from rbencore_nav.core.staging import check_output_dir
 
     for flag, path in (("--out", args.out), ("--plot", args.plot)):
         if path is not None:

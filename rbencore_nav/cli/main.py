@@ -76,7 +76,7 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _verbosity(args: argparse.Namespace) -> int:
+def verbosity(args: argparse.Namespace) -> int:
     return int(args.verbose) + sum(int(v) for k, v in vars(args).items() if k.startswith("_verbose_"))
 
 
@@ -99,7 +99,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     """
     parser = build_parser()
     args = parser.parse_args(list(argv) if argv is not None else None)
-    verbose = _verbosity(args)
+    verbose = verbosity(args)
     args.verbose = verbose
     _configure_logging(verbose)
     if not getattr(args, "_run", None):

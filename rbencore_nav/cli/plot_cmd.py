@@ -64,10 +64,10 @@ def run(args: argparse.Namespace) -> int:
     import matplotlib
 
     matplotlib.use("Agg")
-    from rbencore_nav.cli.eval_cmd import _named
+    from rbencore_nav.cli.eval_cmd import named_paths
 
     try:
-        preds = _named(args.pred)
+        preds = named_paths(args.pred)
         written = (_run_bev if args.plot_kind == "bev" else _run_navitrace)(args, preds)
     except (ValueError, KeyError, FileNotFoundError, PermissionError) as exc:
         print(f"rbencore-nav plot: error: {exc}", file=sys.stderr)
@@ -94,13 +94,15 @@ def bev_inputs(args: argparse.Namespace, preds: list[tuple[str, Path]]) -> list[
     """Per selected token: GT trajectory, occupancy, and per prediction its (6, 2) waypoints and collisions."""
     import numpy as np
 
-    from rbencore_nav.metrics.evaluate import _planning_occupancy, _resolve
-    from rbencore_nav.metrics.io import load_planning_gt, load_planning_predictions
-    from rbencore_nav.metrics.planning import evaluate_planning
+    from rbencore_nav.evaluation.planning import planning_occupancy
+    from rbencore_nav.evaluation.predictions import load_planning_predictions
+    from rbencore_nav.evaluation.reference_files import load_planning_gt
+    from rbencore_nav.evaluation.report import resolve_metric
+    from rbencore_nav.metrics.planning.scoring import evaluate_planning
 
-    spec = _resolve(args.metric, "planning")
+    spec = resolve_metric(args.metric, "planning")
     gt = load_planning_gt(args.gt, allow_pickle=args.allow_pickle)
-    occ, _ = _planning_occupancy(spec, gt)
+    occ, _ = planning_occupancy(spec, gt)
     idx = _select_tokens(gt.tokens, args.tokens, args.first)
     items = [{"token": gt.tokens[i], "gt": gt.traj[i], "mask": gt.mask[i], "occ": occ[i], "preds": {},
               "collisions": {}} for i in idx]
@@ -119,10 +121,10 @@ def bev_inputs(args: argparse.Namespace, preds: list[tuple[str, Path]]) -> list[
 
 
 def _run_bev(args: argparse.Namespace, preds: list[tuple[str, Path]]) -> list[Path]:
-    from rbencore_nav.metrics.evaluate import _resolve
+    from rbencore_nav.evaluation.report import resolve_metric
     from rbencore_nav.viz.bev import plot_bev, plot_bev_grid
 
-    preset = _resolve(args.metric, "planning").preset
+    preset = resolve_metric(args.metric, "planning").preset
     items = bev_inputs(args, preds)
     if args.grid:
         names = [n for n, _ in preds]
@@ -145,7 +147,7 @@ def _run_bev(args: argparse.Namespace, preds: list[tuple[str, Path]]) -> list[Pa
 
 def _nav_pixels(pred: Any, sample: Any, spec: Any) -> Any:
     """Pixel trace of one prediction row (parsing ``text`` with the preset's parser), or None when invalid."""
-    from rbencore_nav.metrics.navitrace import parse_trace, parse_trace_strict, to_pixels
+    from rbencore_nav.metrics.navitrace.parse import parse_trace, parse_trace_strict, to_pixels
 
     trace = pred.trace
     if trace is None and pred.error is None and pred.text is not None:
@@ -159,13 +161,14 @@ def _nav_pixels(pred: Any, sample: Any, spec: Any) -> Any:
 
 
 def _run_navitrace(args: argparse.Namespace, preds: list[tuple[str, Path]]) -> list[Path]:
-    from rbencore_nav.datasets.navitrace import iter_navitrace
-    from rbencore_nav.metrics.evaluate import _resolve
-    from rbencore_nav.metrics.io import load_navitrace_predictions
-    from rbencore_nav.metrics.navitrace import penalty_mask, score_trace
+    from rbencore_nav.evaluation.navitrace_files import iter_navitrace
+    from rbencore_nav.evaluation.predictions import load_navitrace_predictions
+    from rbencore_nav.evaluation.report import resolve_metric
+    from rbencore_nav.metrics.navitrace.geometry import penalty_mask
+    from rbencore_nav.metrics.navitrace.scoring import score_trace
     from rbencore_nav.viz.navitrace_overlay import plot_trace_overlay
 
-    spec = _resolve(args.metric, "navitrace")
+    spec = resolve_metric(args.metric, "navitrace")
     loaded = {n: load_navitrace_predictions(p) for n, p in preds}
     wanted = set(args.samples) if args.samples else None
     limit = None if wanted else (args.first if args.first is not None else 4)

@@ -35,12 +35,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from rbencore_nav.engine.data import load_demos_jsonl
-    from rbencore_nav.engine.predict import predict_run
+    from rbencore_nav.recipe.data import load_demos_jsonl
+    from rbencore_nav.recipe.predict import predict_run
 
     demos = load_demos_jsonl(args.demos)
     if args.sample_ids:
-        from rbencore_nav.datasets.navitrace_split import parse_id_list
+        from rbencore_nav.datasets.navitrace.split import parse_id_list
 
         wanted = set(parse_id_list(args.sample_ids))
         demos = [d for d in demos if d.meta.get("sample_id") in wanted]

@@ -16,7 +16,7 @@ import argparse
 import json
 from pathlib import Path
 
-from rbencore_nav.cli._recipe_args import add_recipe_arguments, load_recipe, show_config
+from rbencore_nav.cli.recipe_args import add_recipe_arguments, load_recipe, show_config
 
 HELP = "refine reasoning traces by importance resampling (Alg. 2)"
 
@@ -32,7 +32,7 @@ def run(args: argparse.Namespace) -> int:
         return show_config()
     if args.warm_run is None or args.run_dir is None:
         raise SystemExit("refine: --warm-run and --run-dir are required")
-    from rbencore_nav.engine.stages import run_refine
+    from rbencore_nav.recipe.stages import run_refine
 
     cfg, data, _ = load_recipe(args, need_base=False)
     out = run_refine(cfg, args.warm_run, args.run_dir, data)

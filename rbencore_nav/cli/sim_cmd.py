@@ -33,9 +33,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def _model_planner(run_dir: str, forced: bool):  # noqa: ANN202
     try:
-        from rbencore_nav.engine.predict import make_predict_fn
+        from rbencore_nav.recipe.predict import make_predict_fn
     except ImportError as exc:
-        raise SystemExit(f"--run-dir needs rbencore_nav.engine.predict.make_predict_fn, which is not available "
+        raise SystemExit(f"--run-dir needs rbencore_nav.recipe.predict.make_predict_fn, which is not available "
                          f"({exc})") from None
     from rbencore_nav.sim.planners import ModelPlanner
 
@@ -48,8 +48,8 @@ def run(args: argparse.Namespace) -> int:
         raise SystemExit("usage: rbencore-nav sim closed-loop --planner NAME --out DIR (see --help)")
     from pathlib import Path
 
-    from rbencore_nav.metrics.staging import check_output_dir
-    from rbencore_nav.provenance import atomic_write_json, env_block
+    from rbencore_nav.core.provenance import atomic_write_json, env_block
+    from rbencore_nav.core.staging import check_output_dir
     from rbencore_nav.sim.closed_loop import format_table, run_closed_loop
     from rbencore_nav.sim.planners import get_planner
 

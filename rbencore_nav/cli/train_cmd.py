@@ -18,7 +18,7 @@ import argparse
 import json
 from pathlib import Path
 
-from rbencore_nav.cli._recipe_args import add_recipe_arguments, load_recipe, show_config
+from rbencore_nav.cli.recipe_args import add_recipe_arguments, load_recipe, show_config
 
 HELP = "train a stage: warmstart | bootstrap | all | noreason"
 
@@ -35,7 +35,7 @@ def run(args: argparse.Namespace) -> int:
         return show_config()
     if args.run_dir is None:
         raise SystemExit("train: --run-dir is required")
-    from rbencore_nav.engine.stages import run_train_stage
+    from rbencore_nav.recipe.stages import run_train_stage
 
     cfg, data, base = load_recipe(args)
     rec = run_train_stage(cfg, args.stage, args.run_dir, data, base,

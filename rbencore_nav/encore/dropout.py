@@ -25,7 +25,7 @@ from typing import Any
 
 import numpy as np
 
-from rbencore_nav.datasets.records import Demonstration, PrimitiveType, ReasoningTrace
+from rbencore_nav.core.records import Demonstration, PrimitiveType, ReasoningTrace
 from rbencore_nav.encore.sequences import Sequence as RenderedSequence
 from rbencore_nav.encore.sequences import render
 

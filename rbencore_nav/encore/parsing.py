@@ -23,7 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from rbencore_nav.datasets.records import PrimitiveType, ReasoningTrace, parse_blocks
+from rbencore_nav.core.records import PrimitiveType, ReasoningTrace, parse_blocks
 from rbencore_nav.encore.sequences import ACTION_HEADER
 
 MAX_LIST_CHARS = 20_000  # longer bracketed substrings are rejected before literal_eval (cost / recursion guard)

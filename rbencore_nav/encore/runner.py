@@ -31,9 +31,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from rbencore_nav.datasets.records import read_jsonl, write_jsonl
+from rbencore_nav.core.progress import progress_bar
+from rbencore_nav.core.records import read_jsonl, write_jsonl
 from rbencore_nav.encore.refine import RefineRecord, refine
-from rbencore_nav.progress import progress_bar
 
 log = logging.getLogger(__name__)
 

@@ -32,7 +32,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from rbencore_nav.datasets.records import Demonstration, PrimitiveType, ReasoningTrace
+from rbencore_nav.core.records import Demonstration, PrimitiveType, ReasoningTrace
 
 KINDS = ("prior", "posterior", "noreason", "forced")
 ACTION_HEADER = {"driving": "Planned Trajectory:", "navigation": "Trace:"}

@@ -16,7 +16,7 @@ Model (P primitives, contexts C in {0..n_C-1}, actions A in {0..n_A-1}, strategi
   "learned-looking" proposal between the prior and the exact posterior (lambda = 1).
 
 Demonstrations are :class:`TabularDemo` (``.id`` str, ``.context`` int, ``.action`` int). Traces are
-:class:`~rbencore_nav.datasets.records.ReasoningTrace` objects with each primitive's fixed ``text``, in the
+:class:`~rbencore_nav.core.records.ReasoningTrace` objects with each primitive's fixed ``text``, in the
 primitives' canonical order; rendered with xml-style tags (:meth:`TabularModel.render`).
 """
 
@@ -30,9 +30,9 @@ from typing import Any
 import numpy as np
 from scipy.special import log_softmax, logsumexp
 
-from rbencore_nav.datasets.records import PrimitiveType, ReasoningTrace
+from rbencore_nav.core.records import PrimitiveType, ReasoningTrace
+from rbencore_nav.core.registry import Registry
 from rbencore_nav.encore.refine import Candidate, Proposal
-from rbencore_nav.registry import Registry
 
 
 @dataclass(frozen=True)

@@ -1,19 +1,4 @@
-"""Exact open-loop planning metrics (UniAD / ST-P3), the NaviTrace score and the K-scaling fit.
-
-Importing this package registers the built-in presets in :data:`rbencore_nav.metrics.registry.METRICS`.
-"""
-
-from __future__ import annotations
-
-import importlib
-
-from rbencore_nav.metrics.registry import METRICS, MetricSpec, get_metric, list_metrics, register_metric
-
-for _mod in ("rbencore_nav.metrics.conventions", "rbencore_nav.metrics.navitrace"):
-    try:
-        importlib.import_module(_mod)
-    except ModuleNotFoundError as _exc:  # pragma: no cover - only while a preset module is absent
-        if _exc.name != _mod:
-            raise
-
-__all__ = ["METRICS", "MetricSpec", "get_metric", "list_metrics", "register_metric"]
+"""Pure array metrics: open-loop planning (:mod:`~rbencore_nav.metrics.planning`: UniAD / ST-P3 L2 and
+collision), the NaviTrace score (:mod:`~rbencore_nav.metrics.navitrace`), the K-scaling fit
+(:mod:`~rbencore_nav.metrics.scaling`) and the ``--metric`` registry (:mod:`~rbencore_nav.metrics.registry`).
+Conventions: docs/metrics.md."""

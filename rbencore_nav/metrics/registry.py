@@ -1,17 +1,20 @@
 """The ``--metric`` registry: one entry per named convention (``uniad``, ``stp3``, ``navitrace``, ...).
 
-Entries are registered by the modules that implement them (``metrics.conventions`` for the planning presets,
-``metrics.navitrace`` for the NaviTrace presets); importing :mod:`rbencore_nav.metrics` registers them all.
+Entries are registered by the modules that implement them (:mod:`rbencore_nav.metrics.planning.conventions` for
+the planning presets, :mod:`rbencore_nav.metrics.navitrace.scoring` for the NaviTrace presets); the first lookup
+imports them (:data:`BUILTIN_MODULES`).
 """
 
 from __future__ import annotations
 
+import importlib
 from dataclasses import dataclass
 from typing import Any
 
-from rbencore_nav.registry import Registry
+from rbencore_nav.core.registry import Registry
 
 KINDS = ("planning", "navitrace")
+BUILTIN_MODULES = ("rbencore_nav.metrics.planning.conventions", "rbencore_nav.metrics.navitrace.scoring")
 
 
 @dataclass(frozen=True)
@@ -47,15 +50,19 @@ def register_metric(spec: MetricSpec) -> MetricSpec:
     return METRICS.register(spec.name, spec)
 
 
+def load_builtin_metrics() -> None:
+    """Import the modules that register the built-in presets (idempotent)."""
+    for mod in BUILTIN_MODULES:
+        importlib.import_module(mod)
+
+
 def get_metric(name: str) -> MetricSpec:
     """Look up a metric by name (``KeyError`` lists the valid names)."""
-    import rbencore_nav.metrics  # noqa: F401  (registers the built-in presets)
-
+    load_builtin_metrics()
     return METRICS.get(name)
 
 
 def list_metrics() -> list[MetricSpec]:
     """All registered metrics in registration order."""
-    import rbencore_nav.metrics  # noqa: F401
-
+    load_builtin_metrics()
     return [METRICS.get(n) for n in METRICS.names()]

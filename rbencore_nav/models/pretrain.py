@@ -27,7 +27,7 @@ import numpy as np
 import torch
 
 from rbencore_nav.models.loading import load_base
-from rbencore_nav.models.training import _LogCallback
+from rbencore_nav.models.training import LogCallback
 
 logger = logging.getLogger(__name__)
 _COPY = ("tokenizer.json", "tokenizer_config.json", "special_tokens_map.json", "chat_template.jinja",
@@ -120,7 +120,7 @@ def pretrain_checkpoint(base_dir: str | Path, out_dir: str | Path, texts: Sequen
     base_dir, out = Path(base_dir), Path(out_dir)
     model, processor = load_base(base_dir)
     for name, p in model.named_parameters():
-        p.requires_grad_(not ("visual" in name.split(".")))
+        p.requires_grad_("visual" not in name.split("."))
     blocks = pack_blocks(texts, processor.tokenizer, block_size, seed)
     out.mkdir(parents=True, exist_ok=True)
     on_cuda = model.device.type == "cuda"
@@ -130,7 +130,7 @@ def pretrain_checkpoint(base_dir: str | Path, out_dir: str | Path, texts: Sequen
         logging_strategy="steps", logging_steps=max(1, steps // 10), save_strategy="no", report_to="none",
         remove_unused_columns=False, dataloader_num_workers=0, use_cpu=not on_cuda,
         bf16=on_cuda and model.dtype == torch.bfloat16, disable_tqdm=not sys.stderr.isatty())
-    trainer = Trainer(model=model, args=args, train_dataset=_Blocks(blocks), callbacks=[_LogCallback()])
+    trainer = Trainer(model=model, args=args, train_dataset=_Blocks(blocks), callbacks=[LogCallback()])
     trainer.remove_callback(PrinterCallback)
     t0 = time.perf_counter()
     result = trainer.train()

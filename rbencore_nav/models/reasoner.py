@@ -59,13 +59,13 @@ from typing import Any
 import numpy as np
 import torch
 
-from rbencore_nav.datasets.records import Demonstration, PrimitiveType, ReasoningTrace
+from rbencore_nav.core.provenance import atomic_write_json, env_block
+from rbencore_nav.core.records import Demonstration, PrimitiveType, ReasoningTrace
 from rbencore_nav.encore.refine import Candidate, Proposal
 from rbencore_nav.encore.sequences import KINDS, Sequence, action_segments, format_action, render
 from rbencore_nav.models.loading import DEFAULT_MAX_PIXELS, DEFAULT_MIN_PIXELS, load_base
 from rbencore_nav.models.records import REASONER_FILE, TARGET_REGEX, Generation, ReasonerConfig
-from rbencore_nav.models.training import IGNORE_INDEX, _TrainingMixin, target_mask
-from rbencore_nav.provenance import atomic_write_json, env_block
+from rbencore_nav.models.training import IGNORE_INDEX, TrainingMixin, target_mask
 
 logger = logging.getLogger(__name__)
 
@@ -195,7 +195,7 @@ def token_logprobs(logits: torch.Tensor, targets: torch.Tensor, temperature: flo
     return out
 
 
-class Qwen3VLReasoner(_TrainingMixin):
+class Qwen3VLReasoner(TrainingMixin):
     """Qwen3-VL base + one LoRA adapter serving as prior and posterior (see module docstring).
 
     Build with :meth:`create` (fresh adapter) or :meth:`load` (saved adapter), not the constructor.

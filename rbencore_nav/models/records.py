@@ -6,7 +6,6 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
-from rbencore_nav.datasets.records import ReasoningTrace
 from rbencore_nav.models.loading import DEFAULT_MAX_PIXELS, DEFAULT_MIN_PIXELS
 
 #: LoRA on the language model's attention and MLP projections only (the vision blocks use attn.qkv/attn.proj and

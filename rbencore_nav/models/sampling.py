@@ -127,8 +127,8 @@ def sample_rows(model: Any, batch: dict[str, torch.Tensor], next_positions: torc
     for step in range(max_new_tokens):
         tok, lp = _gumbel_step(logits, temperature, banned, gen)
         is_end = torch.isin(tok, eos)
-        for j, i, t, q, e in zip(torch.nonzero(live).flatten().tolist(), rows[live].tolist(), tok[live].tolist(),
-                                 lp[live].tolist(), is_end[live].tolist(), strict=True):
+        for i, t, q, e in zip(rows[live].tolist(), tok[live].tolist(), lp[live].tolist(), is_end[live].tolist(),
+                              strict=True):
             ids[i].append(t)
             log_q[i] += q
             ended[i] = e

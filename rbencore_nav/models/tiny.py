@@ -68,7 +68,7 @@ def default_corpus(seed: int = 0, n_numbers: int = 64) -> list[str]:
     Returns:
         A list of text documents (deterministic given ``seed``).
     """
-    from rbencore_nav.datasets.records import (
+    from rbencore_nav.core.records import (
         DRIVING_PRIMITIVES,
         NAVIGATION_PRIMITIVES,
         Context,

@@ -35,9 +35,9 @@ from typing import Any
 import torch
 from transformers import PrinterCallback, Trainer, TrainerCallback
 
+from rbencore_nav.core.provenance import atomic_write_json, env_block
 from rbencore_nav.encore.sequences import Sequence
 from rbencore_nav.models.records import TrainReport
-from rbencore_nav.provenance import atomic_write_json, env_block
 
 logger = logging.getLogger(__name__)
 IGNORE_INDEX = -100
@@ -61,7 +61,7 @@ class TimeBudgetCallback(TrainerCallback):
         return control
 
 
-class _LogCallback(TrainerCallback):
+class LogCallback(TrainerCallback):
     """Forwards the Trainer's log dicts to this module's logger (instead of stdout)."""
 
     def on_log(self, args, state, control, logs=None, **kwargs):  # noqa: D102
@@ -169,7 +169,7 @@ class _CompletionTrainer(Trainer):
         return ShuffledLengthGroupedSampler(self._lengths, self.args.per_device_train_batch_size, gen)
 
 
-class _TrainingMixin:
+class TrainingMixin:
     """:meth:`train` and its rank-aware save, mixed into :class:`~rbencore_nav.models.reasoner.Qwen3VLReasoner`."""
 
     def train(self, sequences: Seq[Sequence], *, output_dir: str | Path, epochs: float = 1.0, lr: float = 2e-4,
@@ -221,11 +221,11 @@ class _TrainingMixin:
             disable_tqdm=not sys.stderr.isatty(), ddp_find_unused_parameters=False,
             include_num_input_tokens_seen="non_padding")
         dataset = CompletionDataset(sequences, self.encode, self.row_length)
-        callbacks = [_LogCallback(), *([budget] if budget else []), *callbacks]
+        callbacks = [LogCallback(), *([budget] if budget else []), *callbacks]
         trainer = _CompletionTrainer(model=self.model, args=args, train_dataset=dataset, data_collator=self.collate,
                                      callbacks=callbacks, compute_loss_func=completion_loss,
                                      lengths=dataset.lengths() if group_by_length else None)
-        trainer.remove_callback(PrinterCallback)  # it prints to stdout; _LogCallback logs instead
+        trainer.remove_callback(PrinterCallback)  # it prints to stdout; LogCallback logs instead
         t0 = time.perf_counter()
         result = trainer.train()
         runtime = time.perf_counter() - t0

@@ -22,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from rbencore_nav.provenance import env_block
+from rbencore_nav.core.provenance import env_block
 from rbencore_nav.sim import env as henv
 from rbencore_nav.sim.demo_builder import ego_state
 from rbencore_nav.sim.frames import DT_PLAN, constant_velocity_plan, ego_to_world, history_points

@@ -11,10 +11,10 @@ from typing import Any
 
 import numpy as np
 
-from rbencore_nav.datasets.records import Context
+from rbencore_nav.core.records import Context
 from rbencore_nav.sim import texts
 from rbencore_nav.sim.frames import DT_PLAN, N_FUTURE, heading_to_ego, world_to_ego
-from rbencore_nav.sim.recorder import _C, EpisodeRecord, ego_future, ego_history, frame_at, future_boxes
+from rbencore_nav.sim.recorder import EGO_COL, EpisodeRecord, ego_future, ego_history, frame_at, future_boxes
 
 HEADWAY_S = 1.0
 """Forward inflation of the ego box for Collidable Objects (1 s of headway)."""
@@ -57,13 +57,13 @@ def build_context(state: texts.EgoState, history: np.ndarray, image: str | None)
 
 def _state_at(rec: EpisodeRecord, t: int) -> texts.EgoState:
     e = rec.ego[t]
-    return ego_state(e[_C["speed"]], e[_C["heading"]], e[_C["road_heading"]], e[_C["accel"]], e[_C["steering"]],
+    return ego_state(e[EGO_COL["speed"]], e[EGO_COL["heading"]], e[EGO_COL["road_heading"]], e[EGO_COL["accel"]], e[EGO_COL["steering"]],
                      rec.ego_length)
 
 
 def _shoulders(rec: EpisodeRecord, t: int) -> tuple[int, float, float]:
     e = rec.ego[t]
-    lane, lat, w = int(e[_C["lane"]]), float(e[_C["lat"]]), float(e[_C["lane_width"]])
+    lane, lat, w = int(e[EGO_COL["lane"]]), float(e[EGO_COL["lat"]]), float(e[EGO_COL["lane_width"]])
     return lane, lane * w + w / 2 + lat, (rec.n_lanes - 1 - lane) * w + w / 2 - lat
 
 
@@ -77,7 +77,7 @@ def others_now(rec: EpisodeRecord, t: int) -> np.ndarray:
 def leader(rec: EpisodeRecord, t: int) -> tuple[float, float, float, float] | None:
     """``(x, y, speed, bumper gap)`` of the nearest car ahead in the ego lane, or None."""
     cars = others_now(rec, t)
-    lane = rec.ego[t, _C["lane"]]
+    lane = rec.ego[t, EGO_COL["lane"]]
     ahead = np.flatnonzero((cars[:, 3] == lane) & (cars[:, 1] > 0))
     if ahead.size == 0:
         return None
@@ -90,7 +90,7 @@ def collidable_hits(rec: EpisodeRecord, t: int, headway: float = HEADWAY_S) -> l
     """Cars whose future box overlaps the constant-speed ego box inflated forward by ``headway`` seconds."""
     from highway_env.utils import rotated_rectangles_intersect
 
-    v = float(rec.ego[t, _C["speed"]])
+    v = float(rec.ego[t, EGO_COL["speed"]])
     boxes = future_boxes(rec, t)
     now = others_now(rec, t)[:, :2]
     hits = []
@@ -112,7 +112,7 @@ def demo_part(rec: EpisodeRecord, t: int, *, seed: int, split: str, weather: str
     """The demonstration of step ``t`` (without Experience)."""
     future, history, state = ego_future(rec, t), ego_history(rec, t), _state_at(rec, t)
     goal = texts.mission_goal(future)
-    speed_lbl = texts.speed_label(state.speed, float(rec.ego[t + N_FUTURE, _C["speed"]]))
+    speed_lbl = texts.speed_label(state.speed, float(rec.ego[t + N_FUTURE, EGO_COL["speed"]]))
     lane, left, right = _shoulders(rec, t)
     cars = others_now(rec, t)
     prims = {

@@ -32,8 +32,8 @@ from typing import Any
 
 import numpy as np
 
-from rbencore_nav.datasets.records import write_jsonl
-from rbencore_nav.provenance import atomic_write_json, env_block
+from rbencore_nav.core.provenance import atomic_write_json, env_block
+from rbencore_nav.core.records import write_jsonl
 from rbencore_nav.sim import env as henv
 from rbencore_nav.sim import texts
 from rbencore_nav.sim.demo_builder import DemoPart, demo_part
@@ -257,8 +257,8 @@ def write_eval_bundle(path: Path, parts: Sequence[DemoPart], meta: Mapping[str, 
     if not parts:
         return None, "no val demonstrations"
     try:
-        from rbencore_nav.metrics.io import save_planning_bundle
-        from rbencore_nav.metrics.occupancy import occupancy_from_boxes  # noqa: F401
+        from rbencore_nav.evaluation.gt_bundle import save_planning_bundle
+        from rbencore_nav.metrics.planning.occupancy import occupancy_from_boxes  # noqa: F401
     except ModuleNotFoundError as exc:
         logger.warning("eval bundle not written: %s", exc)
         return None, f"eval bundle not written: {exc}"

@@ -16,9 +16,9 @@ def boxes_to_occupancy(boxes: np.ndarray) -> np.ndarray:
             [m], ``yaw`` from the forward axis towards +x [rad], ``length``, ``width`` [m].
 
     Returns:
-        ``(6, 200, 200)`` uint8 occupancy of future steps 1..6 (see ``rbencore_nav.metrics.occupancy``).
+        ``(6, 200, 200)`` uint8 occupancy of future steps 1..6 (see ``rbencore_nav.metrics.planning.occupancy``).
     """
-    from rbencore_nav.metrics.occupancy import occupancy_from_boxes
+    from rbencore_nav.metrics.planning.occupancy import occupancy_from_boxes
 
     b = np.asarray(boxes, dtype=np.float64)
     if b.ndim != 3 or b.shape[0] != 6 or b.shape[2] != 5:

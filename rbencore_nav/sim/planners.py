@@ -16,8 +16,8 @@ from typing import Any
 
 import numpy as np
 
-from rbencore_nav.datasets.records import Demonstration
-from rbencore_nav.registry import Registry
+from rbencore_nav.core.records import Demonstration
+from rbencore_nav.core.registry import Registry
 from rbencore_nav.sim.demo_builder import build_context
 from rbencore_nav.sim.frames import DT_PLAN, N_FUTURE, constant_velocity_plan, world_to_ego
 from rbencore_nav.sim.texts import EgoState

@@ -47,7 +47,7 @@ class EpisodeRecord:
 
 EGO_COLUMNS = ("x", "y", "vx", "vy", "heading", "speed", "accel", "steering", "lane", "lat", "road_heading",
                "crashed", "lane_width")
-_C = {name: i for i, name in enumerate(EGO_COLUMNS)}
+EGO_COL = {name: i for i, name in enumerate(EGO_COLUMNS)}
 
 
 def ego_arrays(vehicle: Any, road_heading: float) -> list[float]:
@@ -109,29 +109,29 @@ def record_episode(episode: int, *, seed: int, steps: int, env_id: str, config: 
 
 def valid_steps(rec: EpisodeRecord, steps: int) -> list[int]:
     """Steps ``t < steps`` whose full 3 s future was recorded without an ego crash."""
-    crashed = rec.ego[:, _C["crashed"]] > 0
+    crashed = rec.ego[:, EGO_COL["crashed"]] > 0
     last = len(rec.ego) - 1
     return [t for t in range(min(steps, len(rec.ego))) if t + N_FUTURE <= last and not crashed[t:t + N_FUTURE + 1].any()]
 
 
 def frame_at(rec: EpisodeRecord, t: int) -> tuple[np.ndarray, float]:
     """Ego world position and road heading at step ``t`` (the ego frame of that step)."""
-    return rec.ego[t, [_C["x"], _C["y"]]], float(rec.ego[t, _C["road_heading"]])
+    return rec.ego[t, [EGO_COL["x"], EGO_COL["y"]]], float(rec.ego[t, EGO_COL["road_heading"]])
 
 
 def ego_future(rec: EpisodeRecord, t: int) -> np.ndarray:
     """``(6, 2)`` ego-frame future positions at 0.5 ... 3.0 s after step ``t``."""
     origin, rh = frame_at(rec, t)
-    return world_to_ego(rec.ego[t + 1:t + N_FUTURE + 1, [_C["x"], _C["y"]]], origin, rh)
+    return world_to_ego(rec.ego[t + 1:t + N_FUTURE + 1, [EGO_COL["x"], EGO_COL["y"]]], origin, rh)
 
 
 def ego_history(rec: EpisodeRecord, t: int) -> np.ndarray:
     """``(4, 2)`` ego-frame history at -2.0 ... -0.5 s (constant-velocity back-extrapolated before t = 0)."""
     origin, rh = frame_at(rec, t)
     lo = max(0, t - N_HISTORY)
-    past_p = list(rec.ego[lo:t, [_C["x"], _C["y"]]])
-    past_v = list(rec.ego[lo:t, [_C["vx"], _C["vy"]]])
-    return history_points(past_p, past_v, origin, rec.ego[t, [_C["vx"], _C["vy"]]], rh)
+    past_p = list(rec.ego[lo:t, [EGO_COL["x"], EGO_COL["y"]]])
+    past_v = list(rec.ego[lo:t, [EGO_COL["vx"], EGO_COL["vy"]]])
+    return history_points(past_p, past_v, origin, rec.ego[t, [EGO_COL["vx"], EGO_COL["vy"]]], rh)
 
 
 def future_boxes(rec: EpisodeRecord, t: int) -> np.ndarray:

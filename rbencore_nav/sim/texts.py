@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 
-from rbencore_nav.datasets.records import PrimitiveType, primitive_set
+from rbencore_nav.core.records import PrimitiveType, primitive_set
 
 WEATHER = PrimitiveType("Weather", "<What is the weather like?>", "driving", "question",
                         "Distractor: random weather text unrelated to the driving decision.")

@@ -2,7 +2,7 @@
 
 Frame: the current LiDAR frame in metres, **x right, y forward** (forward is up in the plot), equal aspect.
 The occupancy grid is drawn with ``origin="lower"`` so cell ``[row, col]`` sits at
-``x = -50 + 0.5 col``, ``y = -50 + 0.5 row`` (the metric's layout, :mod:`rbencore_nav.metrics.planning`).
+``x = -50 + 0.5 col``, ``y = -50 + 0.5 row`` (the metric's layout, :mod:`rbencore_nav.metrics.planning.scoring`).
 The union of the occupied cells of the 6 future frames is shaded; cells that are 255 (past the scene end) and
 never occupied are tinted separately. The ego footprint (never rotated, centre 0.5 m ahead of the waypoint) is
 drawn at every step; counted collisions (footprint hit, GT footprint clear) get a red X.
@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from rbencore_nav.metrics.conventions import PlanningPreset, get_planning_preset
+from rbencore_nav.metrics.planning.conventions import PlanningPreset, get_planning_preset
 from rbencore_nav.viz import style
 
 __all__ = ["plot_bev", "plot_bev_grid"]
@@ -54,7 +54,7 @@ def _check(occupancy: Any, gt: Any, preds: Mapping[str, Any], preset: PlanningPr
 
 def _auto_collisions(occ: np.ndarray, gt: np.ndarray, preds: dict[str, np.ndarray],
                      preset: PlanningPreset) -> dict[str, np.ndarray]:
-    from rbencore_nav.metrics.planning import footprint_hits_unchecked
+    from rbencore_nav.metrics.planning.scoring import footprint_hits_unchecked
 
     trajs = np.stack([gt, *preds.values()], axis=1)[None]  # (1, T, 1 + P, 2)
     hits = footprint_hits_unchecked(trajs, occ[None], preset)[0]  # (T, 1 + P)

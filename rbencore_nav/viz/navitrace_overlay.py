@@ -3,7 +3,7 @@
 Frames: pixel coordinates at native resolution, x = column, y = row, origin top-left (as the score uses).
 
 Example:
-    >>> from rbencore_nav.metrics.navitrace import penalty_mask                       # doctest: +SKIP
+    >>> from rbencore_nav.metrics.navitrace.scoring import penalty_mask                       # doctest: +SKIP
     >>> fig, ax = plot_trace_overlay(img, gts, {"model": pred},                        # doctest: +SKIP
     ...                              penalty_mask=penalty_mask(seg, gts[0], "Human"), score=41.3)
     >>> fig.savefig("overlay.png")                                                     # doctest: +SKIP
@@ -68,7 +68,7 @@ def plot_trace_overlay(image: Any, gt_traces_px: Sequence[np.ndarray], preds: Ma
         image: ``(H, W, 3)`` uint8 array or PIL image.
         gt_traces_px: GT traces, each ``(m, 2)`` pixel points ``(x, y)``.
         preds: ``{label: (n, 2) pixel points (x, y)}``, drawn in distinct colours.
-        penalty_mask: Optional ``(H, W)`` mask values (e.g. :func:`rbencore_nav.metrics.navitrace.penalty_mask`),
+        penalty_mask: Optional ``(H, W)`` mask values (e.g. :func:`rbencore_nav.metrics.navitrace.scoring.penalty_mask`),
             shaded where non-zero.
         score: A score, or ``{label: score}``, shown in the title (NaN shows as "invalid").
         ax: Axes to draw into; a new figure sized to the image's aspect ratio is made when None.

@@ -91,7 +91,7 @@ def hand_navitrace(tmp_path: Path) -> HandNaviTrace:
     import numpy as np
     from PIL import Image
 
-    from rbencore_nav.datasets.samples_navitrace import _write_parquet
+    from rbencore_nav.datasets.navitrace.samples import write_parquet
 
     seg = np.full((HAND_H, HAND_W), 13, dtype=np.int64)
     seg[:40] = 15
@@ -107,7 +107,7 @@ def hand_navitrace(tmp_path: Path) -> HandNaviTrace:
                "natural_structured": "Structured", "task_type": "Navigation", "urban_rural": "Urban",
                "weather_conditions": "Sunny"}}
     root = tmp_path / "hand_nav"
-    _write_parquet([row], root / "data" / "validation-00000-of-00001.parquet")
+    write_parquet([row], root / "data" / "validation-00000-of-00001.parquet")
     pred, text_pred, responses = root / "model.jsonl", root / "model_text.jsonl", root / "responses.jsonl"
     pred.write_text("".join(json.dumps({"sample_id": sid, "embodiment": e, "trace": HAND_PRED}) + "\n"
                             for e in ("Human", "Bicycle")))

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from rbencore_nav.metrics.io import save_planning_bundle
+from rbencore_nav.evaluation.gt_bundle import save_planning_bundle
 
 ZERO = "[[0, 0], [0, 0], [0, 0], [0, 0], [0, 0], [0, 0]]"
 

@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from rbencore_nav.metrics.io import save_planning_bundle
+from rbencore_nav.evaluation.gt_bundle import save_planning_bundle
 
 PRED = {"a": [[0.0, 0.0]] * 6, "b": [[0.0, 0.0]] * 6}
 

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 
-from rbencore_nav.datasets.samples_navitrace import SampleFiles, make_navitrace_samples
+from rbencore_nav.datasets.navitrace.samples import SampleFiles, make_navitrace_samples
 
 SID, EMB = "synthetic_val_000", "Human"  # the first row of the straight_forward predictions
 TRACE = [[0.5, 0.95], [0.5, 0.5]]

@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 
 from rbencore_nav.cli.main import main
-from rbencore_nav.datasets.records import read_jsonl
-from rbencore_nav.datasets.samples_nuscenes import make_nuscenes_samples
+from rbencore_nav.core.records import read_jsonl
+from rbencore_nav.datasets.nuscenes.samples import make_nuscenes_samples
 
 
 @pytest.fixture(scope="module")

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from rbencore_nav.cli.main import main
-from rbencore_nav.metrics.io import save_planning_bundle
+from rbencore_nav.evaluation.gt_bundle import save_planning_bundle
 
 
 @pytest.mark.parametrize("cmd", ["eval", "list-metrics", "fit-scaling", "plot"])
@@ -95,7 +95,7 @@ def test_missing_invalid_and_threshold(tmp_path, capsys):
 
 
 def _nav_root(tmp_path):
-    from rbencore_nav.datasets.samples_navitrace import make_navitrace_samples
+    from rbencore_nav.datasets.navitrace.samples import make_navitrace_samples
 
     return make_navitrace_samples(tmp_path / "navitrace", n=2, seed=0)
 
@@ -186,7 +186,7 @@ def test_fit_scaling_cli(tmp_path, capsys):
 
 
 def test_sample_ids_restrict_navitrace_rows(tmp_path, capsys):
-    from rbencore_nav.datasets.samples_navitrace import make_navitrace_samples
+    from rbencore_nav.datasets.navitrace.samples import make_navitrace_samples
 
     files = make_navitrace_samples(tmp_path / "nav", n=3, seed=0)
     root = tmp_path / "nav"

@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from rbencore_nav.metrics.io import save_planning_bundle
+from rbencore_nav.evaluation.gt_bundle import save_planning_bundle
 
 
 @pytest.fixture
@@ -62,7 +62,7 @@ def test_summary_csv_and_markdown(cli, case: dict[str, Path], tmp_path: Path) ->
 
 
 def test_navitrace_summary_rows(cli, tmp_path: Path) -> None:
-    from rbencore_nav.datasets.samples_navitrace import make_navitrace_samples
+    from rbencore_nav.datasets.navitrace.samples import make_navitrace_samples
 
     nav = make_navitrace_samples(tmp_path / "nav", n=2, seed=0)
     res = cli("eval", "--metric", "navitrace", "--nav-pred", nav.preds["straight_forward"], "--nav-gt", nav.root,

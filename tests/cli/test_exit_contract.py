@@ -85,13 +85,13 @@ def test_verbose_after_a_nested_subcommand(cli, monkeypatch, tmp_path: Path) -> 
 
 
 def test_verbosity_counts_across_levels() -> None:
-    from rbencore_nav.cli.main import _verbosity
+    from rbencore_nav.cli.main import verbosity
 
     parser = build_parser()
-    assert _verbosity(parser.parse_args(["-v", "convert", "-v", "nuscenes", "-v", "--annotations", "a",
+    assert verbosity(parser.parse_args(["-v", "convert", "-v", "nuscenes", "-v", "--annotations", "a",
                                          "--out", "o"])) == 3
-    assert _verbosity(parser.parse_args(["eval", "-vv"])) == 2
-    assert _verbosity(parser.parse_args(["eval"])) == 0
+    assert verbosity(parser.parse_args(["eval", "-vv"])) == 2
+    assert verbosity(parser.parse_args(["eval"])) == 0
 
 
 def test_help_documents_the_contract(capsys) -> None:

@@ -15,7 +15,7 @@ from matplotlib.colors import to_rgb
 from PIL import Image
 
 from rbencore_nav.cli.main import main
-from rbencore_nav.metrics.io import save_planning_bundle
+from rbencore_nav.evaluation.gt_bundle import save_planning_bundle
 
 COLLISION_RGB = to_rgb("#d50000")  # viz.style.COLLISION_COLOR
 

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from rbencore_nav.datasets.records import DRIVING_PRIMITIVES, Context, Demonstration
+from rbencore_nav.core.records import DRIVING_PRIMITIVES, Context, Demonstration
 from rbencore_nav.encore.dropout import (
     WarmstartSet,
     all_primitives_sequences,

@@ -7,7 +7,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from rbencore_nav.datasets.records import DRIVING_PRIMITIVES, ReasoningTrace
+from rbencore_nav.core.records import DRIVING_PRIMITIVES, ReasoningTrace
 from rbencore_nav.encore.parsing import (
     ParsedTrajectory,
     bracketed_list,

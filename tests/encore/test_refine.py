@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import scipy.special
 
-from rbencore_nav.datasets.records import ReasoningTrace
+from rbencore_nav.core.records import ReasoningTrace
 from rbencore_nav.encore.protocol import ReasoningModel
 from rbencore_nav.encore.refine import (
     RefineRecord,

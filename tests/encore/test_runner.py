@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from rbencore_nav.datasets.records import ReasoningTrace
+from rbencore_nav.core.records import ReasoningTrace
 from rbencore_nav.encore.refine import refine
 from rbencore_nav.encore.runner import (
     DistInfo,

@@ -9,7 +9,7 @@ from functools import lru_cache
 import numpy as np
 import pytest
 
-from rbencore_nav.datasets.records import ReasoningTrace
+from rbencore_nav.core.records import ReasoningTrace
 from rbencore_nav.encore.refine import RefineRecord, importance_weights, refine
 from rbencore_nav.encore.stats import demo_log_ratios, primitive_stats
 from rbencore_nav.encore.tabular import TabularConfig, TabularModel

@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 
-from rbencore_nav.datasets.records import ReasoningTrace
+from rbencore_nav.core.records import ReasoningTrace
 from rbencore_nav.encore.tabular import (
     TABULAR_PRESETS,
     TabularConfig,

@@ -41,7 +41,7 @@ def force_fsdp_on_cpu() -> None:
 
 def fixture_demos():
     """Four text-only driving demonstrations and the full trace of the first (also used by the test)."""
-    from rbencore_nav.datasets.records import DRIVING_PRIMITIVES, Context, Demonstration, ReasoningTrace
+    from rbencore_nav.core.records import DRIVING_PRIMITIVES, Context, Demonstration, ReasoningTrace
 
     types = tuple(DRIVING_PRIMITIVES[i] for i in TYPES_IDX)
     demos = [Demonstration(id=f"d{i}", domain="driving", context=Context(text=f"Speed {20 + i} m/s."),

@@ -12,10 +12,10 @@ from pathlib import Path
 import pytest
 import torch
 
-from rbencore_nav.engine.config import load_config
 from rbencore_nav.models.arch import EXPERT_PARAMETERS, SHIPPED_DIR, lora_inventory, shipped_architectures
-from rbencore_nav.models.check import RunShape, check_model
 from rbencore_nav.models.memory import ArchSummary
+from rbencore_nav.recipe.check import RunShape, check_model
+from rbencore_nav.recipe.config import load_config
 
 REPO = Path(__file__).resolve().parents[2]
 R = 16  # lora_r of both paper configs

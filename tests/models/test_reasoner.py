@@ -9,10 +9,12 @@ import numpy as np
 import pytest
 import torch
 
-from rbencore_nav.datasets.records import DRIVING_PRIMITIVES, Context, Demonstration, ReasoningTrace
+from rbencore_nav.core.records import DRIVING_PRIMITIVES, Context, Demonstration, ReasoningTrace
 from rbencore_nav.encore.protocol import ReasoningModel
 from rbencore_nav.encore.sequences import render
-from rbencore_nav.models.reasoner import IGNORE_INDEX, Generation, Qwen3VLReasoner, ReasonerConfig, TrainReport
+from rbencore_nav.models.reasoner import Qwen3VLReasoner, TrainReport
+from rbencore_nav.models.records import Generation, ReasonerConfig
+from rbencore_nav.models.training import IGNORE_INDEX
 
 TYPES = (DRIVING_PRIMITIVES[0], DRIVING_PRIMITIVES[4])  # Mission Goal, Driving Plan: short texts
 LORA_NAME = re.compile(r"base_model\.model\.model\.language_model\.layers\.(\d)\."

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from rbencore_nav.datasets.records import DRIVING_PRIMITIVES, NAVIGATION_PRIMITIVES
+from rbencore_nav.core.records import DRIVING_PRIMITIVES, NAVIGATION_PRIMITIVES
 from rbencore_nav.encore.sequences import ACTION_HEADER
 from rbencore_nav.models.loading import load_base, load_image_processor, read_chat_template
 from rbencore_nav.models.tiny import (

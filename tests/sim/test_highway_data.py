@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from rbencore_nav.datasets.records import Demonstration, read_jsonl
+from rbencore_nav.core.records import Demonstration, read_jsonl
 from rbencore_nav.sim import texts
 from rbencore_nav.sim.frames import ego_to_world, history_points, world_to_ego
 from rbencore_nav.sim.highway_data import generate_highway_demos, retrieve_experience, val_episodes
@@ -141,7 +141,7 @@ def test_demos_content(runs):
 
 def test_eval_bundle_loads_and_gt_replay_is_perfect(runs, tmp_path):
     from rbencore_nav.cli.main import main
-    from rbencore_nav.metrics.io import load_planning_gt
+    from rbencore_nav.evaluation.reference_files import load_planning_gt
 
     base, report = runs[0], runs[1][1]
     gt = load_planning_gt(report.bundle)

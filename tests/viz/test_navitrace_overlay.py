@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from rbencore_nav.metrics.navitrace import penalty_mask
+from rbencore_nav.metrics.navitrace.geometry import penalty_mask
 from rbencore_nav.viz import style
 from rbencore_nav.viz.navitrace_overlay import plot_trace_overlay
 

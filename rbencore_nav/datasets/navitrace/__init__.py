@@ -1,0 +1,2 @@
+"""NaviTrace (Hugging Face parquet) -> navigation demonstrations with VQA primitives; the scene-grouped holdout;
+the bundled-sample generator."""

@@ -1,0 +1,156 @@
+"""NaviTrace evaluation: prediction JSONLs scored against the parquet dataset, one :class:`EvalReport` each.
+
+Split out of :mod:`rbencore_nav.evaluation.planning`, which re-exports every name; the counting rules (including
+the ``sample_ids`` filter) are in that module's docstring.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections.abc import Collection, Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+from rbencore_nav.evaluation.predictions import NaviTracePrediction, load_navitrace_predictions
+from rbencore_nav.evaluation.report import EvalReport, resolve_metric
+from rbencore_nav.metrics.registry import MetricSpec
+
+logger = logging.getLogger(__name__)
+
+NAV_COLUMNS = ("sample_id", "embodiment", "categories", "valid", "score", "cost", "dtw", "fde", "penalty",
+               "best_gt", "error")
+
+
+def evaluate_navitrace_files(spec: str | MetricSpec, pred_path: str | Path, gt_path: str | Path, *,
+                             allow_missing: bool = False, split: str | None = "validation",
+                             name: str | None = None, sample_ids: Collection[str] | None = None) -> EvalReport:
+    """Score one NaviTrace prediction JSONL against the parquet dataset (see :func:`evaluate_navitrace_many`)."""
+    return evaluate_navitrace_many([spec], {name or Path(pred_path).stem: pred_path}, gt_path,
+                                   allow_missing=allow_missing, split=split, sample_ids=sample_ids)[0]
+
+
+def evaluate_navitrace_many(specs: Sequence[str | MetricSpec], preds: Mapping[str, str | Path],
+                            gt_path: str | Path, *, allow_missing: bool = False,
+                            split: str | None = "validation",
+                            sample_ids: Collection[str] | None = None) -> list[EvalReport]:
+    """Score several NaviTrace presets x prediction files in one pass over the dataset.
+
+    Args:
+        specs: NaviTrace metric names or specs.
+        preds: ``{name: JSONL path}`` of ``{"sample_id", "embodiment", "trace" | "text"}`` rows.
+        gt_path: NaviTrace parquet folder or file (:func:`rbencore_nav.datasets.navitrace.convert.iter_navitrace`).
+        allow_missing: Count rows without a prediction as invalid instead of failing.
+        split: Dataset split to score (``None``: every split; the hidden test split cannot be scored).
+        sample_ids: Score only these scenarios (``None``: all). Every id must exist in ``gt_path``/``split``
+            (``ValueError`` otherwise); predictions for other samples count as ``n_extra``.
+
+    Returns:
+        One :class:`EvalReport` per (spec, prediction file), specs outer.
+    """
+    from rbencore_nav.evaluation.navitrace_files import iter_navitrace
+
+    resolved = [resolve_metric(s, "navitrace") for s in specs]
+    wanted = None if sample_ids is None else frozenset(sample_ids)
+    if wanted is not None and not wanted:
+        raise ValueError("sample_ids is empty: nothing to score (pass None to score every sample)")
+    loaded = {n: load_navitrace_predictions(p) for n, p in preds.items()}
+    rows: dict[tuple[str, str], list[Any]] = {(s.name, n): [] for s in resolved for n in loaded}
+    gt_keys: list[tuple[str, str]] = []
+    seen: set[str] = set()
+    for sample in iter_navitrace(gt_path, split=split):
+        if wanted is not None and sample.sample_id not in wanted:
+            continue
+        seen.add(sample.sample_id)
+        for emb in sample.embodiments:
+            gt_keys.append((sample.sample_id, emb))
+            for n, table in loaded.items():
+                pred = table.get((sample.sample_id, emb))
+                for s in resolved:
+                    rows[(s.name, n)].append(_score_nav_row(s, pred, sample, emb))
+    if wanted is not None and wanted - seen:
+        raise ValueError(f"{gt_path} (split {split!r}): sample_ids not in the dataset: {sorted(wanted - seen)[:5]}")
+    _check_missing(loaded, preds, gt_keys, allow_missing)
+    reports = []
+    key_set = set(gt_keys)
+    selected = None if wanted is None else sorted(wanted)
+    for s in resolved:
+        for n, table in loaded.items():
+            n_extra = sum(1 for k in table if k not in key_set)
+            reports.append(_nav_report(s, n, rows[(s.name, n)], n_extra, str(preds[n]), str(gt_path), split,
+                                       selected))
+    return reports
+
+
+def _check_missing(loaded: Mapping[str, Mapping[tuple[str, str], Any]], paths: Mapping[str, Any],
+                   gt_keys: Sequence[tuple[str, str]], allow_missing: bool) -> None:
+    if allow_missing:
+        return
+    for n, table in loaded.items():
+        missing = [k for k in gt_keys if k not in table]
+        if missing:
+            raise ValueError(f"{paths[n]}: {len(missing)} of {len(gt_keys)} (sample_id, embodiment) rows have no "
+                             f"prediction (first: {missing[:5]}); pass allow_missing (CLI: --allow-missing) to "
+                             "count them as invalid")
+
+
+def _invalid_score(reason: str) -> Any:
+    from rbencore_nav.metrics.navitrace.summary import TraceScore
+
+    nan = math.nan
+    return TraceScore(nan, nan, nan, nan, nan, False, reason, -1)
+
+
+def _score_nav_row(spec: MetricSpec, pred: NaviTracePrediction | None, sample: Any, emb: str) -> Any:
+    """One (sample, embodiment) row; any exception becomes an invalid row naming its type (isolated here)."""
+    from rbencore_nav.metrics.navitrace.parse import to_pixels
+    from rbencore_nav.metrics.navitrace.scoring import score_response, score_trace
+    from rbencore_nav.metrics.navitrace.summary import NaviTraceRow
+
+    categories = tuple(sample.category)
+    if pred is None:
+        return NaviTraceRow(sample.sample_id, emb, categories, _invalid_score("missing"))
+    try:
+        gts = sample.gt_traces(emb)
+        if pred.trace is not None:
+            res = score_trace(to_pixels(pred.trace, sample.width, sample.height), gts, sample.segmentation_mask,
+                              emb, spec.preset)
+        elif pred.error is None and pred.text is not None:
+            res = score_response(pred.text, gts, sample.segmentation_mask, emb, (sample.width, sample.height),
+                                 spec.preset)
+        else:
+            res = _invalid_score(pred.error or "no trace")
+    except Exception as exc:  # noqa: BLE001 - outermost per-row loop: isolate, record, count
+        logger.warning("sample %s / %s: %s: %s", sample.sample_id, emb, type(exc).__name__, exc)
+        res = _invalid_score(f"error: {type(exc).__name__}: {exc}")
+    return NaviTraceRow(sample.sample_id, emb, categories, res)
+
+
+def _nav_report(spec: MetricSpec, name: str, rows: Sequence[Any], n_extra: int, pred_path: str, gt_path: str,
+                split: str | None, sample_ids: list[str] | None = None) -> EvalReport:
+    from rbencore_nav.metrics.navitrace.summary import aggregate
+
+    summary = aggregate(rows, spec.preset)
+    n_missing = sum(1 for r in rows if r.result.reason == "missing")
+    n_valid = sum(1 for r in rows if r.result.valid)
+    counts = {"n_samples": len(rows), "n_valid": n_valid, "n_invalid": len(rows) - n_valid - n_missing,
+              "n_missing": n_missing, "n_extra": n_extra, "n_scenarios": len({r.sample_id for r in rows}),
+              "n_gt_collision": None, "n_masked_steps": None}
+    table = []
+    for r in rows:
+        d = r.result.to_dict()
+        table.append({"sample_id": r.sample_id, "embodiment": r.embodiment, "categories": "|".join(r.categories),
+                      "valid": r.result.valid, **{k: _blank(d[k]) for k in ("score", "cost", "dtw", "fde", "penalty")},
+                      "best_gt": d["best_gt"], "error": d["reason"]})
+    notes = [] if n_missing == 0 else [f"{n_missing} rows had no prediction and count as invalid (NaN, dropped)"]
+    inputs: dict[str, Any] = {"pred": pred_path, "gt": gt_path, "split": split}
+    if sample_ids is not None:
+        inputs["sample_ids"] = sample_ids
+        notes.append(f"scored only the {len(sample_ids)} selected samples (sample_ids filter); predictions for "
+                     f"other samples count as extra ({n_extra})")
+    return EvalReport(spec.name, "navitrace", name, spec.to_dict(), summary.to_dict(), counts, tuple(table),
+                      NAV_COLUMNS, inputs, tuple(notes))
+
+
+def _blank(v: Any) -> Any:
+    return "" if v is None else v

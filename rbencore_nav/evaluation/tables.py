@@ -1,0 +1,158 @@
+"""Table rendering: the UniAD / ST-P3 planning table and the NaviTrace table, as rich text or markdown.
+
+Split out of :mod:`rbencore_nav.evaluation.planning`, which re-exports the public names. Each table is first built
+as a :class:`TableData` (title, headers, cells, notes), then rendered by :func:`render_tables` (rich, for the
+console: cells and headers never wrap or truncate, the table is as wide as its content) or
+:func:`render_markdown` (``summary.md``).
+"""
+
+from __future__ import annotations
+
+import io
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+from rbencore_nav.evaluation.report import EvalReport, group_by_metric
+
+_CONSOLE_WIDTH = 10_000  # rich tables do not expand by default, so this only lifts the wrap limit
+
+
+@dataclass(frozen=True)
+class TableData:
+    """One results table before rendering.
+
+    Attributes:
+        title: Table title (metric preset, version, averaging rule).
+        headers: Column headers.
+        left: Number of leading left-aligned (label) columns; the others are right-aligned numbers.
+        rows: Cell text, one tuple per row.
+        notes: Caption lines (loader quirks, fallbacks).
+    """
+
+    title: str
+    headers: tuple[str, ...]
+    left: int
+    rows: tuple[tuple[str, ...], ...]
+    notes: tuple[str, ...] = ()
+
+
+def _fmt(v: Any, digits: int = 2) -> str:
+    if v is None or (isinstance(v, float) and not math.isfinite(v)):
+        return "n/a"
+    return f"{float(v):.{digits}f}"
+
+
+def _esc(text: Any) -> str:
+    from rich.markup import escape
+
+    return escape(str(text))
+
+
+def planning_table(reports: Sequence[EvalReport]) -> TableData:
+    """UniAD / ST-P3 layout for reports of one planning metric: per method, rows ``L2 (m)`` and ``Col. (%)``,
+    columns ``1s 2s 3s Avg.``, with the counts beside and the notes as caption."""
+    spec = reports[0].spec
+    params = spec["parameters"]
+    labels = [f"{(s + 1) * params['dt']:g}s" for s in params["reported_steps"]]
+    rows: list[tuple[str, ...]] = []
+    notes: list[str] = []
+    for r in reports:
+        c = r.counts
+        for k, (key, label) in enumerate((("l2", "L2 (m)"), ("collision", "Col. (%)"))):
+            vals = r.summary.get(key) or {}
+            counts = [str(c["n_valid"]), str(c["n_invalid"]), str(c["n_missing"]),
+                      str(c["n_gt_collision"]) if c["n_gt_collision"] is not None else "n/a"] if k == 0 else [""] * 4
+            rows.append((r.pred_name if k == 0 else "", label, *[_fmt(vals.get(lab)) for lab in labels],
+                         _fmt(vals.get("avg")), *counts))
+        notes += [n for n in r.notes if n not in notes]
+    return TableData(f"{spec['name']} (metric v{spec['version']}): {params.get('averaging_rule', '')}",
+                     ("Method", "Metric", *labels, "Avg.", "n_valid", "n_invalid", "n_missing", "n_gt_col"), 2,
+                     tuple(rows), tuple(notes))
+
+
+def navitrace_table(reports: Sequence[EvalReport]) -> TableData:
+    """NaviTrace layout for reports of one preset: rows = overall, each embodiment, each category; per method
+    the mean score (invalid rows dropped) and ``n_valid/n_invalid``."""
+    spec = reports[0].spec
+    headers = ["Group"]
+    for r in reports:
+        headers += [r.pred_name, "valid/invalid"]
+    groups: list[tuple[str, str, str]] = [("Overall", "overall", "")]
+    for section, key in (("embodiment", "per_embodiment"), ("category", "per_category")):
+        names: list[str] = []
+        for r in reports:
+            names += [n for n in r.summary.get(key, {}) if n not in names]
+        groups += [(f"{section}: {n}", key, n) for n in names]
+    rows = []
+    for label, key, sub in groups:
+        cells = [label]
+        for r in reports:
+            stats = r.summary.get(key) if not sub else r.summary.get(key, {}).get(sub)
+            cells += ([_fmt(stats.get("mean")), f"{stats['n_valid']}/{stats['n_invalid']}"] if stats
+                      else ["", ""])
+        rows.append(tuple(cells))
+    notes = tuple(f"{r.pred_name}: {n}" for r in reports for n in r.notes)
+    title = (f"{spec['name']} (metric v{spec['version']}, reference "
+             f"{spec['parameters'].get('reference_commit', '?')}): score, invalid rows dropped")
+    return TableData(title, tuple(headers), 1, tuple(rows), notes)
+
+
+def tables(reports: Sequence[EvalReport]) -> list[TableData]:
+    """One :class:`TableData` per metric, in report order."""
+    return [planning_table(reps) if reps[0].kind == "planning" else navitrace_table(reps)
+            for reps in group_by_metric(reports).values()]
+
+
+def render_rich(data: TableData) -> str:
+    """A table as rich box-drawing text; no header or cell is wrapped, truncated or ellipsised."""
+    from rich.console import Console
+    from rich.table import Table
+
+    table = Table(title=_esc(data.title), title_justify="left", caption_justify="left",
+                  caption=_esc("\n".join(data.notes)) if data.notes else None)
+    for i, head in enumerate(data.headers):
+        table.add_column(_esc(head), justify="left" if i < data.left else "right", no_wrap=True, overflow="fold",
+                         min_width=len(head))
+    for row in data.rows:
+        table.add_row(*(_esc(c) for c in row))
+    console = Console(file=io.StringIO(), width=_CONSOLE_WIDTH, color_system=None, force_terminal=False,
+                      legacy_windows=False)
+    console.print(table)
+    return "\n".join(line.rstrip() for line in console.file.getvalue().splitlines()) + "\n"
+
+
+def _md_cell(text: str) -> str:
+    return str(text).replace("|", "\\|").replace("\n", " ")
+
+
+def render_markdown_table(data: TableData) -> str:
+    """A table as GitHub markdown: bold title line, the table, then the notes as a list."""
+    align = [":---" if i < data.left else "---:" for i in range(len(data.headers))]
+    lines = [f"**{_md_cell(data.title)}**", "", "| " + " | ".join(_md_cell(h) for h in data.headers) + " |",
+             "| " + " | ".join(align) + " |"]
+    lines += ["| " + " | ".join(_md_cell(c) for c in row) + " |" for row in data.rows]
+    if data.notes:
+        lines += [""] + [f"- {_md_cell(n)}" for n in data.notes]
+    return "\n".join(lines) + "\n"
+
+
+def render_planning_table(reports: Sequence[EvalReport]) -> str:
+    """Rich text of :func:`planning_table`."""
+    return render_rich(planning_table(reports))
+
+
+def render_navitrace_table(reports: Sequence[EvalReport]) -> str:
+    """Rich text of :func:`navitrace_table`."""
+    return render_rich(navitrace_table(reports))
+
+
+def render_tables(reports: Sequence[EvalReport]) -> str:
+    """Every metric's table as rich text, in report order."""
+    return "\n".join(render_rich(t) for t in tables(reports))
+
+
+def render_markdown(reports: Sequence[EvalReport]) -> str:
+    """Every metric's table as markdown (the content of ``summary.md``)."""
+    return "\n".join(render_markdown_table(t) for t in tables(reports))

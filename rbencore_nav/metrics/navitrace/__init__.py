@@ -1,0 +1,2 @@
+"""The NaviTrace score: presets, trace parsing, geometry (DTW, penalties), aggregation, and the full-image
+reference implementation used as parity oracle."""

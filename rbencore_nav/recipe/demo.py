@@ -1,0 +1,387 @@
+"""``rbencore-nav demo``: the whole recipe on highway-env data with the tiny model, one summary table.
+
+data -> tiny base (built, then language-pretrained on the training texts: the stand-in for a pretrained VLM)
+-> warmstart (reasoning dropout) -> refine (K posterior samples, exact SIR) -> bootstrap (fresh adapter on
+the refined traces), plus the no-reasoning and all-primitives baselines (same step budget as bootstrap), the
+random-primitives baseline (the warm-started prior itself) and a constant-velocity planner -> open-loop UniAD /
+ST-P3 evaluation on the held-out episodes -> a short closed-loop run -> ``summary.json``, ``summary.md`` and
+``primitive_frequency.png``. Every stage is resumable (finished stages are skipped).
+
+The summary states what the run shows and what it cannot: it evaluates the demo's acceptance checks (parse rates,
+well-formed candidates, candidate frequencies at 1 - d, R&B-EnCoRe against its baselines, answer length, the
+Weather distractor) on the numbers of the run, and the per-primitive weight decomposition that explains them.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from rbencore_nav.core.provenance import atomic_write_json, atomic_write_text, env_block
+from rbencore_nav.recipe.config import RecipeConfig, load_config
+
+log = logging.getLogger(__name__)
+CONFIG_DIR = Path(__file__).resolve().parents[2] / "configs"
+CAVEAT = ("A tiny model (a few hundred thousand parameters, language-pretrained for a minute on the training texts, "
+          "then trained for minutes per stage on CPU) exercises the whole method, but its numbers are not driving "
+          "results: constant velocity out-drives every model here, and the refined frequencies reflect what such a "
+          "small prior can and cannot predict (see the action / reasoning terms). Real results need real Qwen3-VL "
+          "weights (configs/nuscenes_av.yaml).")
+
+
+@dataclass
+class StageTimer:
+    """Wall time per named stage (logged at INFO as each stage starts and ends)."""
+
+    times: dict[str, float] = field(default_factory=dict)
+
+    @contextmanager
+    def __call__(self, name: str) -> Iterator[None]:
+        log.info("demo: %s ...", name)
+        t0 = time.perf_counter()
+        yield
+        self.times[name] = round(time.perf_counter() - t0, 2)
+        log.info("demo: %s done in %.1f s", name, self.times[name])
+
+
+@dataclass(frozen=True)
+class Method:
+    """One row of the demo table: a trained run predicted in one mode."""
+
+    label: str
+    run: str
+    mode: str
+
+
+# The random-primitives baseline is the warm-started prior itself (paper Sec. V).
+METHODS = (Method("No reasoning", "noreason", "noreason"), Method("All primitives", "all", "reason"),
+           Method("Random primitives", "warmstart", "reason"), Method("R&B-EnCoRe", "bootstrap", "reason"),
+           Method("R&B-EnCoRe, action forcing", "bootstrap", "forced"))
+RBE = "R&B-EnCoRe"
+
+
+def demo_config(long: bool = False, path: str | Path | None = None, overrides: list[str] | None = None) -> RecipeConfig:
+    """The demo's recipe config (``configs/tiny_highway[_long].yaml`` unless ``path`` is given)."""
+    cfg_path = Path(path) if path else CONFIG_DIR / ("tiny_highway_long.yaml" if long else "tiny_highway.yaml")
+    if not cfg_path.is_file():
+        raise FileNotFoundError(f"demo config {cfg_path} not found (run from a source checkout or pass --config)")
+    return load_config(cfg_path, overrides)
+
+
+def _train_all(cfg: RecipeConfig, out: Path, data: Any, base: Path, timer: StageTimer) -> dict[str, Any]:
+    from rbencore_nav.recipe.stages import run_refine, run_train_stage
+
+    records = {}
+    with timer("warmstart"):
+        records["warmstart"] = run_train_stage(cfg, "warmstart", out / "warmstart", data, base)
+    with timer("refine"):
+        records["refine"] = run_refine(cfg, out / "warmstart", out / "refine", data)
+    with timer("bootstrap"):
+        records["bootstrap"] = run_train_stage(cfg, "bootstrap", out / "bootstrap", data, base,
+                                               refined=str(out / "refine" / "refined.jsonl"))
+    for name in ("noreason", "all"):
+        if name in cfg.baselines:
+            with timer(f"baseline {name}"):
+                records[name] = run_train_stage(cfg, name, out / name, data, base)
+    return records
+
+
+def constant_velocity_predictions(demos: list[Any]) -> dict[str, list[list[float]]]:
+    """Open-loop constant velocity for each demonstration.
+
+    Uses the simulator ego state when the demonstration has one (``meta.ego_state``: straight along the ego
+    heading at the current speed), else the context's ``Historical Trajectory`` (the last point is the position
+    0.5 s ago, so the future is ``k * (-p_last)``). A demonstration with neither is an error.
+    """
+    from rbencore_nav.encore.parsing import bracketed_list, points_from_literal
+
+    out, steps = {}, np.arange(1, 7)
+    for d in demos:
+        st = d.meta.get("ego_state")
+        if st is not None:
+            t = 0.5 * steps
+            v, yaw = float(st["speed"]), float(st["yaw"])
+            traj = np.stack([v * t * np.sin(yaw), v * t * np.cos(yaw)], axis=1)
+        else:
+            try:
+                hist = points_from_literal(bracketed_list(d.context.text, "Historical Trajectory"), 4)
+            except ValueError as exc:
+                raise ValueError(f"demonstration {d.id!r}: no ego state or historical trajectory for the "
+                                 f"constant-velocity planner ({exc})") from None
+            traj = steps[:, None] * -hist[-1][None, :]
+        out[d.id] = traj.round(4).tolist()
+    return out
+
+
+def _answer_primitives(pred_dir: Path, names: list[str]) -> dict[str, float]:
+    """Fraction of a method's generated answers that contain each primitive (from ``per_sample.jsonl``)."""
+    rows = [json.loads(line) for line in (pred_dir / "per_sample.jsonl").read_text().splitlines() if line.strip()]
+    return {n: sum(n in r["primitives"] for r in rows) / max(len(rows), 1) for n in names}
+
+
+def _predict_all(cfg: RecipeConfig, out: Path, data: Any, timer: StageTimer) -> dict[str, dict[str, Any]]:
+    from rbencore_nav.recipe.predict import predict_run
+
+    names = [t.name for t in data.types]
+    results: dict[str, dict[str, Any]] = {}
+    for m in METHODS:
+        if m.run not in ("warmstart", "bootstrap") and m.run not in cfg.baselines:
+            continue
+        if m.mode == "forced" and not cfg.predict.action_forcing:
+            continue
+        pdir = out / "predict" / f"{m.run}_{m.mode}"
+        with timer(f"predict {m.label}"):
+            res = predict_run(out / m.run, list(data.val), pdir, mode=m.mode,
+                              max_new_tokens=cfg.predict.max_new_tokens, batch_size=cfg.predict.batch_size)
+        results[m.label] = {**res, "dir": str(pdir), "answer_primitives": _answer_primitives(pdir, names)}
+    cv_dir = out / "predict" / "constant_velocity"
+    atomic_write_json(cv_dir / "predictions.json", constant_velocity_predictions(list(data.val)))
+    results["Constant velocity"] = {"dir": str(cv_dir), "n_parse_failed": 0, "n_hit_cap": 0, "mean_tokens": None}
+    return results
+
+
+def evaluate_predictions(pred_dir: Path, eval_gt: str | Any, ids: list[str]) -> dict[str, Any]:
+    """UniAD and ST-P3 tables on the evaluated demonstrations, plus UniAD L2 over the parsed predictions only.
+
+    Args:
+        pred_dir: A ``predict`` output folder (``predictions.json`` and, for models, ``per_sample.jsonl``).
+        eval_gt: The planning GT bundle path, or an already loaded ``PlanningGT`` (load once when scoring several
+            prediction folders); it may hold more tokens than were predicted (``data.max_val``).
+        ids: The evaluated demonstration ids (every one must be in the GT).
+    """
+    from rbencore_nav.evaluation.reference_files import load_planning_gt
+    from rbencore_nav.metrics.planning.scoring import evaluate_planning
+
+    gt = load_planning_gt(eval_gt) if isinstance(eval_gt, (str, Path)) else eval_gt
+    where = {t: i for i, t in enumerate(gt.tokens)}
+    absent = [i for i in ids if i not in where]
+    if absent:
+        raise ValueError(f"{eval_gt}: {len(absent)} evaluated demonstrations are not in the GT, e.g. {absent[:3]}")
+    sel = np.array([where[i] for i in ids], dtype=np.int64)
+    preds = json.loads((pred_dir / "predictions.json").read_text())
+    missing = [t for t in ids if t not in preds]
+    if missing:
+        raise ValueError(f"{pred_dir}: {len(missing)} demonstrations without prediction, e.g. {missing[:3]}")
+    failed: set[str] = set()
+    per_sample = pred_dir / "per_sample.jsonl"
+    if per_sample.is_file():
+        failed = {r["demo_id"] for r in map(json.loads, per_sample.read_text().splitlines()) if r["parse_failed"]}
+    pred = np.array([preds[t] for t in ids], dtype=np.float64)
+    traj, mask, occ = gt.traj[sel], gt.mask[sel], gt.occ[sel]
+    occ_stp3 = gt.occ_stp3[sel] if gt.occ_stp3 is not None else occ
+    res = {"uniad": evaluate_planning(pred, traj, mask, occ, convention="uniad"),
+           "stp3": evaluate_planning(pred, traj, mask, occ_stp3, convention="stp3")}
+    ok = np.array([t not in failed for t in ids])
+    parsed = (evaluate_planning(pred[ok], traj[ok], mask[ok], occ[ok], convention="uniad").l2 if ok.any() else None)
+    return {"uniad": res["uniad"].to_dict(), "stp3": res["stp3"].to_dict(), "l2_parsed_uniad": parsed,
+            "n_parsed": int(ok.sum()), "n_samples": len(ids), "gt": str(eval_gt)}
+
+
+def _closed_loop(cfg: RecipeConfig, out: Path, timer: StageTimer) -> dict[str, Any]:
+    """A short closed-loop run: expert, constant velocity and the bootstrapped model."""
+    from rbencore_nav.recipe.predict import make_predict_fn
+    from rbencore_nav.sim.closed_loop import run_closed_loop
+    from rbencore_nav.sim.planners import ConstantVelocityPlanner, ExpertPlanner, ModelPlanner
+
+    model_fn = make_predict_fn(out / "bootstrap", max_new_tokens=cfg.predict.max_new_tokens)
+    planners = {"Expert": ExpertPlanner(), "Constant velocity": ConstantVelocityPlanner(),
+                RBE: ModelPlanner(model_fn, name=RBE, params={"run_dir": str(out / "bootstrap")})}
+    results = {}
+    for name, planner in planners.items():
+        with timer(f"closed loop {name}"):
+            rep = run_closed_loop(planner, n_episodes=cfg.closed_loop.episodes, seed=cfg.seed + 1000,
+                                  duration_s=cfg.closed_loop.duration_s, work_dir=out / "closed_loop")
+        results[name] = rep.to_dict()
+    atomic_write_json(out / "closed_loop.json", results)
+    return results
+
+
+def primitive_table(refine: dict[str, Any], keep_rate: dict[str, float], answers: dict[str, float] | None
+                    ) -> list[dict[str, Any]]:
+    """One row per primitive: realised warm-start keep rate, candidate and refined frequencies, ΔI, the action and
+    reasoning terms of the weights, and how often R&B-EnCoRe's answers contain it."""
+    rows = []
+    for p in refine["primitive_stats"]["primitives"]:
+        rows.append({"primitive": p["name"], "warmstart_rate": keep_rate.get(p["name"]),
+                     "candidate_freq": p["freq_candidates"], "refined_freq": p["freq_refined"],
+                     "delta_I": p["delta_i"], "action_term": p["action_term_diff"],
+                     "reasoning_term": p["reasoning_term_diff"],
+                     "answer_freq": None if answers is None else answers.get(p["name"])})
+    return rows
+
+
+def _fmt(v: Any, nd: int = 2) -> str:
+    return "-" if v is None or (isinstance(v, float) and not np.isfinite(v)) else f"{v:.{nd}f}"
+
+
+def summary_table(methods: dict[str, dict[str, Any]], closed: dict[str, Any]) -> str:
+    """Markdown table in the layout of the paper's Table III, plus tokens, parse failures and crash rate."""
+    head = ("| Method | L2 1s | L2 2s | L2 3s | L2 Avg | L2 Avg (parsed) | Col 1s | Col 2s | Col 3s | Col Avg "
+            "| parse fail | tokens | crash rate |")
+    lines = [head, "|" + "---|" * 13]
+    for name, m in methods.items():
+        ev = m["eval"]["uniad"]
+        parsed = m["eval"]["l2_parsed_uniad"]
+        crash = closed.get(name, {}).get("summary", {}).get("crash_rate")
+        lines.append("| " + " | ".join([
+            name, *(_fmt(ev["l2"][k]) for k in ("1s", "2s", "3s", "avg")), _fmt(parsed["avg"] if parsed else None),
+            *(_fmt(ev["collision"][k]) for k in ("1s", "2s", "3s", "avg")),
+            f"{m.get('n_parse_failed', 0)}/{m['eval']['n_samples']}", _fmt(m.get("mean_tokens"), 0),
+            _fmt(crash)]) + " |")
+    return "\n".join(lines)
+
+
+def frequency_table(rows: list[dict[str, Any]]) -> str:
+    """Markdown table of :func:`primitive_table` rows."""
+    lines = ["| Primitive | warm start | posterior candidates | refined | ΔI estimate | action term | reasoning term "
+             "| R&B answers |", "|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        lines.append(f"| {r['primitive']} | {_fmt(r['warmstart_rate'])} | {_fmt(r['candidate_freq'])} | "
+                     f"{_fmt(r['refined_freq'])} | {_fmt(r['delta_I'], 3)} | {_fmt(r['action_term'])} | "
+                     f"{_fmt(r['reasoning_term'])} | {_fmt(r['answer_freq'])} |")
+    return "\n".join(lines)
+
+
+def refine_diagnostics(refine: dict[str, Any]) -> dict[str, Any]:
+    """The refinement run's health: well-formed fraction, cap hits, ESS, mean weight terms, fallbacks."""
+    s = refine["primitive_stats"]
+    return {"n_demos": s["n_demos"], "n_candidates": s["n_candidates"],
+            "well_formed_frac": s["n_well_formed"] / max(s["n_candidates"], 1), "n_hit_cap": s["n_hit_cap"],
+            "n_fallback": s["n_fallback"], "n_drawn_malformed": s["n_drawn_malformed"],
+            "n_drawn_empty": s["n_drawn_empty"], "mean_ess": s["mean_ess"], "ess_quantiles": s["ess_quantiles"],
+            "mean_bound": s["mean_bound"], "mean_action_term": s["mean_action_term"],
+            "mean_reasoning_term": s["mean_reasoning_term"], "mean_length_candidates": s["mean_length_candidates"],
+            "mean_length_refined": s["mean_length_refined"], "degenerate": s["degenerate"]}
+
+
+@dataclass(frozen=True)
+class Check:
+    """One acceptance check of the demo: what was measured against which bar."""
+
+    name: str
+    value: str
+    bar: str
+    passed: bool
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"name": self.name, "value": self.value, "bar": self.bar, "passed": self.passed}
+
+
+def acceptance_checks(methods: dict[str, dict[str, Any]], rows: list[dict[str, Any]], diag: dict[str, Any],
+                      d: float, n_val: int) -> list[Check]:
+    """The demo's definition of "the method shows": parse rates, well-formed candidates, candidate frequencies at
+    1 - d, R&B-EnCoRe's L2 against All / Random primitives, its answer length, the Weather distractor."""
+    checks = [Check("held-out scenes", str(n_val), ">= 64", n_val >= 64)]
+    for label, m in methods.items():
+        if m.get("mean_tokens") is None:
+            continue
+        n = m["eval"]["n_samples"]
+        rate = 1.0 - m["n_parse_failed"] / max(n, 1)
+        checks.append(Check(f"{label}: answers parsed", f"{rate:.1%}", ">= 97 %", rate >= 0.97))
+    wf = diag["well_formed_frac"]
+    checks.append(Check("refine: well-formed candidates", f"{wf:.1%}", ">= 95 %", wf >= 0.95))
+    worst = max(rows, key=lambda r: abs(r["candidate_freq"] - (1 - d)))
+    dev = abs(worst["candidate_freq"] - (1 - d))
+    checks.append(Check("refine: candidate frequency vs 1 - d", f"{worst['primitive']} {worst['candidate_freq']:.2f}",
+                        f"every primitive within 0.15 of {1 - d:.2f}", dev <= 0.15))
+
+    def l2(label: str) -> float | None:
+        return methods[label]["eval"]["uniad"]["l2"]["avg"] if label in methods else None
+
+    rbe, allp, rnd = l2(RBE), l2("All primitives"), l2("Random primitives")
+    if None not in (rbe, allp, rnd):
+        checks.append(Check("R&B-EnCoRe L2 avg < All and < Random", f"{rbe:.2f} vs {allp:.2f} / {rnd:.2f}",
+                            "lower than both", rbe < allp and rbe < rnd))
+    if RBE in methods and "All primitives" in methods:
+        ratio = methods[RBE]["mean_tokens"] / max(methods["All primitives"]["mean_tokens"], 1e-9)
+        checks.append(Check("R&B-EnCoRe tokens / All-primitives tokens", f"{ratio:.0%}", "<= 35 %", ratio <= 0.35))
+    by = {r["primitive"]: r for r in rows}
+    if "Weather" in by and RBE in methods:
+        w = methods[RBE]["answer_primitives"].get("Weather", 0.0)
+        checks.append(Check("Weather in R&B-EnCoRe answers", f"{w:.0%}", "<= 10 %", w <= 0.10))
+        ref = {n: by[n]["refined_freq"] for n in ("Weather", "Mission Goal", "Driving Plan") if n in by}
+        if len(ref) == 3:
+            checks.append(Check("refined Weather < Mission Goal and < Driving Plan",
+                                " / ".join(f"{k} {v:.2f}" for k, v in ref.items()), "Weather lowest of the three",
+                                ref["Weather"] < ref["Mission Goal"] and ref["Weather"] < ref["Driving Plan"]))
+    return checks
+
+
+def checks_table(checks: list[Check]) -> str:
+    """Markdown table of the acceptance checks."""
+    lines = ["| Check | measured | bar | |", "|---|---|---|---|"]
+    lines += [f"| {c.name} | {c.value} | {c.bar} | {'pass' if c.passed else 'FAIL'} |" for c in checks]
+    return "\n".join(lines)
+
+
+def _plot(rows: list[dict[str, Any]], refine: dict[str, Any], warm: dict[str, Any], n_answers: int, cfg: RecipeConfig,
+          path: Path) -> Path:
+    import matplotlib.pyplot as plt
+
+    from rbencore_nav.viz.primitives import FrequencySeries, plot_primitive_frequencies
+
+    names = [r["primitive"] for r in rows]
+    s = refine["primitive_stats"]
+    series = [FrequencySeries("warm start (realised)", {r["primitive"]: r["warmstart_rate"] or 0.0 for r in rows},
+                              int(warm.get("n_traces", 0))),
+              FrequencySeries("posterior candidates", {r["primitive"]: r["candidate_freq"] for r in rows},
+                              s["n_candidates"]),
+              FrequencySeries("refined (SIR)", {r["primitive"]: r["refined_freq"] for r in rows}, s["n_demos"])]
+    if rows and rows[0]["answer_freq"] is not None:
+        series.append(FrequencySeries(f"{RBE} answers (held out)", {r["primitive"]: r["answer_freq"] for r in rows},
+                                      n_answers))
+    title = (f"Primitive frequencies: d = {cfg.warmstart.d}, K = {cfg.refine.k}, T = {cfg.refine.temperature}, "
+             f"{s['n_demos']} training demos, weights '{cfg.refine.weighting}'")
+    fig, _ = plot_primitive_frequencies(names, series, title=title, reference=1.0 - cfg.warmstart.d)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
+def run_demo(out_dir: str | Path = "runs/demo", *, long: bool = False, config: str | Path | None = None,
+             overrides: list[str] | None = None, closed_loop: bool = True) -> dict[str, Any]:
+    """Run the whole recipe; returns the summary (also written to ``out_dir/summary.json``)."""
+    from rbencore_nav.evaluation.reference_files import load_planning_gt
+    from rbencore_nav.recipe.base import base_report, resolve_base
+    from rbencore_nav.recipe.data import prepare_data
+
+    out = Path(out_dir)
+    cfg = demo_config(long, config, overrides)
+    timer = StageTimer()
+    t0 = time.perf_counter()
+    with timer("data"):
+        data = prepare_data(cfg, out)
+    with timer("base model"):
+        base = resolve_base(cfg, out, data.train, data.types)
+    records = _train_all(cfg, out, data, base, timer)
+    methods = _predict_all(cfg, out, data, timer)
+    with timer("open-loop eval"):
+        gt = load_planning_gt(data.eval_gt)
+        for m in methods.values():
+            m["eval"] = evaluate_predictions(Path(m["dir"]), gt, [d.id for d in data.val])
+    closed = _closed_loop(cfg, out, timer) if closed_loop and data.source == "highway" else {}
+    refine, warm = records["refine"], records["warmstart"]
+    answers = methods.get(RBE, {}).get("answer_primitives")
+    rows = primitive_table(refine, warm.get("keep_rate", {}), answers)
+    diag = refine_diagnostics(refine)
+    checks = acceptance_checks(methods, rows, diag, cfg.warmstart.d, len(data.val))
+    plot = _plot(rows, refine, warm, len(data.val), cfg, out / "primitive_frequency.png")
+    table, freq, chk = summary_table(methods, closed), frequency_table(rows), checks_table(checks)
+    total = round(time.perf_counter() - t0, 1)
+    summary = {"config": cfg.to_dict(), "n_train": len(data.train), "n_val": len(data.val),
+               "timings_s": {**timer.times, "total": total}, "methods": methods, "closed_loop": closed,
+               "primitive_frequency": rows, "refine_diagnostics": diag, "checks": [c.to_dict() for c in checks],
+               "base": base_report(base), "plot": str(plot), "caveat": CAVEAT, "table_markdown": table,
+               "frequency_markdown": freq, "checks_markdown": chk, "env": env_block(cfg.to_dict())}
+    atomic_write_json(out / "summary.json", summary)
+    atomic_write_text(out / "summary.md", f"# R&B-EnCoRe demo\n\n{table}\n\n{freq}\n\n{chk}\n\n{CAVEAT}\n")
+    return summary

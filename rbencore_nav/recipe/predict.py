@@ -1,0 +1,147 @@
+"""Prediction with a trained run: generate reasoning + action, parse, write evaluation-ready files.
+
+Outputs (``predict_run``):
+    * driving: ``predictions.json`` ``{token: [[x, y] * 6]}`` (parse failures replaced by a stationary
+      trajectory, as the paper does, and flagged) — the input format of ``rbencore-nav eval --metric uniad``;
+    * navigation: ``predictions.jsonl`` ``{"sample_id", "embodiment", "trace"}`` (``trace`` null when unparseable);
+    * ``per_sample.jsonl``: demo id, generated text, generated tokens, latency, parse failure + reason, and the
+      primitives found in the generated reasoning;
+    * ``predict.json``: counts (parse failures, mean tokens, latency), mode, run, env block.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from rbencore_nav.core.provenance import atomic_write_json, atomic_write_text, env_block
+from rbencore_nav.core.records import Demonstration
+
+log = logging.getLogger(__name__)
+MODES = {"reason": "prior", "forced": "forced", "noreason": "noreason"}
+
+
+@dataclass(frozen=True)
+class Prediction:
+    """One parsed prediction.
+
+    Attributes:
+        demo_id: Demonstration id.
+        action: Driving ``(6, 2)`` metres (zeros on parse failure); navigation ``(n, 2)`` normalised or None.
+        parse_failed: Whether the action could not be parsed.
+        reason: Parse-failure reason ("" when parsed).
+        text: The generated text.
+        n_tokens: Generated tokens.
+        latency_s: Latency of the batched generate call.
+        primitives: Primitive names found in the generated reasoning.
+        hit_cap: Generation stopped at the token budget.
+    """
+
+    demo_id: str
+    action: np.ndarray | None
+    parse_failed: bool
+    reason: str
+    text: str
+    n_tokens: int
+    latency_s: float
+    primitives: tuple[str, ...]
+    hit_cap: bool = False
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"demo_id": self.demo_id, "action": None if self.action is None else np.asarray(self.action).tolist(),
+                "parse_failed": self.parse_failed, "reason": self.reason, "text": self.text,
+                "n_tokens": self.n_tokens, "latency_s": self.latency_s, "primitives": list(self.primitives),
+                "hit_cap": self.hit_cap}
+
+
+def _parse(text: str, domain: str, types: Sequence[Any]) -> tuple[np.ndarray | None, bool, str, tuple[str, ...]]:
+    from rbencore_nav.encore.parsing import parse_reasoning, parse_trajectory
+    from rbencore_nav.encore.sequences import split_output
+
+    names = parse_reasoning(text, types, domain).names
+    if domain == "driving":
+        p = parse_trajectory(text, 6, domain)
+        return p.traj, p.parse_failed, p.reason, names
+    from rbencore_nav.metrics.navitrace.parse import parse_trace
+
+    _, action = split_output(text, domain)
+    trace = parse_trace(action) if action else None
+    return trace, trace is None, "" if trace is not None else "no parseable trace after the action header", names
+
+
+def predict_demos(reasoner: Any, demos: Sequence[Demonstration], *, mode: str = "reason",
+                  max_new_tokens: int | None = None, batch_size: int = 16) -> list[Prediction]:
+    """Greedy generation for ``demos`` with a loaded reasoner, parsed into actions.
+
+    Args:
+        reasoner: A :class:`~rbencore_nav.models.reasoner.Qwen3VLReasoner`.
+        demos: Demonstrations (only their context is used).
+        mode: ``reason`` (reasoning then action), ``forced`` (action forcing) or ``noreason``.
+        max_new_tokens: Generation cap.
+        batch_size: Demos per generate call.
+    """
+    if mode not in MODES:
+        raise KeyError(f"unknown prediction mode {mode!r}; valid: {', '.join(MODES)}")
+    gens = reasoner.generate(list(demos), MODES[mode], max_new_tokens=max_new_tokens, batch_size=batch_size)
+    out = []
+    for demo, g in zip(demos, gens, strict=True):
+        action, failed, reason, names = _parse(g.text, demo.domain, reasoner.types)
+        out.append(Prediction(demo.id, action, failed, reason, g.text, g.n_new_tokens, g.latency_s, names, g.hit_cap))
+    return out
+
+
+def write_predictions(preds: Sequence[Prediction], demos: Sequence[Demonstration], out_dir: str | Path,
+                      meta: dict[str, Any]) -> dict[str, Any]:
+    """Write the evaluation inputs, per-sample rows and ``predict.json``; returns the summary."""
+    out = Path(out_dir)
+    by_id = {d.id: d for d in demos}
+    domain = demos[0].domain if demos else "driving"
+    if domain == "driving":
+        atomic_write_json(out / "predictions.json", {p.demo_id: np.asarray(p.action).tolist() for p in preds})
+    else:
+        rows = [{"sample_id": by_id[p.demo_id].meta.get("sample_id", p.demo_id.split("|")[0]),
+                 "embodiment": by_id[p.demo_id].context.embodiment,
+                 "trace": None if p.action is None else np.asarray(p.action).tolist()} for p in preds]
+        atomic_write_text(out / "predictions.jsonl", "".join(json.dumps(r) + "\n" for r in rows))
+    atomic_write_text(out / "per_sample.jsonl", "".join(json.dumps(p.to_dict()) + "\n" for p in preds))
+    n = max(len(preds), 1)
+    summary = {"n_samples": len(preds), "n_parse_failed": sum(p.parse_failed for p in preds),
+               "n_hit_cap": sum(p.hit_cap for p in preds),
+               "mean_tokens": sum(p.n_tokens for p in preds) / n,
+               "mean_latency_s": sum(p.latency_s for p in preds) / n, **meta}
+    atomic_write_json(out / "predict.json", {**summary, "env": env_block(meta)})
+    return summary
+
+
+def predict_run(run_dir: str | Path, demos: Sequence[Demonstration], out_dir: str | Path, *, mode: str = "reason",
+                max_new_tokens: int | None = None, batch_size: int = 16) -> dict[str, Any]:
+    """Load the reasoner of ``run_dir``, predict ``demos`` and write the outputs to ``out_dir``."""
+    from rbencore_nav.models.reasoner import Qwen3VLReasoner
+
+    reasoner = Qwen3VLReasoner.load(run_dir, trainable=False)
+    preds = predict_demos(reasoner, demos, mode=mode, max_new_tokens=max_new_tokens, batch_size=batch_size)
+    meta = {"run_dir": str(run_dir), "mode": mode, "max_new_tokens": max_new_tokens,
+            "device": str(reasoner.device), "dtype": str(reasoner.dtype)}
+    return write_predictions(preds, demos, out_dir, meta)
+
+
+def make_predict_fn(run_dir: str | Path, forced: bool = False, *, max_new_tokens: int | None = None,
+                    batch_size: int = 32) -> Callable[[list[Demonstration]], list[Any]]:
+    """A closed-loop ``predict_fn(demos) -> list[PlanOutput]`` backed by a trained run (one batched call)."""
+    from rbencore_nav.models.reasoner import Qwen3VLReasoner
+    from rbencore_nav.sim.planners import PlanOutput
+
+    reasoner = Qwen3VLReasoner.load(run_dir, trainable=False)
+    mode = "forced" if forced else "reason"
+
+    def predict_fn(demos: list[Demonstration]) -> list[Any]:
+        preds = predict_demos(reasoner, demos, mode=mode, max_new_tokens=max_new_tokens, batch_size=batch_size)
+        return [PlanOutput(np.asarray(p.action), p.parse_failed, p.n_tokens, p.latency_s) for p in preds]
+
+    return predict_fn

@@ -1,0 +1,273 @@
+"""The recipe's stages as data, and the functions that run them.
+
+Stages (paper Alg. 1-2, Sec. IV; baselines of Sec. V):
+    * ``warmstart``  jointly train prior + posterior on the Reasoning-Dropout mixture (prior and posterior
+      formats of the same traces, one model) -> the ``random`` baseline (the warmstarted prior) and M_pq;
+    * ``refine``     SIR over K posterior samples per training demonstration (:func:`run_refine`);
+    * ``bootstrap``  a FRESH adapter from the base initialisation on the refined traces (prior format);
+    * ``all``        baseline: every primitive, prior format;
+    * ``noreason``   baseline: ``prompt(C) -> A``.
+All training stages start from the base checkpoint with a fresh LoRA and share ``cfg.train`` (same budget).
+Each stage writes into its run directory: ``adapter/``, ``stage.json`` (report, resolved config, env block).
+A finished stage (``stage.json`` present with the same config hash) is skipped when run again.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from rbencore_nav.core.provenance import atomic_write_json, config_hash, env_block
+from rbencore_nav.core.records import PrimitiveType, ReasoningTrace
+from rbencore_nav.recipe.config import RecipeConfig
+from rbencore_nav.recipe.data import DataBundle
+
+log = logging.getLogger(__name__)
+STAGE_FILE = "stage.json"
+
+
+@dataclass(frozen=True)
+class StageSpec:
+    """A training stage: how its sequences (and facts about them, recorded in ``stage.json``) are built from the
+    data (and, for bootstrap, the refined set)."""
+
+    name: str
+    description: str
+    build: Callable[[RecipeConfig, DataBundle, str | None], tuple[list, dict[str, Any]]]
+
+
+def _warmstart_sequences(cfg: RecipeConfig, data: DataBundle, _refined: str | None) -> tuple[list, dict[str, Any]]:
+    from rbencore_nav.encore.dropout import build_warmstart
+
+    ws = build_warmstart(data.train, data.types, cfg.warmstart.d, cfg.warmstart.m, cfg.seed,
+                         shuffle=cfg.warmstart.shuffle)
+    log.info("warmstart keep rates: %s", {k: round(v, 3) for k, v in ws.keep_rate.items()})
+    n_traces = len(ws.prior) + len(ws.posterior)
+    return ws.to_sequences(data.train), {"keep_rate": dict(ws.keep_rate), "n_traces": n_traces,
+                                         "n_prior": len(ws.prior), "n_posterior": len(ws.posterior)}
+
+
+def _all_sequences(cfg: RecipeConfig, data: DataBundle, _refined: str | None) -> tuple[list, dict[str, Any]]:
+    from rbencore_nav.encore.dropout import all_primitives_sequences
+
+    return all_primitives_sequences(data.train, data.types, "prior"), {}
+
+
+def _noreason_sequences(cfg: RecipeConfig, data: DataBundle, _refined: str | None) -> tuple[list, dict[str, Any]]:
+    from rbencore_nav.encore.dropout import no_reasoning
+
+    return no_reasoning(data.train), {}
+
+
+def _bootstrap_sequences(cfg: RecipeConfig, data: DataBundle, refined: str | None) -> tuple[list, dict[str, Any]]:
+    """The prior sequences of the drawn candidates: a well-formed one in its canonical rendering (identical to its
+    text), one that is not well formed as its sampled text (exact SIR keeps what was sampled)."""
+    from rbencore_nav.encore.runner import read_refined
+    from rbencore_nav.encore.sequences import render
+
+    if not refined:
+        raise ValueError("stage 'bootstrap' needs the refined traces (--refined runs/<refine>/refined.jsonl)")
+    by_id = {d.id: d for d in data.train}
+    seqs, n_malformed = [], 0
+    for rec in read_refined(refined, ReasoningTrace.from_dict):
+        if rec.demo_id not in by_id:
+            raise ValueError(f"{refined}: refined demo {rec.demo_id!r} is not among the training demonstrations")
+        drawn = rec.drawn
+        text = None if drawn.well_formed or drawn.text is None else drawn.text
+        n_malformed += text is not None
+        seqs.append(render(by_id[rec.demo_id], drawn.trace, "prior", data.types, reasoning_text=text))
+    if n_malformed:
+        log.warning("bootstrap: %d of %d refined traces are not well formed and are trained as sampled text",
+                    n_malformed, len(seqs))
+    n_empty = sum(1 for q in seqs if not q.reasoning)
+    if n_empty == len(seqs):
+        log.warning("bootstrap: every refined trace is empty; the policy is trained without reasoning")
+    return seqs, {"n_malformed": n_malformed, "n_empty": n_empty}
+
+
+STAGES: dict[str, StageSpec] = {
+    "warmstart": StageSpec("warmstart", "joint prior/posterior on the reasoning-dropout mixture",
+                           _warmstart_sequences),
+    "bootstrap": StageSpec("bootstrap", "fresh adapter on the refined traces", _bootstrap_sequences),
+    "all": StageSpec("all", "baseline: all primitives", _all_sequences),
+    "noreason": StageSpec("noreason", "baseline: no reasoning", _noreason_sequences),
+}
+
+
+def stage_config(cfg: RecipeConfig, stage: str, base: Path, extra: dict[str, Any] | None = None) -> dict[str, Any]:
+    """The resolved configuration recorded (and hashed) for a stage."""
+    return {"stage": stage, "base": str(base), "recipe": cfg.to_dict(), **(extra or {})}
+
+
+def finished(run_dir: Path, resolved: dict[str, Any]) -> bool:
+    """True when ``run_dir`` holds a completed stage with this exact resolved config."""
+    f = run_dir / STAGE_FILE
+    return f.is_file() and json.loads(f.read_text()).get("config_hash") == config_hash(resolved)
+
+
+def create_reasoner(cfg: RecipeConfig, base: Path, types: Sequence[PrimitiveType]) -> Any:
+    """A fresh LoRA reasoner on ``base`` configured from ``cfg``."""
+    from rbencore_nav.models.reasoner import Qwen3VLReasoner
+
+    return Qwen3VLReasoner.create(base, primitive_types=types, domain=cfg.data.domain, lora_r=cfg.model.lora_r,
+                                  lora_alpha=cfg.model.lora_alpha, max_new_tokens=cfg.predict.max_new_tokens,
+                                  min_pixels=cfg.model.min_pixels, max_pixels=cfg.model.max_pixels, seed=cfg.seed,
+                                  modules_to_save=("embed_tokens", "lm_head") if cfg.model.train_embeddings else ())
+
+
+@contextmanager
+def stage_log(run_dir: Path) -> Iterator[None]:
+    """Copy this package's INFO-and-above log records into ``run_dir/log.txt`` while a stage runs."""
+    run_dir.mkdir(parents=True, exist_ok=True)
+    handler = logging.FileHandler(run_dir / "log.txt", encoding="utf-8")
+    handler.setLevel(logging.INFO)
+    handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
+    pkg = logging.getLogger("rbencore_nav")
+    old = pkg.level
+    pkg.addHandler(handler)
+    if pkg.getEffectiveLevel() > logging.INFO:
+        pkg.setLevel(logging.INFO)
+    try:
+        yield
+    finally:
+        pkg.removeHandler(handler)
+        handler.close()
+        pkg.setLevel(old)
+
+
+def run_train_stage(cfg: RecipeConfig, stage: str, run_dir: str | Path, data: DataBundle, base: Path, *,
+                    refined: str | None = None) -> dict[str, Any]:
+    """Train one stage (``warmstart``, ``bootstrap``, ``all`` or ``noreason``) into ``run_dir``.
+
+    Returns:
+        The stage record (also written to ``run_dir/stage.json``; the log goes to ``run_dir/log.txt``).
+    """
+    with stage_log(Path(run_dir)):
+        return _run_train_stage(cfg, stage, Path(run_dir), data, base, refined)
+
+
+def _run_train_stage(cfg: RecipeConfig, stage: str, run_dir: Path, data: DataBundle, base: Path,
+                     refined: str | None) -> dict[str, Any]:
+    if stage not in STAGES:
+        raise KeyError(f"unknown stage {stage!r}; valid: {', '.join(STAGES)}")
+    resolved = stage_config(cfg, stage, base, {"refined": refined})
+    if finished(run_dir, resolved):
+        log.info("stage %s already finished in %s; skipping", stage, run_dir)
+        return json.loads((run_dir / STAGE_FILE).read_text())
+    seqs, facts = STAGES[stage].build(cfg, data, refined)
+    if not seqs:
+        raise ValueError(f"stage {stage!r}: no training sequences (no training demonstrations?)")
+    reasoner = create_reasoner(cfg, base, data.types)
+    t = cfg.train
+    steps = cfg.warmstart.steps if stage == "warmstart" and cfg.warmstart.steps > 0 else t.max_steps
+    report = reasoner.train(seqs, output_dir=run_dir, epochs=t.epochs, lr=t.lr, batch_size=t.batch_size,
+                            grad_accum=t.grad_accum, max_steps=steps, seed=cfg.seed,
+                            time_budget_s=t.time_budget_s or None, group_by_length=t.group_by_length,
+                            warmup_steps=t.warmup_steps)
+    kinds: dict[str, int] = {}
+    for s in seqs:
+        kinds[s.kind] = kinds.get(s.kind, 0) + 1
+    record = {"stage": stage, "run_dir": str(run_dir), "n_sequences": len(seqs), "sequence_kinds": kinds, **facts,
+              "train": report.to_dict(), "device": str(reasoner.device), "dtype": str(reasoner.dtype),
+              "config": resolved, "config_hash": config_hash(resolved), "env": env_block(resolved)}
+    atomic_write_json(run_dir / STAGE_FILE, record)
+    return record
+
+
+def run_refine(cfg: RecipeConfig, warm_dir: str | Path, run_dir: str | Path, data: DataBundle) -> dict[str, Any]:
+    """Alg. 2 over the training demonstrations with the warmstarted model; shards by rank under torchrun.
+
+    Writes ``refined.rank<r>-of-<w>.jsonl`` per rank (incremental, resumable), then rank 0 merges them into
+    ``refined.jsonl`` (original demo order) and writes ``primitive_stats.json`` and ``stage.json``.
+    """
+    with stage_log(Path(run_dir)):
+        return _run_refine(cfg, warm_dir, Path(run_dir), data)
+
+
+def _run_refine(cfg: RecipeConfig, warm_dir: str | Path, run_dir: Path, data: DataBundle) -> dict[str, Any]:
+    from rbencore_nav.encore.runner import dist_info, merge_shards, refine_to_jsonl
+    from rbencore_nav.models.reasoner import Qwen3VLReasoner
+
+    if finished(run_dir, refine_config(cfg, warm_dir)):
+        log.info("refine already finished in %s; skipping", run_dir)
+        return json.loads((run_dir / STAGE_FILE).read_text())
+    dist = dist_info()
+    reasoner = Qwen3VLReasoner.load(warm_dir, trainable=False)
+    r = cfg.refine
+    # the posterior's generation cap for refinement (propose takes the reasoner's default)
+    reasoner.config = dataclasses.replace(reasoner.config, max_new_tokens=r.max_new_tokens)
+    shard = run_dir / f"refined.rank{dist.rank}-of-{dist.world_size}.jsonl"
+    extra = {"max_new_tokens": r.max_new_tokens, "warm_adapter": adapter_digest(warm_dir)}
+    rep = refine_to_jsonl(list(data.train), reasoner, r.k, shard, seed=cfg.seed, temperature=r.temperature,
+                          rank=dist.rank, world_size=dist.world_size, batch_size=r.batch_size,
+                          weighting=r.weighting, malformed=r.malformed, run_extra=extra)
+    _barrier(dist.world_size)
+    if dist.rank != 0:
+        return {"rank": dist.rank, "shard": rep.to_dict()}
+    shards = [run_dir / f"refined.rank{r}-of-{dist.world_size}.jsonl" for r in range(dist.world_size)]
+    merge_shards(shards, run_dir / "refined.jsonl", [d.id for d in data.train])
+    return _refine_summary(cfg, run_dir, warm_dir, data, reasoner, dist.world_size)
+
+
+def adapter_digest(run_dir: str | Path) -> str:
+    """SHA-256 (16 hex) of a run's saved adapter weights: the identity of a trained stage's output."""
+    import hashlib
+
+    adapter = Path(run_dir) / "adapter"
+    files = sorted(adapter.glob("*.safetensors")) if adapter.is_dir() else []
+    if not files:
+        raise FileNotFoundError(f"{adapter}: no adapter weights (*.safetensors); train the stage first")
+    h = hashlib.sha256()
+    for f in files:
+        h.update(f.name.encode())
+        h.update(f.read_bytes())
+    return h.hexdigest()[:16]
+
+
+def _refine_summary(cfg: RecipeConfig, run_dir: Path, warm_dir: str | Path, data: DataBundle, reasoner: Any,
+                    world_size: int) -> dict[str, Any]:
+    from rbencore_nav.encore.runner import read_refined
+    from rbencore_nav.encore.stats import primitive_stats
+
+    records = read_refined(run_dir / "refined.jsonl", ReasoningTrace.from_dict)
+    stats = primitive_stats(records, [t.name for t in data.types], length_fn=reasoner.count_tokens,
+                            render_fn=lambda tr: tr.render(data.types))
+    resolved = refine_config(cfg, warm_dir)
+    if stats.degenerate:
+        log.warning("refine: degenerate refinement (%d of %d drawn traces empty, ESS < 1.5 for %d demos): the "
+                    "refined set carries no selection", stats.n_drawn_empty, stats.n_demos, stats.n_degenerate)
+    if stats.n_well_formed < stats.n_candidates:
+        log.info("refine: %d of %d candidates well formed (%d hit the %d-token cap)", stats.n_well_formed,
+                 stats.n_candidates, stats.n_hit_cap, cfg.refine.max_new_tokens)
+    out = {"stage": "refine", "n_demos": len(records), "k": cfg.refine.k, "temperature": cfg.refine.temperature,
+           "weighting": cfg.refine.weighting, "malformed": cfg.refine.malformed, "world_size": world_size,
+           "warmstart_rate": 1.0 - cfg.warmstart.d, "primitive_stats": stats.to_dict(),
+           "config": resolved, "config_hash": config_hash(resolved), "env": env_block(resolved)}
+    atomic_write_json(run_dir / "primitive_stats.json", stats.to_dict())
+    atomic_write_json(run_dir / STAGE_FILE, out)
+    return out
+
+
+def refine_config(cfg: RecipeConfig, warm_dir: str | Path) -> dict[str, Any]:
+    """The resolved configuration recorded (and hashed) for a refine stage, incl. the warm adapter's digest."""
+    return {"stage": "refine", "warm_dir": str(warm_dir), "warm_adapter": adapter_digest(warm_dir),
+            "recipe": cfg.to_dict()}
+
+
+def _barrier(world_size: int) -> None:
+    """Synchronise ranks (gloo on CPU, nccl on GPU) when running under torchrun/accelerate."""
+    if world_size <= 1:
+        return
+    import torch
+    import torch.distributed as tdist
+
+    if not tdist.is_initialized():
+        tdist.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
+    tdist.barrier()
+

@@ -1,0 +1,321 @@
+"""VQA backends, split out of :mod:`rbencore_nav.vqa.runs`.
+
+Backends sit behind :class:`VQABackend` and are registered by name in :data:`VQA_BACKENDS`:
+
+* ``transformers``: a local VLM folder (``AutoModelForImageTextToText`` + ``AutoProcessor``, never downloads);
+* ``openai``: an OpenAI-compatible ``/chat/completions`` endpoint, standard library only;
+* ``precomputed``: responses from a JSONL file ``{"sample_id", "embodiment", "text"}``.
+"""
+
+from __future__ import annotations
+
+import base64
+import concurrent.futures
+import hashlib
+import io
+import json
+import logging
+import os
+import re
+import time
+import urllib.error
+import urllib.request
+from abc import ABC, abstractmethod
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from rbencore_nav.core.records import read_jsonl
+from rbencore_nav.core.registry import Registry
+
+# Same logger name as before the split, so log records and logging configuration are unchanged.
+logger = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True, eq=False)
+class VQARequest:
+    """One VQA query.
+
+    Attributes:
+        key: ``(sample_id, embodiment)``.
+        prompt: The user-turn text (:func:`build_vqa_prompt`).
+        image: The ``PIL.Image`` shown with it (the scene with the path overlaid).
+    """
+
+    key: tuple[str, str]
+    prompt: str
+    image: Any
+
+
+class VQABatchError(RuntimeError):
+    """Some requests of a batch failed; ``results`` holds the answers that did come back.
+
+    Attributes:
+        results: ``{request index: text}`` for the successful requests.
+        errors: ``{request index: error message}`` for the failed ones.
+    """
+
+    def __init__(self, results: Mapping[int, str], errors: Mapping[int, str]) -> None:
+        self.results = dict(results)
+        self.errors = dict(errors)
+        super().__init__(f"{len(self.errors)} of {len(self.results) + len(self.errors)} VQA requests failed: "
+                         + "; ".join(f"#{i}: {e}" for i, e in sorted(self.errors.items())[:3]))
+
+
+class VQABackend(ABC):
+    """Answers VQA requests; one instance per run."""
+
+    name: str = "abstract"
+
+    @property
+    def fingerprint(self) -> str:
+        """Identifies what this backend would answer (model, settings); part of the cache key."""
+        return self.name
+
+    @abstractmethod
+    def generate(self, requests: list[VQARequest]) -> list[str]:
+        """One response text per request, in order. Partial failure raises :class:`VQABatchError`."""
+
+
+VQA_BACKENDS: Registry[Callable[..., VQABackend]] = Registry("VQA backend")
+
+
+def register_vqa_backend(name: str) -> Callable[[type[VQABackend]], type[VQABackend]]:
+    """Class decorator registering a backend factory under ``name``."""
+    def deco(cls: type[VQABackend]) -> type[VQABackend]:
+        VQA_BACKENDS.register(name, cls)
+        return cls
+    return deco
+
+
+def make_vqa_backend(name: str, **options: Any) -> VQABackend:
+    """Instantiate the backend registered as ``name`` with ``options`` (unknown name lists the valid ones)."""
+    return VQA_BACKENDS.get(name)(**options)
+
+
+@register_vqa_backend("precomputed")
+class PrecomputedBackend(VQABackend):
+    """Responses read from a JSONL file of ``{"sample_id", "embodiment", "text"}`` records.
+
+    Args:
+        responses: The JSONL path. Duplicate keys or records without ``text`` raise naming the line.
+    """
+
+    name = "precomputed"
+
+    def __init__(self, responses: str | Path) -> None:
+        self.path = Path(responses)
+        if not self.path.is_file():
+            raise FileNotFoundError(f"precomputed VQA responses file {self.path} does not exist")
+        self._texts: dict[tuple[str, str], str] = {}
+        for lineno, rec in enumerate(read_jsonl(self.path), 1):
+            if not isinstance(rec, dict) or not all(isinstance(rec.get(k), str)
+                                                    for k in ("sample_id", "embodiment", "text")):
+                raise ValueError(f"{self.path}: record {lineno} needs string fields sample_id, embodiment, text")
+            key = (rec["sample_id"], rec["embodiment"])
+            if key in self._texts:
+                raise ValueError(f"{self.path}: record {lineno} repeats key {key}")
+            self._texts[key] = rec["text"]
+        self._digest = hashlib.sha256(self.path.read_bytes()).hexdigest()[:16]
+
+    @property
+    def fingerprint(self) -> str:
+        return f"precomputed:{self._digest}"
+
+    def generate(self, requests: list[VQARequest]) -> list[str]:
+        results, errors = {}, {}
+        for i, r in enumerate(requests):
+            if r.key in self._texts:
+                results[i] = self._texts[r.key]
+            else:
+                errors[i] = f"KeyError: no response for {r.key} in {self.path}"
+        if errors:
+            raise VQABatchError(results, errors)
+        return [results[i] for i in range(len(requests))]
+
+
+def image_data_url(image: Any, fmt: str = "PNG") -> str:
+    """``data:image/...;base64,...`` URL of a PIL image."""
+    buf = io.BytesIO()
+    image.convert("RGB").save(buf, format=fmt)
+    return f"data:image/{fmt.lower()};base64,{base64.b64encode(buf.getvalue()).decode('ascii')}"
+
+
+_RETRY_STATUS = frozenset({408, 409, 425, 429, 500, 502, 503, 504})
+
+
+@register_vqa_backend("openai")
+class OpenAIBackend(VQABackend):
+    """An OpenAI-compatible ``POST {base_url}/chat/completions`` endpoint (vLLM, SGLang, OpenAI, ...).
+
+    Args:
+        base_url: e.g. ``http://127.0.0.1:8000/v1``.
+        model: Model name sent in the request.
+        api_key_env: Environment variable holding the API key (``Authorization: Bearer``); None sends none.
+        temperature: Sampling temperature.
+        max_tokens: Response cap.
+        timeout_s: Per-request socket timeout.
+        retries: Extra attempts after a timeout, connection error or HTTP 408/409/425/429/5xx.
+        backoff_s: First retry delay; doubles each attempt.
+        concurrency: Requests in flight at once (thread pool).
+        seed: Sent as ``seed`` (servers that support it become reproducible).
+    """
+
+    name = "openai"
+
+    def __init__(self, base_url: str, model: str, *, api_key_env: str | None = None, temperature: float = 0.0,
+                 max_tokens: int = 2048, timeout_s: float = 120.0, retries: int = 3, backoff_s: float = 1.0,
+                 concurrency: int = 4, seed: int | None = 0) -> None:
+        if not re.match(r"^https?://", base_url or ""):
+            raise ValueError(f"openai VQA backend: base_url must start with http:// or https://, got {base_url!r}")
+        if not model:
+            raise ValueError("openai VQA backend: --model is required")
+        self.api_key = None
+        if api_key_env:
+            self.api_key = os.environ.get(api_key_env)
+            if not self.api_key:
+                raise ValueError(f"openai VQA backend: environment variable {api_key_env} is not set")
+        self.url = base_url.rstrip("/") + "/chat/completions"
+        self.model, self.temperature, self.max_tokens, self.seed = model, temperature, max_tokens, seed
+        self.timeout_s, self.retries, self.backoff_s = timeout_s, retries, backoff_s
+        self.concurrency = max(1, int(concurrency))
+
+    @property
+    def fingerprint(self) -> str:
+        return f"openai:{self.url}:{self.model}:t={self.temperature}:max={self.max_tokens}:seed={self.seed}"
+
+    def _payload(self, req: VQARequest) -> bytes:
+        content = [{"type": "image_url", "image_url": {"url": image_data_url(req.image)}},
+                   {"type": "text", "text": req.prompt}]
+        body: dict[str, Any] = {"model": self.model, "messages": [{"role": "user", "content": content}],
+                                "temperature": self.temperature, "max_tokens": self.max_tokens}
+        if self.seed is not None:
+            body["seed"] = self.seed
+        return json.dumps(body).encode("utf-8")
+
+    def _post(self, data: bytes) -> dict[str, Any]:
+        headers = {"Content-Type": "application/json"}
+        if self.api_key:
+            headers["Authorization"] = f"Bearer {self.api_key}"
+        for attempt in range(self.retries + 1):
+            try:
+                req = urllib.request.Request(self.url, data=data, headers=headers, method="POST")
+                with urllib.request.urlopen(req, timeout=self.timeout_s) as resp:
+                    return json.loads(resp.read().decode("utf-8"))
+            except urllib.error.HTTPError as exc:
+                detail = exc.read()[:300].decode("utf-8", "replace")
+                if exc.code not in _RETRY_STATUS or attempt == self.retries:
+                    raise RuntimeError(f"HTTP {exc.code} from {self.url}: {detail}") from None
+            except (urllib.error.URLError, TimeoutError, ConnectionError) as exc:
+                if attempt == self.retries:
+                    raise RuntimeError(f"{type(exc).__name__} talking to {self.url}: {exc}") from None
+            delay = self.backoff_s * 2 ** attempt
+            logger.warning("VQA request to %s failed (attempt %d); retrying in %.2fs", self.url, attempt + 1, delay)
+            time.sleep(delay)
+        raise AssertionError("unreachable")  # pragma: no cover
+
+    def _one(self, req: VQARequest) -> str:
+        data = self._post(self._payload(req))
+        try:
+            content = data["choices"][0]["message"]["content"]
+        except (KeyError, IndexError, TypeError):
+            raise RuntimeError(f"malformed chat completion for {req.key}: {str(data)[:200]}") from None
+        if isinstance(content, list):
+            content = "".join(p.get("text", "") for p in content if isinstance(p, dict))
+        if not isinstance(content, str):
+            raise RuntimeError(f"chat completion for {req.key} has no text content")
+        return content
+
+    def generate(self, requests: list[VQARequest]) -> list[str]:
+        results, errors = {}, {}
+        with concurrent.futures.ThreadPoolExecutor(max_workers=self.concurrency) as pool:
+            futures = {pool.submit(self._one, r): i for i, r in enumerate(requests)}
+            for fut in concurrent.futures.as_completed(futures):
+                i = futures[fut]
+                try:
+                    results[i] = fut.result()
+                except Exception as exc:  # noqa: BLE001 - isolated per request, reported to the caller
+                    errors[i] = f"{type(exc).__name__}: {exc}"
+        if errors:
+            raise VQABatchError(results, errors)
+        return [results[i] for i in range(len(requests))]
+
+
+@register_vqa_backend("transformers")
+class TransformersBackend(VQABackend):
+    """A local VLM folder, loaded offline (``local_files_only=True``; nothing is downloaded).
+
+    Qwen3-VL folders (``model_type`` ``qwen3_vl`` / ``qwen3_vl_moe``) go through the project's torchvision-free
+    loader :func:`rbencore_nav.models.loading.load_base` (``AutoModelForImageTextToText`` with an image-only
+    processor, because ``AutoProcessor`` builds a video processor that needs torchvision); any other model type
+    uses ``AutoModelForImageTextToText`` + ``AutoProcessor`` directly.
+
+    Args:
+        model_path: Folder with ``config.json``, weights and processor files.
+        max_new_tokens: Generation cap.
+        temperature: 0 means greedy decoding.
+        device: Torch device (default: CUDA when available, else CPU).
+        dtype: Torch dtype name (default: by device).
+        seed: Seed for sampling (``transformers.set_seed``).
+        max_pixels: Qwen3-VL image budget after resizing (one visual token per 32×32 px).
+    """
+
+    name = "transformers"
+
+    def __init__(self, model_path: str | Path, *, max_new_tokens: int = 1024, temperature: float = 0.0,
+                 device: str | None = None, dtype: str | None = None, seed: int = 0,
+                 max_pixels: int = 1280 * 32 * 32) -> None:
+        self.path = Path(model_path).expanduser()
+        if not self.path.is_dir():
+            raise FileNotFoundError(f"transformers VQA backend: model path {self.path} does not exist or is not a "
+                                    "folder (give a local model folder; nothing is downloaded)")
+        if not (self.path / "config.json").is_file():
+            raise FileNotFoundError(f"transformers VQA backend: {self.path} has no config.json")
+        self.max_new_tokens, self.temperature, self.seed = max_new_tokens, temperature, seed
+        self.device, self.dtype, self.max_pixels = device, dtype, max_pixels
+        self._model: Any = None
+        self._processor: Any = None
+
+    @property
+    def fingerprint(self) -> str:
+        return (f"transformers:{self.path.resolve()}:t={self.temperature}:max={self.max_new_tokens}:"
+                f"seed={self.seed}:px={self.max_pixels}")
+
+    def _load(self) -> None:
+        import torch
+        from transformers import AutoModelForImageTextToText, AutoProcessor
+
+        model_type = json.loads((self.path / "config.json").read_text(encoding="utf-8")).get("model_type")
+        if model_type in ("qwen3_vl", "qwen3_vl_moe"):
+            from rbencore_nav.models.loading import load_base
+
+            self._model, self._processor = load_base(self.path, device=self.device, dtype=self.dtype,
+                                                     max_pixels=self.max_pixels)
+        else:
+            device = self.device or ("cuda" if torch.cuda.is_available() else "cpu")
+            self._processor = AutoProcessor.from_pretrained(self.path, local_files_only=True)
+            self._model = AutoModelForImageTextToText.from_pretrained(
+                self.path, local_files_only=True, dtype=self.dtype or "auto").to(device).eval()
+        self._processor.tokenizer.padding_side = "left"
+        logger.info("transformers VQA backend: %s (%s) from %s", type(self._model).__name__, model_type, self.path)
+
+    def generate(self, requests: list[VQARequest]) -> list[str]:
+        import torch
+        from transformers import set_seed
+
+        if self._model is None:
+            self._load()
+        set_seed(self.seed)
+        messages = [[{"role": "user", "content": [{"type": "image", "image": r.image},
+                                                  {"type": "text", "text": r.prompt}]}] for r in requests]
+        inputs = self._processor.apply_chat_template(messages, tokenize=True, add_generation_prompt=True,
+                                                     return_dict=True, return_tensors="pt",
+                                                     processor_kwargs={"padding": True})
+        inputs = inputs.to(self._model.device)
+        sample = self.temperature > 0
+        with torch.no_grad():
+            out = self._model.generate(**inputs, max_new_tokens=self.max_new_tokens, do_sample=sample,
+                                       **({"temperature": self.temperature} if sample else {}))
+        new = out[:, inputs["input_ids"].shape[1]:]
+        return [str(t) for t in self._processor.batch_decode(new, skip_special_tokens=True)]
