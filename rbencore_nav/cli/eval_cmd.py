@@ -192,6 +192,7 @@ def run(args: argparse.Namespace) -> int:
     for r in bad:
         print(f"rbencore-nav eval: {r.metric}/{r.pred_name}: invalid fraction {r.invalid_fraction:.3f} "
               f"(n_invalid={r.counts['n_invalid']}, n_missing={r.counts['n_missing']}, "
+              f"n_fallback={r.counts.get('n_fallback', 0)}, "
               f"n_samples={r.counts['n_samples']}) exceeds --max-invalid-frac {args.max_invalid_frac}",
               file=sys.stderr)
     return 1 if bad else 0

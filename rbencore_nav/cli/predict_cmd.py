@@ -3,11 +3,11 @@
 Examples:
     rbencore-nav predict --run-dir runs/boot --demos runs/data_cache/data/highway/val.jsonl --out runs/boot/pred
     rbencore-nav predict --run-dir runs/boot --demos val.jsonl --out pred_forced --mode forced
-    rbencore-nav eval --metric uniad --metric stp3 --pred runs/boot/pred/predictions.json --gt <eval bundle>
+    rbencore-nav eval --metric uniad --metric stp3 --pred runs/boot/pred/predictions.jsonl --gt <eval bundle>
     rbencore-nav predict --run-dir runs/nt/bootstrap --demos runs/navitrace/demos.jsonl \\
         --sample-ids runs/navitrace/split.json --out runs/nt/pred     # NaviTrace: the held-out scenes only
 
-Writes ``predictions.json`` (driving, eval input) or ``predictions.jsonl`` (NaviTrace), ``per_sample.jsonl``
+Writes ``predictions.jsonl`` (driving: token, trajectory, parse_failed; NaviTrace: sample_id, embodiment, trace), ``per_sample.jsonl``
 (text, generated tokens, latency, parse failure) and ``predict.json``.
 """
 

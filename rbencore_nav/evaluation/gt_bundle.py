@@ -11,7 +11,7 @@ import tempfile
 import zipfile
 import zlib
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -59,6 +59,16 @@ class PlanningGT:
 
     def __len__(self) -> int:
         return len(self.tokens)
+
+    def subset(self, tokens: Sequence[str]) -> PlanningGT:
+        """The GT of ``tokens`` only, in that order (``ValueError`` naming the absent ones)."""
+        where = {t: i for i, t in enumerate(self.tokens)}
+        absent = [t for t in tokens if t not in where]
+        if absent:
+            raise ValueError(f"{self.path or 'GT'}: {len(absent)} tokens are not in the GT, e.g. {absent[:3]}")
+        idx = np.array([where[t] for t in tokens], dtype=np.int64)
+        return replace(self, tokens=tuple(tokens), traj=self.traj[idx], mask=self.mask[idx], occ=self.occ[idx],
+                       occ_stp3=None if self.occ_stp3 is None else self.occ_stp3[idx])
 
     @property
     def n_masked_steps(self) -> int:

@@ -75,12 +75,18 @@ def planning_occupancy(spec: MetricSpec, gt: PlanningGT) -> tuple[np.ndarray, st
 
 
 def evaluate_planning_data(spec: str | MetricSpec, preds: PlanningPredictions, gt: PlanningGT, *,
-                           allow_missing: bool = False, name: str = "pred") -> EvalReport:
-    """Score loaded planning predictions (see :func:`evaluate_planning_files`)."""
+                           allow_missing: bool = False, name: str = "pred", exclude_fallback: bool = False
+                           ) -> EvalReport:
+    """Score loaded planning predictions (see :func:`evaluate_planning_files`).
+
+    Fallback rows (answers that did not parse, replaced by the predictor's fallback plan) are scored and counted in
+    ``n_fallback``; with ``exclude_fallback`` they are not scored (``n_invalid``) -- the "parsed only" view.
+    """
     from rbencore_nav.metrics.planning.scoring import evaluate_planning
 
     spec = resolve_metric(spec, "planning")
-    al = align_planning(gt, preds, allow_missing=allow_missing)
+    n_fallback = 0 if exclude_fallback else sum(t in preds.fallback for t in gt.tokens)
+    al = align_planning(gt, preds, allow_missing=allow_missing, exclude_fallback=exclude_fallback)
     occ, occ_note = planning_occupancy(spec, gt)
     notes = list(gt.notes) + list(preds.notes) + ([occ_note] if occ_note else [])
     result = None
@@ -91,9 +97,9 @@ def evaluate_planning_data(spec: str | MetricSpec, preds: PlanningPredictions, g
                                    per_sample=True)
     else:
         notes.append("no token could be scored; aggregates are undefined")
-    columns, rows = _planning_rows(spec, gt, al, result)
+    columns, rows = _planning_rows(spec, gt, al, result, preds.fallback)
     counts = {"n_samples": len(gt), "n_valid": int(al.index.size), "n_invalid": len(al.invalid),
-              "n_missing": len(al.missing), "n_extra": len(al.extra),
+              "n_missing": len(al.missing), "n_fallback": n_fallback, "n_extra": len(al.extra),
               "n_gt_collision": None if result is None else int(result.n_gt_collision),
               "n_masked_steps": None if result is None else int(result.n_masked_steps)}
     summary = _planning_summary(result)
@@ -115,10 +121,11 @@ def _step_labels(spec: MetricSpec) -> list[str]:
     return [f"{(t + 1) * p.dt:g}s" for t in range(p.horizon)]
 
 
-def _planning_rows(spec: MetricSpec, gt: PlanningGT, al: Any, result: Any) -> tuple[tuple[str, ...], list[dict]]:
+def _planning_rows(spec: MetricSpec, gt: PlanningGT, al: Any, result: Any, fallback: frozenset[str]
+                   ) -> tuple[tuple[str, ...], list[dict]]:
     labels = _step_labels(spec)
     metric_cols = [f"{m}_{lab}" for m in ("l2", "col", "gt_col") for lab in labels]
-    columns = ("sample_id", "valid", *metric_cols, "n_masked_steps", "error")
+    columns = ("sample_id", "valid", "fallback", *metric_cols, "n_masked_steps", "error")
     scored = {int(i): j for j, i in enumerate(al.index)}
     missing = set(al.missing)
     rows = []
@@ -133,6 +140,7 @@ def _planning_rows(spec: MetricSpec, gt: PlanningGT, al: Any, result: Any) -> tu
             continue
         ps = result.per_sample
         row["valid"] = True
+        row["fallback"] = tok in fallback
         for t, lab in enumerate(labels):
             row[f"l2_{lab}"] = float(ps.l2[j, t])
             row[f"col_{lab}"] = int(ps.collision[j, t])

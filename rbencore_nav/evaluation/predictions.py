@@ -1,7 +1,10 @@
 """Prediction loading: planning predictions, their alignment to the GT tokens, and NaviTrace predictions.
 
-Split out of :mod:`rbencore_nav.metrics.io`, which re-exports every name; the accepted formats and the alignment
-rules are described in that module's docstring.
+Planning formats: a JSON object ``{token: [[x, y] * 6]}`` (metres, x right, y forward), a reference pickle dict
+(only with ``allow_pickle``), or JSON lines ``{"token", "trajectory", "parse_failed"?, "error"?}`` (what
+``rbencore-nav predict`` writes). In JSON lines a row with ``"parse_failed": true`` is a **fallback**: with a
+trajectory (the stationary plan the paper substitutes for an answer that did not parse) it is scored and counted
+in ``n_fallback``; with ``"trajectory": null`` it is unscorable (``n_invalid``). Every result prints both counts.
 """
 
 from __future__ import annotations
@@ -33,7 +36,8 @@ class PlanningPredictions:
 
     Attributes:
         trajectories: token -> (6, 2) float64 metres, metric frame (valid rows only).
-        invalid: token -> reason, for rows that cannot be scored (parse failure, null, non-finite).
+        invalid: token -> reason, for rows that cannot be scored (null, non-finite, out of range).
+        fallback: Tokens whose trajectory is a fallback (the model's answer did not parse), scored but counted.
         path: Source file.
         fmt: ``"json"``, ``"jsonl"`` or ``"pickle"``.
         notes: Record of what was normalised (e.g. stripped ``_trajectory`` suffixes).
@@ -41,6 +45,7 @@ class PlanningPredictions:
 
     trajectories: Mapping[str, np.ndarray]
     invalid: Mapping[str, str] = field(default_factory=dict)
+    fallback: frozenset[str] = frozenset()
     path: str = ""
     fmt: str = "json"
     notes: tuple[str, ...] = ()
@@ -120,7 +125,7 @@ def _from_mapping(p: Path, obj: Mapping[Any, Any], fmt: str) -> PlanningPredicti
             invalid[tok] = str(reason)
         else:
             trajs[tok] = arr
-    return PlanningPredictions(trajs, invalid, str(p), fmt, tuple(notes))
+    return PlanningPredictions(trajs, invalid, frozenset(), str(p), fmt, tuple(notes))
 
 
 def _jsonl_token(row: Mapping[str, Any], where: str) -> str:
@@ -134,6 +139,7 @@ def _jsonl_token(row: Mapping[str, Any], where: str) -> str:
 def _load_pred_jsonl(p: Path) -> PlanningPredictions:
     trajs: dict[str, np.ndarray] = {}
     invalid: dict[str, str] = {}
+    fallback: set[str] = set()
     for lineno, row in iter_jsonl(p):
         where = f"{p}:{lineno}"
         tok = _jsonl_token(row, where)
@@ -142,7 +148,7 @@ def _load_pred_jsonl(p: Path) -> PlanningPredictions:
         failed = row.get("parse_failed")
         if failed is not None and not isinstance(failed, bool):
             raise ValueError(f"{where}: token {tok!r}: field 'parse_failed' must be true/false, got {failed!r}")
-        if failed:
+        if failed and row.get("trajectory") is None:
             invalid[tok] = "parse_failed" + (f": {row['error']}" if row.get("error") else "")
             continue
         if "trajectory" not in row:
@@ -152,7 +158,9 @@ def _load_pred_jsonl(p: Path) -> PlanningPredictions:
             invalid[tok] = str(reason)
         else:
             trajs[tok] = arr
-    return PlanningPredictions(trajs, invalid, str(p), "jsonl")
+            if failed:
+                fallback.add(tok)
+    return PlanningPredictions(trajs, invalid, frozenset(fallback), str(p), "jsonl")
 
 
 @dataclass(frozen=True)
@@ -174,8 +182,15 @@ class PlanningAlignment:
     extra: tuple[str, ...]
 
 
-def align_planning(gt: PlanningGT, preds: PlanningPredictions, *, allow_missing: bool = False) -> PlanningAlignment:
-    """Match predictions to the GT token set (see the module docstring for the rules)."""
+def align_planning(gt: PlanningGT, preds: PlanningPredictions, *, allow_missing: bool = False,
+                   exclude_fallback: bool = False) -> PlanningAlignment:
+    """Match predictions to the GT token set (see the module docstring for the rules); with ``exclude_fallback``
+    fallback rows are unscorable (``invalid``, reason ``fallback excluded``) instead of scored."""
+    if exclude_fallback and preds.fallback:
+        kept = {t: a for t, a in preds.trajectories.items() if t not in preds.fallback}
+        excluded = {t: "fallback excluded (the answer did not parse)" for t in preds.fallback}
+        preds = PlanningPredictions(kept, {**preds.invalid, **excluded}, frozenset(), preds.path, preds.fmt,
+                                    preds.notes)
     gt_set = set(gt.tokens)
     missing = tuple(t for t in gt.tokens if t not in preds.trajectories and t not in preds.invalid)
     if missing and not allow_missing:

@@ -1,7 +1,6 @@
 """The :class:`EvalReport` record (one metric on one prediction file) and the helpers shared by its producers.
 
-Split out of :mod:`rbencore_nav.evaluation.planning`, which re-exports every name; the counting rules are in that
-module's docstring.
+The counting rules are in :mod:`rbencore_nav.evaluation.planning`'s docstring.
 """
 
 from __future__ import annotations
@@ -24,8 +23,9 @@ class EvalReport:
         spec: ``MetricSpec.to_dict()``: name, kind, version, description and every preset parameter.
         summary: Aggregates (planning: ``PlanningResult.to_dict()`` without per-sample arrays; NaviTrace:
             ``NaviTraceSummary.to_dict()``).
-        counts: ``n_samples, n_valid, n_invalid, n_missing, n_extra, n_gt_collision, n_masked_steps``
-            (the last two are None for NaviTrace).
+        counts: ``n_samples, n_valid, n_invalid, n_missing, n_fallback, n_extra, n_gt_collision,
+            n_masked_steps`` (the last two are None for NaviTrace; ``n_fallback`` counts scored rows whose prediction
+            is a fallback for an answer that did not parse).
         rows: One dict per GT row, keys = ``columns``.
         columns: Per-sample CSV columns.
         inputs: Resolved prediction and GT paths.
@@ -45,9 +45,11 @@ class EvalReport:
 
     @property
     def invalid_fraction(self) -> float:
-        """``(n_invalid + n_missing) / n_samples`` (1.0 for an empty GT)."""
+        """``(n_invalid + n_missing + n_fallback) / n_samples`` (1.0 for an empty GT): the share of rows whose
+        number is not the model's own answer."""
         n = int(self.counts["n_samples"])
-        return (int(self.counts["n_invalid"]) + int(self.counts["n_missing"])) / n if n else 1.0
+        bad = int(self.counts["n_invalid"]) + int(self.counts["n_missing"]) + int(self.counts.get("n_fallback", 0))
+        return bad / n if n else 1.0
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready dict (without the per-sample rows, which go to the CSV)."""

@@ -11,7 +11,8 @@ described in that module's docstring.
 * ``horizon``: ``1s`` / ``2s`` / ``3s`` / ``avg`` for planning, empty for NaviTrace;
 * ``quantity`` and ``value``: ``l2_m`` (metres) and ``collision_pct`` (percent) for planning, ``score`` for
   NaviTrace; ``value`` is empty where the aggregate is undefined (nothing scored);
-* ``n_rows`` (GT rows of the group), ``n_scored`` (rows behind ``value``), ``n_unscored`` (invalid + missing).
+* ``n_rows`` (GT rows of the group), ``n_scored`` (rows behind ``value``), ``n_fallback`` (scored rows whose
+  prediction is a fallback for an answer that did not parse), ``n_unscored`` (invalid + missing).
 
 The ``env.config_hash`` of ``summary.json`` hashes the config without :data:`OUTPUT_KEYS`, so the same
 evaluation written to two folders hashes the same.
@@ -39,7 +40,7 @@ RESULTS_FORMAT = "rbencore-eval"
 RESULTS_VERSION = 1
 OUTPUT_KEYS = ("out",)
 SUMMARY_COLUMNS = ("metric", "kind", "method", "group", "horizon", "quantity", "value", "n_rows", "n_scored",
-                   "n_unscored")
+                   "n_fallback", "n_unscored")
 
 
 def _clean(value: Any) -> Any:
@@ -94,7 +95,8 @@ def _planning_summary_rows(r: EvalReport) -> list[dict[str, Any]]:
     horizons = [f"{(s + 1) * params['dt']:g}s" for s in params["reported_steps"]] + ["avg"]
     c = r.counts
     base = {"metric": r.metric, "kind": r.kind, "method": r.pred_name, "group": "all", "n_rows": c["n_samples"],
-            "n_scored": c["n_valid"], "n_unscored": c["n_invalid"] + c["n_missing"]}
+            "n_scored": c["n_valid"], "n_fallback": c.get("n_fallback", 0),
+            "n_unscored": c["n_invalid"] + c["n_missing"]}
     rows = []
     for h in horizons:
         for key, quantity in (("l2", "l2_m"), ("collision", "collision_pct")):
@@ -109,7 +111,7 @@ def _navitrace_summary_rows(r: EvalReport) -> list[dict[str, Any]]:
         groups += [(f"{prefix}:{name}", stats) for name, stats in (r.summary.get(key) or {}).items()]
     return [{"metric": r.metric, "kind": r.kind, "method": r.pred_name, "group": group, "horizon": "",
              "quantity": "score", "value": _clean(stats.get("mean")), "n_rows": stats["n_rows"],
-             "n_scored": stats["n_valid"], "n_unscored": stats["n_invalid"]}
+             "n_scored": stats["n_valid"], "n_fallback": 0, "n_unscored": stats["n_invalid"]}
             for group, stats in groups if stats]
 
 

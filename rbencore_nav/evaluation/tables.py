@@ -1,6 +1,6 @@
 """Table rendering: the UniAD / ST-P3 planning table and the NaviTrace table, as rich text or markdown.
 
-Split out of :mod:`rbencore_nav.evaluation.planning`, which re-exports the public names. Each table is first built
+Each table is first built
 as a :class:`TableData` (title, headers, cells, notes), then rendered by :func:`render_tables` (rich, for the
 console: cells and headers never wrap or truncate, the table is as wide as its content) or
 :func:`render_markdown` (``summary.md``).
@@ -62,13 +62,14 @@ def planning_table(reports: Sequence[EvalReport]) -> TableData:
         c = r.counts
         for k, (key, label) in enumerate((("l2", "L2 (m)"), ("collision", "Col. (%)"))):
             vals = r.summary.get(key) or {}
-            counts = [str(c["n_valid"]), str(c["n_invalid"]), str(c["n_missing"]),
-                      str(c["n_gt_collision"]) if c["n_gt_collision"] is not None else "n/a"] if k == 0 else [""] * 4
+            counts = [str(c["n_valid"]), str(c.get("n_fallback", 0)), str(c["n_invalid"]), str(c["n_missing"]),
+                      str(c["n_gt_collision"]) if c["n_gt_collision"] is not None else "n/a"] if k == 0 else [""] * 5
             rows.append((r.pred_name if k == 0 else "", label, *[_fmt(vals.get(lab)) for lab in labels],
                          _fmt(vals.get("avg")), *counts))
         notes += [n for n in r.notes if n not in notes]
     return TableData(f"{spec['name']} (metric v{spec['version']}): {params.get('averaging_rule', '')}",
-                     ("Method", "Metric", *labels, "Avg.", "n_valid", "n_invalid", "n_missing", "n_gt_col"), 2,
+                     ("Method", "Metric", *labels, "Avg.", "n_valid", "n_fallback", "n_invalid", "n_missing",
+                      "n_gt_col"), 2,
                      tuple(rows), tuple(notes))
 
 

@@ -116,6 +116,11 @@ class PredictConfig:
 
 
 @dataclass(frozen=True)
+class EvalConfig:
+    metrics: list = _f(["uniad", "stp3"], "planning presets the demo and studies report (the first is the headline)")
+
+
+@dataclass(frozen=True)
 class ClosedLoopConfig:
     episodes: int = _f(4, "closed-loop episodes per planner")
     duration_s: float = _f(10.0, "closed-loop episode length (s)")
@@ -132,6 +137,7 @@ class RecipeConfig:
     train: TrainConfig = field(default_factory=TrainConfig)
     refine: RefineConfig = field(default_factory=RefineConfig)
     predict: PredictConfig = field(default_factory=PredictConfig)
+    eval: EvalConfig = field(default_factory=EvalConfig)
     closed_loop: ClosedLoopConfig = field(default_factory=ClosedLoopConfig)
     baselines: list = _f(["noreason", "all", "random"], "baselines trained on the same data and budget")
 
@@ -169,7 +175,7 @@ def _coerce(value: Any, ftype: Any, name: str) -> Any:
 
 
 _SECTIONS = {"data": DataConfig, "model": ModelConfig, "pretrain": PretrainConfig, "warmstart": WarmstartConfig, "train": TrainConfig,
-             "refine": RefineConfig, "predict": PredictConfig, "closed_loop": ClosedLoopConfig}
+             "refine": RefineConfig, "predict": PredictConfig, "eval": EvalConfig, "closed_loop": ClosedLoopConfig}
 
 
 def apply_overrides(data: dict[str, Any], overrides: list[str]) -> dict[str, Any]:

@@ -143,46 +143,34 @@ def _predict_all(cfg: RecipeConfig, out: Path, data: Any, timer: StageTimer) -> 
                               max_new_tokens=cfg.predict.max_new_tokens, batch_size=cfg.predict.batch_size)
         results[m.label] = {**res, "dir": str(pdir), "answer_primitives": _answer_primitives(pdir, names)}
     cv_dir = out / "predict" / "constant_velocity"
-    atomic_write_json(cv_dir / "predictions.json", constant_velocity_predictions(list(data.val)))
+    rows = [{"token": t, "trajectory": traj, "parse_failed": False}
+            for t, traj in constant_velocity_predictions(list(data.val)).items()]
+    atomic_write_text(cv_dir / "predictions.jsonl", "".join(json.dumps(r) + "\n" for r in rows))
     results["Constant velocity"] = {"dir": str(cv_dir), "n_parse_failed": 0, "n_hit_cap": 0, "mean_tokens": None}
     return results
 
 
-def evaluate_predictions(pred_dir: Path, eval_gt: str | Any, ids: list[str]) -> dict[str, Any]:
-    """UniAD and ST-P3 tables on the evaluated demonstrations, plus UniAD L2 over the parsed predictions only.
+def evaluate_predictions(pred_file: Path, gt: Any, metrics: tuple[str, ...]) -> dict[str, Any]:
+    """Score one method's predictions with the registered presets, through the same evaluation as ``rbencore-nav
+    eval``: every preset in ``metrics`` on all rows (fallbacks scored and counted), plus the headline preset
+    (``metrics[0]``) on the answers that parsed only.
 
     Args:
-        pred_dir: A ``predict`` output folder (``predictions.json`` and, for models, ``per_sample.jsonl``).
-        eval_gt: The planning GT bundle path, or an already loaded ``PlanningGT`` (load once when scoring several
-            prediction folders); it may hold more tokens than were predicted (``data.max_val``).
-        ids: The evaluated demonstration ids (every one must be in the GT).
-    """
-    from rbencore_nav.evaluation.reference_files import load_planning_gt
-    from rbencore_nav.metrics.planning.scoring import evaluate_planning
+        pred_file: A ``predictions.jsonl`` (``token``, ``trajectory``, ``parse_failed``).
+        gt: The evaluated rows' :class:`~rbencore_nav.evaluation.gt_bundle.PlanningGT` (already subset).
+        metrics: Registered planning presets, headline first.
 
-    gt = load_planning_gt(eval_gt) if isinstance(eval_gt, (str, Path)) else eval_gt
-    where = {t: i for i, t in enumerate(gt.tokens)}
-    absent = [i for i in ids if i not in where]
-    if absent:
-        raise ValueError(f"{eval_gt}: {len(absent)} evaluated demonstrations are not in the GT, e.g. {absent[:3]}")
-    sel = np.array([where[i] for i in ids], dtype=np.int64)
-    preds = json.loads((pred_dir / "predictions.json").read_text())
-    missing = [t for t in ids if t not in preds]
-    if missing:
-        raise ValueError(f"{pred_dir}: {len(missing)} demonstrations without prediction, e.g. {missing[:3]}")
-    failed: set[str] = set()
-    per_sample = pred_dir / "per_sample.jsonl"
-    if per_sample.is_file():
-        failed = {r["demo_id"] for r in map(json.loads, per_sample.read_text().splitlines()) if r["parse_failed"]}
-    pred = np.array([preds[t] for t in ids], dtype=np.float64)
-    traj, mask, occ = gt.traj[sel], gt.mask[sel], gt.occ[sel]
-    occ_stp3 = gt.occ_stp3[sel] if gt.occ_stp3 is not None else occ
-    res = {"uniad": evaluate_planning(pred, traj, mask, occ, convention="uniad"),
-           "stp3": evaluate_planning(pred, traj, mask, occ_stp3, convention="stp3")}
-    ok = np.array([t not in failed for t in ids])
-    parsed = (evaluate_planning(pred[ok], traj[ok], mask[ok], occ[ok], convention="uniad").l2 if ok.any() else None)
-    return {"uniad": res["uniad"].to_dict(), "stp3": res["stp3"].to_dict(), "l2_parsed_uniad": parsed,
-            "n_parsed": int(ok.sum()), "n_samples": len(ids), "gt": str(eval_gt)}
+    Returns:
+        ``{preset: EvalReport.to_dict(), "parsed": EvalReport.to_dict() of metrics[0] without fallbacks}``.
+    """
+    from rbencore_nav.evaluation.planning import evaluate_planning_data
+    from rbencore_nav.evaluation.predictions import load_planning_predictions
+
+    preds = load_planning_predictions(pred_file)
+    name = pred_file.parent.name
+    out = {m: evaluate_planning_data(m, preds, gt, name=name).to_dict() for m in metrics}
+    out["parsed"] = evaluate_planning_data(metrics[0], preds, gt, name=name, exclude_fallback=True).to_dict()
+    return out
 
 
 def _closed_loop(cfg: RecipeConfig, out: Path, timer: StageTimer) -> dict[str, Any]:
@@ -222,20 +210,22 @@ def _fmt(v: Any, nd: int = 2) -> str:
     return "-" if v is None or (isinstance(v, float) and not np.isfinite(v)) else f"{v:.{nd}f}"
 
 
-def summary_table(methods: dict[str, dict[str, Any]], closed: dict[str, Any]) -> str:
-    """Markdown table in the layout of the paper's Table III, plus tokens, parse failures and crash rate."""
-    head = ("| Method | L2 1s | L2 2s | L2 3s | L2 Avg | L2 Avg (parsed) | Col 1s | Col 2s | Col 3s | Col Avg "
-            "| parse fail | tokens | crash rate |")
+def summary_table(methods: dict[str, dict[str, Any]], closed: dict[str, Any], metric: str) -> str:
+    """Markdown table in the layout of the paper's Table III (preset ``metric``), plus the L2 over the answers that
+    parsed, the fallback (parse-failure) count, generated tokens and the closed-loop crash rate."""
+    head = (f"| Method ({metric}) | L2 1s | L2 2s | L2 3s | L2 Avg | L2 Avg (parsed) | Col 1s | Col 2s | Col 3s "
+            "| Col Avg | parse fail | tokens | crash rate |")
     lines = [head, "|" + "---|" * 13]
     for name, m in methods.items():
-        ev = m["eval"]["uniad"]
-        parsed = m["eval"]["l2_parsed_uniad"]
+        ev = m["eval"][metric]
+        l2, col = ev["summary"]["l2"] or {}, ev["summary"]["collision"] or {}
+        parsed = (m["eval"]["parsed"]["summary"]["l2"] or {}).get("avg")
         crash = closed.get(name, {}).get("summary", {}).get("crash_rate")
+        n = ev["counts"]["n_samples"]
         lines.append("| " + " | ".join([
-            name, *(_fmt(ev["l2"][k]) for k in ("1s", "2s", "3s", "avg")), _fmt(parsed["avg"] if parsed else None),
-            *(_fmt(ev["collision"][k]) for k in ("1s", "2s", "3s", "avg")),
-            f"{m.get('n_parse_failed', 0)}/{m['eval']['n_samples']}", _fmt(m.get("mean_tokens"), 0),
-            _fmt(crash)]) + " |")
+            name, *(_fmt(l2.get(k)) for k in ("1s", "2s", "3s", "avg")), _fmt(parsed),
+            *(_fmt(col.get(k)) for k in ("1s", "2s", "3s", "avg")),
+            f"{ev['counts']['n_fallback']}/{n}", _fmt(m.get("mean_tokens"), 0), _fmt(crash)]) + " |")
     return "\n".join(lines)
 
 
@@ -276,14 +266,14 @@ class Check:
 
 
 def acceptance_checks(methods: dict[str, dict[str, Any]], rows: list[dict[str, Any]], diag: dict[str, Any],
-                      d: float, n_val: int) -> list[Check]:
+                      d: float, n_val: int, metric: str) -> list[Check]:
     """The demo's definition of "the method shows": parse rates, well-formed candidates, candidate frequencies at
     1 - d, R&B-EnCoRe's L2 against All / Random primitives, its answer length, the Weather distractor."""
     checks = [Check("held-out scenes", str(n_val), ">= 64", n_val >= 64)]
     for label, m in methods.items():
         if m.get("mean_tokens") is None:
             continue
-        n = m["eval"]["n_samples"]
+        n = m["eval"][metric]["counts"]["n_samples"]
         rate = 1.0 - m["n_parse_failed"] / max(n, 1)
         checks.append(Check(f"{label}: answers parsed", f"{rate:.1%}", ">= 97 %", rate >= 0.97))
     wf = diag["well_formed_frac"]
@@ -294,11 +284,11 @@ def acceptance_checks(methods: dict[str, dict[str, Any]], rows: list[dict[str, A
                         f"every primitive within 0.15 of {1 - d:.2f}", dev <= 0.15))
 
     def l2(label: str) -> float | None:
-        return methods[label]["eval"]["uniad"]["l2"]["avg"] if label in methods else None
+        return (methods[label]["eval"][metric]["summary"]["l2"] or {}).get("avg") if label in methods else None
 
     rbe, allp, rnd = l2(RBE), l2("All primitives"), l2("Random primitives")
     if None not in (rbe, allp, rnd):
-        checks.append(Check("R&B-EnCoRe L2 avg < All and < Random", f"{rbe:.2f} vs {allp:.2f} / {rnd:.2f}",
+        checks.append(Check(f"R&B-EnCoRe L2 avg ({metric}) < All and < Random", f"{rbe:.2f} vs {allp:.2f} / {rnd:.2f}",
                             "lower than both", rbe < allp and rbe < rnd))
     if RBE in methods and "All primitives" in methods:
         ratio = methods[RBE]["mean_tokens"] / max(methods["All primitives"]["mean_tokens"], 1e-9)
@@ -364,18 +354,19 @@ def run_demo(out_dir: str | Path = "runs/demo", *, long: bool = False, config: s
         base = resolve_base(cfg, out, data.train, data.types)
     records = _train_all(cfg, out, data, base, timer)
     methods = _predict_all(cfg, out, data, timer)
+    metrics = tuple(cfg.eval.metrics)
     with timer("open-loop eval"):
-        gt = load_planning_gt(data.eval_gt)
+        gt = load_planning_gt(data.eval_gt).subset([d.id for d in data.val])
         for m in methods.values():
-            m["eval"] = evaluate_predictions(Path(m["dir"]), gt, [d.id for d in data.val])
+            m["eval"] = evaluate_predictions(Path(m["dir"]) / "predictions.jsonl", gt, metrics)
     closed = _closed_loop(cfg, out, timer) if closed_loop and data.source == "highway" else {}
     refine, warm = records["refine"], records["warmstart"]
     answers = methods.get(RBE, {}).get("answer_primitives")
     rows = primitive_table(refine, warm.get("keep_rate", {}), answers)
     diag = refine_diagnostics(refine)
-    checks = acceptance_checks(methods, rows, diag, cfg.warmstart.d, len(data.val))
+    checks = acceptance_checks(methods, rows, diag, cfg.warmstart.d, len(data.val), metrics[0])
     plot = _plot(rows, refine, warm, len(data.val), cfg, out / "primitive_frequency.png")
-    table, freq, chk = summary_table(methods, closed), frequency_table(rows), checks_table(checks)
+    table, freq, chk = summary_table(methods, closed, metrics[0]), frequency_table(rows), checks_table(checks)
     total = round(time.perf_counter() - t0, 1)
     summary = {"config": cfg.to_dict(), "n_train": len(data.train), "n_val": len(data.val),
                "timings_s": {**timer.times, "total": total}, "methods": methods, "closed_loop": closed,

@@ -1,8 +1,9 @@
 """Prediction with a trained run: generate reasoning + action, parse, write evaluation-ready files.
 
 Outputs (``predict_run``):
-    * driving: ``predictions.json`` ``{token: [[x, y] * 6]}`` (parse failures replaced by a stationary
-      trajectory, as the paper does, and flagged) — the input format of ``rbencore-nav eval --metric uniad``;
+    * driving: ``predictions.jsonl``, one ``{"token", "trajectory", "parse_failed", "error"}`` row per
+      demonstration; an answer that did not parse gets the stationary trajectory (the paper's protocol) with
+      ``parse_failed: true``, so ``rbencore-nav eval`` scores it AND counts it as a fallback;
     * navigation: ``predictions.jsonl`` ``{"sample_id", "embodiment", "trace"}`` (``trace`` null when unparseable);
     * ``per_sample.jsonl``: demo id, generated text, generated tokens, latency, parse failure + reason, and the
       primitives found in the generated reasoning;
@@ -103,7 +104,9 @@ def write_predictions(preds: Sequence[Prediction], demos: Sequence[Demonstration
     by_id = {d.id: d for d in demos}
     domain = demos[0].domain if demos else "driving"
     if domain == "driving":
-        atomic_write_json(out / "predictions.json", {p.demo_id: np.asarray(p.action).tolist() for p in preds})
+        rows = [{"token": p.demo_id, "trajectory": np.asarray(p.action).tolist(), "parse_failed": p.parse_failed,
+                 "error": p.reason} for p in preds]
+        atomic_write_text(out / "predictions.jsonl", "".join(json.dumps(r) + "\n" for r in rows))
     else:
         rows = [{"sample_id": by_id[p.demo_id].meta.get("sample_id", p.demo_id.split("|")[0]),
                  "embodiment": by_id[p.demo_id].context.embodiment,
