@@ -25,6 +25,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     add_recipe_arguments(p)
     p.add_argument("--warm-run", type=Path, help="run directory of the warmstart stage")
     p.add_argument("--run-dir", type=Path, help="output run directory")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace a finished refinement in --run-dir made with another config, warm start or data "
+                        "(default: refuse; the same inputs skip it, an interrupted run resumes)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -35,7 +38,7 @@ def run(args: argparse.Namespace) -> int:
     from rbencore_nav.recipe.stages import run_refine
 
     cfg, data, _ = load_recipe(args, need_base=False)
-    out = run_refine(cfg, args.warm_run, args.run_dir, data)
+    out = run_refine(cfg, args.warm_run, args.run_dir, data, overwrite=args.overwrite)
     if "primitive_stats" not in out:
         return 0  # non-zero ranks
     rows = out["primitive_stats"].get("primitives", out["primitive_stats"])

@@ -28,6 +28,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--stage", choices=["warmstart", "bootstrap", "all", "noreason"], default="warmstart")
     p.add_argument("--run-dir", type=Path, help="output run directory (adapter, stage.json, logs)")
     p.add_argument("--refined", type=Path, help="refined.jsonl from `rbencore-nav refine` (stage bootstrap)")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace a finished stage in --run-dir that was made with another config or other inputs "
+                        "(default: refuse; the same config and inputs skip the stage)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -39,9 +42,10 @@ def run(args: argparse.Namespace) -> int:
 
     cfg, data, base = load_recipe(args)
     rec = run_train_stage(cfg, args.stage, args.run_dir, data, base,
-                          refined=str(args.refined) if args.refined else None)
+                          refined=str(args.refined) if args.refined else None, overwrite=args.overwrite)
     tr = rec["train"]
-    print(json.dumps({"stage": rec["stage"], "run_dir": rec["run_dir"], "n_sequences": rec["n_sequences"],
+    print(json.dumps({"stage": rec["stage"], "run_dir": str(args.run_dir), "reused": rec["reused"],
+                      "n_sequences": rec["n_sequences"],
                       "steps": tr["steps"], "epochs": round(tr["epochs"], 3), "runtime_s": round(tr["runtime_s"], 1),
                       "final_loss": tr["loss_curve"][-1][1] if tr["loss_curve"] else None}, indent=1))
     return 0

@@ -6,6 +6,8 @@ Formats (paper Sec. IV-B, fig. 13):
     * ``noreason``   prompt(C)       -> completion(A)      (the no-reasoning baseline)
     * ``forced``     prompt(C) + the action header as the start of the answer -> completion(A)
       (action forcing: the model answers the action directly, no reasoning)
+    * ``zeroshot``   prompt(C) asking for native chain-of-thought and the answer format -> (generated only: the
+      zero-shot baseline of a base checkpoint without adapter)
 
 ``prompt`` is the user-turn text; the chat template and image placeholders are applied later by the model's
 processor. ``prefix`` is text that opens the assistant turn but is given, not generated or scored (used by
@@ -34,7 +36,7 @@ import numpy as np
 
 from rbencore_nav.core.records import Demonstration, PrimitiveType, ReasoningTrace
 
-KINDS = ("prior", "posterior", "noreason", "forced")
+KINDS = ("prior", "posterior", "noreason", "forced", "zeroshot")
 ACTION_HEADER = {"driving": "Planned Trajectory:", "navigation": "Trace:"}
 REASONING_ACTION_SEPARATOR = "\n\n"
 """Text between the reasoning and the action in a prior completion (part of the action segment)."""
@@ -47,6 +49,10 @@ _INSTRUCTION = {
 _ASK_PRIOR = "Reason about what matters, then give the {what}."
 _ASK_POSTERIOR = "Explain the reasoning behind this expert {what}:\n{action}"
 _WHAT = {"driving": "planned trajectory", "navigation": "path"}
+_ASK_ZERO_SHOT = ("Think step by step about the scene and what the {what} must do, then give the answer on its own "
+                  "lines:\n{header}\n{example}")
+_FORMAT_EXAMPLE = {"driving": "[(x1,y1), (x2,y2), (x3,y3), (x4,y4), (x5,y5), (x6,y6)]",
+                   "navigation": "[[x1, y1], [x2, y2], ...]"}
 
 
 @dataclass(frozen=True)
@@ -155,6 +161,9 @@ def render(demo: Demonstration, trace: ReasoningTrace | None, kind: str, types: 
     if kind == "posterior":
         prompt = f"{ctx}\n{_ASK_POSTERIOR.format(what=what, action=action)}"
         return Sequence(kind, demo.id, prompt, "", reasoning, demo.context.images, reasoning, "", (reasoning,), 1)
+    if kind == "zeroshot":
+        ask = _ASK_ZERO_SHOT.format(what=what, header=ACTION_HEADER[demo.domain], example=_FORMAT_EXAMPLE[demo.domain])
+        return Sequence(kind, demo.id, f"{ctx}\n{ask}", "", "", demo.context.images, "", "", ("",), 1)
     prompt = f"{ctx}\n{_ASK_PRIOR.format(what=what)}"
     lead, body = action_segments(action, bool(reasoning) and kind == "prior")
     if kind == "prior":

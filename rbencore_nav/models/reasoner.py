@@ -219,6 +219,7 @@ class Qwen3VLReasoner(TrainingMixin):
         self._suppress_ids = sorted(i for i in (tok.convert_tokens_to_ids(t) for t in SUPPRESSED_TOKENS)
                                     if isinstance(i, int) and i != tok.unk_token_id)
         self._prompt_cache = _PromptCache()
+        self._merged = False
         self._check_frozen_vision()
 
     # ------------------------------------------------------------------ construction / persistence
@@ -296,18 +297,20 @@ class Qwen3VLReasoner(TrainingMixin):
                                      max_pixels=cfg.max_pixels)
         pm = PeftModel.from_pretrained(model, str(adapter_dir), is_trainable=trainable)
         pm.eval()
-        if not trainable:
-            pm.merge_adapter()
         changes: dict[str, Any] = {"base_path": str(base), "device": str(pm.device),
                                    "dtype": str(pm.dtype).replace("torch.", "")}
         if image_root is not None:
             changes["image_root"] = str(image_root)
-        return cls(pm, processor, replace(cfg, **changes))
+        reasoner = cls(pm, processor, replace(cfg, **changes))
+        if not trainable:
+            pm.merge_adapter()
+            reasoner._merged = True
+        return reasoner
 
     @property
     def merged(self) -> bool:
         """True when the LoRA weights are merged into the base (an inference-only load)."""
-        return bool(getattr(self.model, "merged", False))
+        return self._merged
 
     def save(self, adapter_dir: str | Path) -> Path:
         """Write the adapter, tokenizer, image processor, chat template and ``reasoner.json`` to ``adapter_dir``."""
@@ -578,9 +581,19 @@ class Qwen3VLReasoner(TrainingMixin):
             raise ValueError(f"propose: {len(seeds)} seeds for {len(demos)} demonstrations")
         if not demos:
             return []
+        samples = self.posterior_samples(demos, k, temperature=temperature, seed=combine_seeds(seeds),
+                                         max_new_tokens=max_new_tokens)
+        return [self._score_proposal(d, s) for d, s in zip(demos, samples, strict=True)]
+
+    @torch.no_grad()
+    def posterior_samples(self, demos: Seq[Demonstration], k: int, *, temperature: float, seed: int,
+                          max_new_tokens: int | None = None) -> list[list[tuple[list[int], bool, float]]]:
+        """K raw posterior samples per demonstration: ``(token ids through the end token, ended, log q)``, with
+        log q of exactly those ids at ``temperature`` as the sampler computed it (all K x B rows in one decode
+        loop; deterministic given ``seed`` and the batch)."""
         post = [self._head(render(d, None, "posterior", self.types)) for d in demos]
-        samples = self._sample(post, k, temperature, combine_seeds(seeds), max_new_tokens)
-        return [self._score_proposal(d, samples[i * k:(i + 1) * k]) for i, d in enumerate(demos)]
+        flat = self._sample(post, k, temperature, seed, max_new_tokens)
+        return [flat[i * k:(i + 1) * k] for i in range(len(demos))]
 
     def _sample(self, heads: list[_Prompt], k: int, temperature: float, seed: int,
                 max_new_tokens: int | None) -> list[tuple[list[int], bool, float]]:

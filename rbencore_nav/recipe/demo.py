@@ -5,7 +5,8 @@ data -> tiny base (built, then language-pretrained on the training texts: the st
 the refined traces), plus the no-reasoning and all-primitives baselines (same step budget as bootstrap), the
 random-primitives baseline (the warm-started prior itself) and a constant-velocity planner -> open-loop UniAD /
 ST-P3 evaluation on the held-out episodes -> a short closed-loop run -> ``summary.json``, ``summary.md`` and
-``primitive_frequency.png``. Every stage is resumable (finished stages are skipped).
+``primitive_frequency.png``. The output folder belongs to the demo: a stage finished with the same config and
+inputs is skipped, one whose config or inputs changed runs again in place.
 
 The summary states what the run shows and what it cannot: it evaluates the demo's acceptance checks (parse rates,
 well-formed candidates, candidate frequencies at 1 - d, R&B-EnCoRe against its baselines, answer length, the
@@ -81,16 +82,16 @@ def _train_all(cfg: RecipeConfig, out: Path, data: Any, base: Path, timer: Stage
 
     records = {}
     with timer("warmstart"):
-        records["warmstart"] = run_train_stage(cfg, "warmstart", out / "warmstart", data, base)
+        records["warmstart"] = run_train_stage(cfg, "warmstart", out / "warmstart", data, base, overwrite=True)
     with timer("refine"):
-        records["refine"] = run_refine(cfg, out / "warmstart", out / "refine", data)
+        records["refine"] = run_refine(cfg, out / "warmstart", out / "refine", data, overwrite=True)
     with timer("bootstrap"):
-        records["bootstrap"] = run_train_stage(cfg, "bootstrap", out / "bootstrap", data, base,
+        records["bootstrap"] = run_train_stage(cfg, "bootstrap", out / "bootstrap", data, base, overwrite=True,
                                                refined=str(out / "refine" / "refined.jsonl"))
     for name in ("noreason", "all"):
         if name in cfg.baselines:
             with timer(f"baseline {name}"):
-                records[name] = run_train_stage(cfg, name, out / name, data, base)
+                records[name] = run_train_stage(cfg, name, out / name, data, base, overwrite=True)
     return records
 
 

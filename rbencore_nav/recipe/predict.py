@@ -25,7 +25,9 @@ from rbencore_nav.core.provenance import atomic_write_json, atomic_write_text, e
 from rbencore_nav.core.records import Demonstration
 
 log = logging.getLogger(__name__)
-MODES = {"reason": "prior", "forced": "forced", "noreason": "noreason"}
+MODES = {"reason": "prior", "forced": "forced", "noreason": "noreason", "zeroshot": "zeroshot"}
+"""Prediction mode -> sequence kind: ``reason`` (reasoning then action), ``forced`` (action forcing),
+``noreason`` (the no-reasoning format), ``zeroshot`` (native chain-of-thought prompt, for a base checkpoint)."""
 
 
 @dataclass(frozen=True)
@@ -130,6 +132,20 @@ def predict_run(run_dir: str | Path, demos: Sequence[Demonstration], out_dir: st
     reasoner = Qwen3VLReasoner.load(run_dir, trainable=False)
     preds = predict_demos(reasoner, demos, mode=mode, max_new_tokens=max_new_tokens, batch_size=batch_size)
     meta = {"run_dir": str(run_dir), "mode": mode, "max_new_tokens": max_new_tokens,
+            "device": str(reasoner.device), "dtype": str(reasoner.dtype)}
+    return write_predictions(preds, demos, out_dir, meta)
+
+
+def predict_zero_shot(cfg: Any, base: str | Path, types: Sequence[Any], demos: Sequence[Demonstration],
+                      out_dir: str | Path) -> dict[str, Any]:
+    """The zero-shot baseline: the BASE checkpoint (no trained adapter) answering the native chain-of-thought
+    prompt (sequence kind ``zeroshot``); answers that do not parse are fallbacks, counted like everywhere."""
+    from rbencore_nav.recipe.stages import create_reasoner
+
+    reasoner = create_reasoner(cfg, Path(base), types)  # a fresh LoRA adapter is the identity: LoRA B = 0
+    preds = predict_demos(reasoner, demos, mode="zeroshot", max_new_tokens=cfg.predict.max_new_tokens,
+                          batch_size=cfg.predict.batch_size)
+    meta = {"base": str(base), "mode": "zeroshot", "max_new_tokens": cfg.predict.max_new_tokens,
             "device": str(reasoner.device), "dtype": str(reasoner.dtype)}
     return write_predictions(preds, demos, out_dir, meta)
 

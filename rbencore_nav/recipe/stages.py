@@ -100,15 +100,83 @@ STAGES: dict[str, StageSpec] = {
 }
 
 
-def stage_config(cfg: RecipeConfig, stage: str, base: Path, extra: dict[str, Any] | None = None) -> dict[str, Any]:
-    """The resolved configuration recorded (and hashed) for a stage."""
-    return {"stage": stage, "base": str(base), "recipe": cfg.to_dict(), **(extra or {})}
+def stage_config(cfg: RecipeConfig, stage: str, base: Path, data: DataBundle, extra: dict[str, Any] | None = None
+                 ) -> dict[str, Any]:
+    """The resolved configuration recorded (and hashed) for a stage: the recipe, the base checkpoint's digest,
+    the training data's digest and the stage's own inputs (``extra``). Output locations are not part of it."""
+    return {"stage": stage, "base": checkpoint_digest(base), "data": data_digest(data),
+            "recipe": recipe_sections(cfg, TRAIN_SECTIONS + (("warmstart",) if stage == "warmstart" else ())),
+            **(extra or {})}
 
 
-def finished(run_dir: Path, resolved: dict[str, Any]) -> bool:
-    """True when ``run_dir`` holds a completed stage with this exact resolved config."""
+TRAIN_SECTIONS = ("seed", "data", "model", "train")
+"""The config sections a training stage depends on (plus ``warmstart`` for the warm start); the others (refine,
+predict, eval, closed loop, baselines, name) never change what a training stage produces."""
+REFINE_SECTIONS = ("seed", "refine")
+
+
+def recipe_sections(cfg: RecipeConfig, names: Sequence[str]) -> dict[str, Any]:
+    """The named top-level parts of the recipe config (what a stage's identity is made of)."""
+    full = cfg.to_dict()
+    return {n: full[n] for n in names}
+
+
+def checkpoint_digest(path: Path) -> str:
+    """A content digest of a checkpoint folder: the cached tiny base's stamp (its build spec), else the names,
+    sizes and the config / tokenizer / index files of a real checkpoint (weights are not read: multi-GB)."""
+    import hashlib
+
+    path = Path(path)
+    h = hashlib.sha256()
+    for f in sorted(p for p in path.iterdir() if p.is_file()):
+        h.update(f"{f.name}:{f.stat().st_size}".encode())
+        if f.suffix in (".json", ".jinja", ".txt") and f.stat().st_size < 16 * 2 ** 20:
+            h.update(f.read_bytes())
+    return h.hexdigest()[:16]
+
+
+def data_digest(data: DataBundle) -> str:
+    """A content digest of the training demonstrations and primitive types."""
+    return config_hash({"train": [d.to_dict() for d in data.train], "types": [t.to_dict() for t in data.types]})
+
+
+def file_digest(path: str | Path) -> str:
+    """SHA-256 (16 hex) of a file's bytes."""
+    import hashlib
+
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()[:16]
+
+
+def finished(run_dir: Path, resolved: dict[str, Any], *, overwrite: bool = False) -> bool:
+    """True when ``run_dir`` holds a completed stage with this exact resolved config.
+
+    Raises:
+        ValueError: ``run_dir`` holds a completed stage made with another config or other inputs (the message
+            lists what differs), unless ``overwrite`` (then False: the stage runs again and replaces it).
+    """
     f = run_dir / STAGE_FILE
-    return f.is_file() and json.loads(f.read_text()).get("config_hash") == config_hash(resolved)
+    if not f.is_file():
+        return False
+    old = json.loads(f.read_text())
+    if old.get("config_hash") == config_hash(resolved):
+        return True
+    if overwrite:
+        log.info("%s: re-running: its config or inputs changed (%s)", run_dir,
+                 ", ".join(dict_diff(old.get("config", {}), resolved)[:8]))
+        return False
+    raise ValueError(f"{run_dir}: holds a finished {old.get('stage', '?')!r} stage made with another config or "
+                     f"other inputs ({', '.join(dict_diff(old.get('config', {}), resolved)[:8]) or 'unknown'}); "
+                     "pass --overwrite to replace it or use another --run-dir")
+
+
+def dict_diff(a: Any, b: Any, prefix: str = "") -> list[str]:
+    """Dotted keys whose values differ between two nested mappings."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        out: list[str] = []
+        for k in sorted(set(a) | set(b), key=str):
+            out += dict_diff(a.get(k), b.get(k), f"{prefix}.{k}" if prefix else str(k))
+        return out
+    return [] if a == b else [prefix or "<root>"]
 
 
 def create_reasoner(cfg: RecipeConfig, base: Path, types: Sequence[PrimitiveType]) -> Any:
@@ -142,24 +210,26 @@ def stage_log(run_dir: Path) -> Iterator[None]:
 
 
 def run_train_stage(cfg: RecipeConfig, stage: str, run_dir: str | Path, data: DataBundle, base: Path, *,
-                    refined: str | None = None) -> dict[str, Any]:
+                    refined: str | None = None, overwrite: bool = False, callbacks: Sequence[Any] = ()
+                    ) -> dict[str, Any]:
     """Train one stage (``warmstart``, ``bootstrap``, ``all`` or ``noreason``) into ``run_dir``.
 
     Returns:
         The stage record (also written to ``run_dir/stage.json``; the log goes to ``run_dir/log.txt``).
     """
     with stage_log(Path(run_dir)):
-        return _run_train_stage(cfg, stage, Path(run_dir), data, base, refined)
+        return _run_train_stage(cfg, stage, Path(run_dir), data, base, refined, overwrite, callbacks)
 
 
 def _run_train_stage(cfg: RecipeConfig, stage: str, run_dir: Path, data: DataBundle, base: Path,
-                     refined: str | None) -> dict[str, Any]:
+                     refined: str | None, overwrite: bool, callbacks: Sequence[Any]) -> dict[str, Any]:
     if stage not in STAGES:
         raise KeyError(f"unknown stage {stage!r}; valid: {', '.join(STAGES)}")
-    resolved = stage_config(cfg, stage, base, {"refined": refined})
-    if finished(run_dir, resolved):
-        log.info("stage %s already finished in %s; skipping", stage, run_dir)
-        return json.loads((run_dir / STAGE_FILE).read_text())
+    extra = {"refined": None if refined is None else file_digest(refined)}
+    resolved = stage_config(cfg, stage, base, data, extra)
+    if finished(run_dir, resolved, overwrite=overwrite):
+        log.info("stage %s already finished in %s with the same config and inputs; skipping", stage, run_dir)
+        return {**json.loads((run_dir / STAGE_FILE).read_text()), "reused": True}
     seqs, facts = STAGES[stage].build(cfg, data, refined)
     if not seqs:
         raise ValueError(f"stage {stage!r}: no training sequences (no training demonstrations?)")
@@ -169,35 +239,41 @@ def _run_train_stage(cfg: RecipeConfig, stage: str, run_dir: Path, data: DataBun
     report = reasoner.train(seqs, output_dir=run_dir, epochs=t.epochs, lr=t.lr, batch_size=t.batch_size,
                             grad_accum=t.grad_accum, max_steps=steps, seed=cfg.seed,
                             time_budget_s=t.time_budget_s or None, group_by_length=t.group_by_length,
-                            warmup_steps=t.warmup_steps)
+                            warmup_steps=t.warmup_steps, callbacks=callbacks)
     kinds: dict[str, int] = {}
     for s in seqs:
         kinds[s.kind] = kinds.get(s.kind, 0) + 1
-    record = {"stage": stage, "run_dir": str(run_dir), "n_sequences": len(seqs), "sequence_kinds": kinds, **facts,
+    record = {"stage": stage, "n_sequences": len(seqs), "sequence_kinds": kinds, **facts,
               "train": report.to_dict(), "device": str(reasoner.device), "dtype": str(reasoner.dtype),
               "config": resolved, "config_hash": config_hash(resolved), "env": env_block(resolved)}
     atomic_write_json(run_dir / STAGE_FILE, record)
-    return record
+    return {**record, "reused": False}
 
 
-def run_refine(cfg: RecipeConfig, warm_dir: str | Path, run_dir: str | Path, data: DataBundle) -> dict[str, Any]:
+def run_refine(cfg: RecipeConfig, warm_dir: str | Path, run_dir: str | Path, data: DataBundle, *,
+               overwrite: bool = False) -> dict[str, Any]:
     """Alg. 2 over the training demonstrations with the warmstarted model; shards by rank under torchrun.
 
     Writes ``refined.rank<r>-of-<w>.jsonl`` per rank (incremental, resumable), then rank 0 merges them into
     ``refined.jsonl`` (original demo order) and writes ``primitive_stats.json`` and ``stage.json``.
     """
     with stage_log(Path(run_dir)):
-        return _run_refine(cfg, warm_dir, Path(run_dir), data)
+        return _run_refine(cfg, warm_dir, Path(run_dir), data, overwrite)
 
 
-def _run_refine(cfg: RecipeConfig, warm_dir: str | Path, run_dir: Path, data: DataBundle) -> dict[str, Any]:
+def _run_refine(cfg: RecipeConfig, warm_dir: str | Path, run_dir: Path, data: DataBundle, overwrite: bool
+                ) -> dict[str, Any]:
     from rbencore_nav.encore.runner import dist_info, merge_shards, refine_to_jsonl
     from rbencore_nav.models.reasoner import Qwen3VLReasoner
 
-    if finished(run_dir, refine_config(cfg, warm_dir)):
-        log.info("refine already finished in %s; skipping", run_dir)
-        return json.loads((run_dir / STAGE_FILE).read_text())
+    if finished(run_dir, refine_config(cfg, warm_dir, data), overwrite=overwrite):
+        log.info("refine already finished in %s with the same config and inputs; skipping", run_dir)
+        return {**json.loads((run_dir / STAGE_FILE).read_text()), "reused": True}
     dist = dist_info()
+    if overwrite and dist.rank == 0:
+        for old in run_dir.glob("refined.rank*-of-*.jsonl"):
+            if (run_dir / STAGE_FILE).is_file():  # a finished run with other inputs: its shards are stale
+                old.unlink()
     reasoner = Qwen3VLReasoner.load(warm_dir, trainable=False)
     r = cfg.refine
     # the posterior's generation cap for refinement (propose takes the reasoner's default)
@@ -212,7 +288,8 @@ def _run_refine(cfg: RecipeConfig, warm_dir: str | Path, run_dir: Path, data: Da
         return {"rank": dist.rank, "shard": rep.to_dict()}
     shards = [run_dir / f"refined.rank{r}-of-{dist.world_size}.jsonl" for r in range(dist.world_size)]
     merge_shards(shards, run_dir / "refined.jsonl", [d.id for d in data.train])
-    return _refine_summary(cfg, run_dir, warm_dir, data, reasoner, dist.world_size)
+    return {**_refine_summary(cfg, run_dir, warm_dir, data, reasoner, dist.world_size, rep.to_dict()),
+            "reused": False}
 
 
 def adapter_digest(run_dir: str | Path) -> str:
@@ -231,14 +308,14 @@ def adapter_digest(run_dir: str | Path) -> str:
 
 
 def _refine_summary(cfg: RecipeConfig, run_dir: Path, warm_dir: str | Path, data: DataBundle, reasoner: Any,
-                    world_size: int) -> dict[str, Any]:
+                    world_size: int, shard: dict[str, Any]) -> dict[str, Any]:
     from rbencore_nav.encore.runner import read_refined
     from rbencore_nav.encore.stats import primitive_stats
 
     records = read_refined(run_dir / "refined.jsonl", ReasoningTrace.from_dict)
     stats = primitive_stats(records, [t.name for t in data.types], length_fn=reasoner.count_tokens,
                             render_fn=lambda tr: tr.render(data.types))
-    resolved = refine_config(cfg, warm_dir)
+    resolved = refine_config(cfg, warm_dir, data)
     if stats.degenerate:
         log.warning("refine: degenerate refinement (%d of %d drawn traces empty, ESS < 1.5 for %d demos): the "
                     "refined set carries no selection", stats.n_drawn_empty, stats.n_demos, stats.n_degenerate)
@@ -247,17 +324,18 @@ def _refine_summary(cfg: RecipeConfig, run_dir: Path, warm_dir: str | Path, data
                  stats.n_candidates, stats.n_hit_cap, cfg.refine.max_new_tokens)
     out = {"stage": "refine", "n_demos": len(records), "k": cfg.refine.k, "temperature": cfg.refine.temperature,
            "weighting": cfg.refine.weighting, "malformed": cfg.refine.malformed, "world_size": world_size,
-           "warmstart_rate": 1.0 - cfg.warmstart.d, "primitive_stats": stats.to_dict(),
+           "warmstart_rate": 1.0 - cfg.warmstart.d, "primitive_stats": stats.to_dict(), "shard": shard,
            "config": resolved, "config_hash": config_hash(resolved), "env": env_block(resolved)}
     atomic_write_json(run_dir / "primitive_stats.json", stats.to_dict())
     atomic_write_json(run_dir / STAGE_FILE, out)
     return out
 
 
-def refine_config(cfg: RecipeConfig, warm_dir: str | Path) -> dict[str, Any]:
-    """The resolved configuration recorded (and hashed) for a refine stage, incl. the warm adapter's digest."""
-    return {"stage": "refine", "warm_dir": str(warm_dir), "warm_adapter": adapter_digest(warm_dir),
-            "recipe": cfg.to_dict()}
+def refine_config(cfg: RecipeConfig, warm_dir: str | Path, data: DataBundle) -> dict[str, Any]:
+    """The resolved configuration recorded (and hashed) for a refine stage: the recipe, the warm adapter's digest
+    and the training data's digest (not the folder names)."""
+    return {"stage": "refine", "warm_adapter": adapter_digest(warm_dir), "data": data_digest(data),
+            "recipe": recipe_sections(cfg, REFINE_SECTIONS)}
 
 
 def _barrier(world_size: int) -> None:

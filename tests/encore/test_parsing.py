@@ -34,13 +34,22 @@ def test_header_wins_over_earlier_lists():
     np.testing.assert_array_equal(r.traj, PAPER_ARR)
 
 
-def test_without_header_first_list_is_used_and_trailing_text_ignored():
-    r = parse_trajectory(f"sure! {PAPER} hope this helps [1]")
+def test_trailing_text_after_the_action_is_ignored():
+    r = parse_trajectory(f"Planned Trajectory:\n{PAPER} hope this helps [1]")
     np.testing.assert_array_equal(r.traj, PAPER_ARR)
 
 
+def test_an_answer_without_the_header_is_a_parse_failure():
+    # a well-formed list in the reasoning (e.g. the Experience trajectory) is never taken as the action
+    experience = "<What is a similar past experience?>\nMost similar experience, confidence 0.90:\n" + PAPER
+    for text in (f"sure! {PAPER}", experience, PAPER):
+        r = parse_trajectory(text)
+        assert r.parse_failed and r.reason == "no 'Planned Trajectory:' header"
+        np.testing.assert_array_equal(r.traj, np.zeros((6, 2)))
+
+
 def test_list_of_lists_and_ints_accepted():
-    r = parse_trajectory("[[0, 1], [0, 2], [0, 3], [0, 4], [0, 5], [0, 6]]")
+    r = parse_trajectory("Planned Trajectory:\n[[0, 1], [0, 2], [0, 3], [0, 4], [0, 5], [0, 6]]")
     np.testing.assert_array_equal(r.traj[:, 1], [1, 2, 3, 4, 5, 6])
 
 
@@ -57,13 +66,13 @@ def test_list_of_lists_and_ints_accepted():
     ("[__import__('os').system('echo hi')]", "not a literal list of points (ValueError)"),
 ])
 def test_failures_give_zeros_flag_and_reason(text, reason):
-    r = parse_trajectory(text)
+    r = parse_trajectory(text if text.startswith("Planned Trajectory:") else f"Planned Trajectory:\n{text}")
     assert r.parse_failed and r.reason == reason
     np.testing.assert_array_equal(r.traj, np.zeros((6, 2)))
 
 
 def test_traj_is_read_only_and_round_trips():
-    r = parse_trajectory(PAPER)
+    r = parse_trajectory(f"Planned Trajectory:\n{PAPER}")
     with pytest.raises(ValueError):
         r.traj[0, 0] = 1.0
     back = ParsedTrajectory.from_dict(r.to_dict())
@@ -75,11 +84,14 @@ def test_bracketed_list_matches_nesting():
 
 
 def test_counts_and_summary():
-    results = [parse_trajectory(PAPER), parse_trajectory("no"), parse_trajectory("[1]"), parse_trajectory("no")]
+    h = "Planned Trajectory:\n"
+    results = [parse_trajectory(h + PAPER), parse_trajectory(h + "no"), parse_trajectory(h + "[1]"),
+               parse_trajectory("no")]
     assert count_parse_failures(results) == 3
     s = parse_failure_summary(results)
     assert s == {"n": 4, "n_failed": 3, "failed_fraction": 0.75,
-                 "reasons": {"expected 6 points, got 1": 1, "no '[' found": 2}}
+                 "reasons": {"expected 6 points, got 1": 1, "no '[' found": 1,
+                             "no 'Planned Trajectory:' header": 1}}
 
 
 def test_parse_reasoning_stops_at_action_header():

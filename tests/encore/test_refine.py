@@ -14,6 +14,8 @@ import scipy.special
 from rbencore_nav.core.records import ReasoningTrace
 from rbencore_nav.encore.protocol import ReasoningModel
 from rbencore_nav.encore.refine import (
+    Candidate,
+    Proposal,
     RefineRecord,
     derive_seed,
     importance_weights,
@@ -21,6 +23,7 @@ from rbencore_nav.encore.refine import (
     refine,
     refine_one,
     resample_index,
+    selection_log_weights,
 )
 from rbencore_nav.encore.tabular import TabularModel
 
@@ -31,44 +34,64 @@ class _Demo:
 
 
 class _Fixed:
-    """A model returning fixed candidates and log-probabilities, whatever the seed."""
+    """A model proposing fixed candidates and log-probabilities, whatever the seed (action term: ``log_action``,
+    default 0; ``well`` marks which candidates are well formed)."""
 
-    def __init__(self, traces, log_joint, log_posterior):
+    def __init__(self, traces, log_joint, log_posterior, log_action=None, well=None):
         self.traces, self.lp, self.lq = list(traces), np.asarray(log_joint, float), np.asarray(log_posterior, float)
+        self.la = np.zeros(len(self.lp)) if log_action is None else np.asarray(log_action, float)
+        self.well = [True] * len(self.traces) if well is None else list(well)
 
-    def sample_posterior(self, demo, k, *, temperature, seed):
-        return self.traces[:k]
-
-    def log_joint(self, demo, traces):
-        return self.lp[: len(traces)]
-
-    def log_posterior(self, demo, traces):
-        return self.lq[: len(traces)]
-
-
-class _NoBatch:
-    """Hides the tabular model's ``refine_batch`` so the per-demo path runs."""
-
-    def __init__(self, model):
-        self.m = model
-
-    def sample_posterior(self, demo, k, *, temperature, seed):
-        return self.m.sample_posterior(demo, k, temperature=temperature, seed=seed)
-
-    def log_joint(self, demo, traces):
-        return self.m.log_joint(demo, traces)
-
-    def log_posterior(self, demo, traces):
-        return self.m.log_posterior(demo, traces)
+    def propose(self, demos, k, *, temperature, seeds):
+        cands = tuple(Candidate(t, str(t.names), w) for t, w in zip(self.traces[:k], self.well[:k], strict=True))
+        return [Proposal(cands, self.lp[: len(cands)], self.lq[: len(cands)], self.la[: len(cands)]) for _ in demos]
 
 
 def _traces(n):
     return [ReasoningTrace(((f"p{i}", f"text {i}"),)) for i in range(n)]
 
 
+def _proposal(n, lp, lq, la=None):
+    return Proposal(tuple(Candidate(t) for t in _traces(n)), lp, lq, np.zeros(len(lp)) if la is None else la)
+
+
 def test_tabular_model_satisfies_protocol():
     assert isinstance(TabularModel(), ReasoningModel)
     assert isinstance(_Fixed([], [], []), ReasoningModel)
+
+
+def test_weights_split_into_action_and_reasoning_terms():
+    # log p = [-3, -4], log p(A|C,Z) = [-1, -3] -> log p(Z|C) = [-2, -1]; log q = [-2.5, -0.5]
+    # joint log w = [-0.5, -3.5]; action term [-1, -3]; reasoning term [0.5, -0.5]
+    model = _Fixed(_traces(2), [-3.0, -4.0], [-2.5, -0.5], log_action=[-1.0, -3.0])
+    (joint,) = list(refine([_Demo("d")], model, 2, seed=0))
+    np.testing.assert_allclose(joint.log_w, [-0.5, -3.5])
+    np.testing.assert_allclose(joint.reasoning_term, [0.5, -0.5])
+    np.testing.assert_allclose(joint.log_action, [-1.0, -3.0])
+    assert joint.bound == pytest.approx(math.log((math.exp(-0.5) + math.exp(-3.5)) / 2), abs=1e-12)
+    (action,) = list(refine([_Demo("d")], model, 2, seed=0, weighting="action"))
+    np.testing.assert_allclose(action.log_w, [-1.0, -3.0])
+    np.testing.assert_allclose(action.weights, [1 / (1 + math.exp(-2.0)), 1 / (1 + math.exp(2.0))])
+    assert action.bound == joint.bound  # the IWAE bound always uses the exact joint weights
+    assert action.weighting == "action" and joint.weighting == "joint"
+
+
+def test_malformed_candidates_keep_reject_and_fallback():
+    model = _Fixed(_traces(3), [0.0, 0.0, 0.0], [0.0, 0.0, 0.0], well=[True, False, True])
+    keep = list(refine([_Demo(f"d{i}") for i in range(200)], model, 3, seed=1))
+    assert {r.index for r in keep} == {0, 1, 2} and not any(r.fallback for r in keep)
+    reject = list(refine([_Demo(f"d{i}") for i in range(200)], model, 3, seed=1, malformed="reject"))
+    assert all(r.index != 1 and r.weights[1] == 0.0 and not r.fallback for r in reject)
+    np.testing.assert_allclose(reject[0].weights, [0.5, 0.0, 0.5])
+    none_ok = _Fixed(_traces(2), [0.0, -1.0], [0.0, 0.0], well=[False, False])
+    (rec,) = list(refine([_Demo("x")], none_ok, 2, seed=0, malformed="reject"))
+    assert rec.fallback and rec.malformed == "reject"
+    np.testing.assert_allclose(rec.weights, [1 / (1 + math.exp(-1.0)), 1 / (1 + math.exp(1.0))])
+    prop = none_ok.propose([_Demo("x")], 2, temperature=1.0, seeds=[0])[0]
+    with pytest.raises(ValueError, match="weighting must be one of"):
+        selection_log_weights(prop, "exact")
+    with pytest.raises(ValueError, match="malformed must be one of"):
+        selection_log_weights(prop, "joint", "drop")
 
 
 def test_hand_computed_three_candidates():
@@ -80,7 +103,7 @@ def test_hand_computed_three_candidates():
     assert rec.bound == pytest.approx(math.log(4.086161269) - math.log(3.0), abs=1e-9)
     assert rec.bound == pytest.approx(0.308993676, abs=1e-9)
     assert rec.ess == pytest.approx(1.958698653, abs=1e-9)
-    assert rec.trace is rec.candidates[rec.index]
+    assert rec.trace is rec.candidates[rec.index].trace and rec.drawn is rec.candidates[rec.index]
     # parity with a straightforward re-implementation of the inverse-CDF draw
     u = np.random.default_rng(derive_seed(0, "d0", "resample")).random()
     assert rec.index == int(np.searchsorted(np.cumsum(rec.weights), u * rec.weights.sum(), side="right"))
@@ -163,12 +186,12 @@ def test_bad_log_probs_raise_naming_the_demo(lp, lq, match):
 
 
 def test_wrong_counts_and_k_raise():
-    with pytest.raises(ValueError, match="returned 2 traces, expected K=3"):
+    with pytest.raises(ValueError, match="returned 2 candidates, expected K=3"):
         list(refine([_Demo("x")], _Fixed(_traces(2), [0, 0], [0, 0]), 3, seed=0))
-    with pytest.raises(ValueError, match="returned 3 log-probabilities, expected K=2"):
-        refine_one("x", _traces(2), np.zeros(3), np.zeros(3), 2, 0)
-    with pytest.raises(ValueError, match="must both have shape"):
-        refine_one("x", _traces(2), np.zeros(2), np.zeros(3), 2, 0)
+    with pytest.raises(ValueError, match="returned 2 candidates, expected K=3"):
+        refine_one("x", _proposal(2, np.zeros(2), np.zeros(2)), 3, 0)
+    with pytest.raises(ValueError, match=r"log_posterior has shape \(3,\), expected \(2,\)"):
+        _proposal(2, np.zeros(2), np.zeros(3))
     for bad_k in (0, -1, 2.5, True):
         with pytest.raises(ValueError, match="K must be an integer"):
             list(refine([_Demo("x")], _Fixed(_traces(2), [0, 0], [0, 0]), bad_k, seed=0))
@@ -195,7 +218,7 @@ def _as_dicts(records):
 def test_same_refined_set_for_any_order_and_batch_size():
     model = TabularModel()
     demos = model.make_demos(40, seed=1)
-    base = _as_dicts(refine(demos, _NoBatch(model), 8, seed=11))
+    base = _as_dicts(refine(demos, model, 8, seed=11, batch_size=1))
     rng = np.random.default_rng(0)
     for batch_size in (1, 3, 16, 64):
         shuffled = [demos[i] for i in rng.permutation(len(demos))]

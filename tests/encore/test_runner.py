@@ -35,22 +35,17 @@ class _Killed(RuntimeError):
 
 
 class _DiesAfter:
-    """Wraps a model and raises after ``n`` posterior samplings (a simulated kill)."""
+    """Wraps a model and raises after ``n`` ``propose`` calls (a simulated kill); counts the demos proposed."""
 
     def __init__(self, model, n):
-        self.m, self.left = model, n
+        self.m, self.left, self.proposed = model, n, 0
 
-    def sample_posterior(self, demo, k, *, temperature, seed):
+    def propose(self, demos, k, *, temperature, seeds):
         if self.left == 0:
             raise _Killed("simulated kill")
         self.left -= 1
-        return self.m.sample_posterior(demo, k, temperature=temperature, seed=seed)
-
-    def log_joint(self, demo, traces):
-        return self.m.log_joint(demo, traces)
-
-    def log_posterior(self, demo, traces):
-        return self.m.log_posterior(demo, traces)
+        self.proposed += len(demos)
+        return self.m.propose(demos, k, temperature=temperature, seeds=seeds)
 
 
 def test_shard_for_rank_is_a_stable_partition(world):
@@ -64,6 +59,12 @@ def test_shard_for_rank_is_a_stable_partition(world):
         shard_for_rank(demos, 3, 3)
     with pytest.raises(ValueError, match="duplicate demonstration ids"):
         shard_for_rank(demos + demos[:1], 0, 1)
+    # chunks: sorted ids cut into chunks of 4, chunk i to rank i % 3
+    ordered = sorted(d.id for d in demos)
+    assert [d.id for d in shard_for_rank(demos, 1, 3, 4)] == ordered[4:8] + ordered[16:20] + ordered[28:32] + \
+        ordered[40:44] + ordered[52:56]
+    with pytest.raises(ValueError, match="chunk_size must be >= 1"):
+        shard_for_rank(demos, 0, 1, 0)
 
 
 def test_dist_info_reads_launcher_environment():
@@ -87,7 +88,7 @@ def test_world_size_one_and_two_give_the_same_merged_set(world, tmp_path):
     for rank in range(2):
         path = tmp_path / "ws2" / f"r{rank}.jsonl"
         rep = refine_to_jsonl(demos, model, K, path, seed=SEED, rank=rank, world_size=2, flush_every=7)
-        assert rep.n_shard == len(demos) // 2 and rep.complete
+        assert rep.n_shard == (32 if rank == 0 else 28) and rep.complete  # chunks of 16: 16+16 / 16+12
         shards.append(path)
     one = merge_shards([r1.out_path], tmp_path / "m1.jsonl", ids)
     two = merge_shards(shards[::-1], tmp_path / "m2.jsonl", ids)
@@ -120,31 +121,47 @@ def test_resume_after_truncation_mid_line_is_identical(world, tmp_path):
 def test_resume_after_exception_and_after_cut_in_first_line(world, tmp_path):
     model, demos = world
     ref = tmp_path / "ref.jsonl"
-    refine_to_jsonl(demos, model, K, ref, seed=SEED, rank=1, world_size=2)
+    refine_to_jsonl(demos, model, K, ref, seed=SEED, rank=1, world_size=2, batch_size=4)
     path = tmp_path / "killed.jsonl"
     with pytest.raises(_Killed):
-        refine_to_jsonl(demos, _DiesAfter(model, 11), K, path, seed=SEED, rank=1, world_size=2)
-    assert len(path.read_text().splitlines()) == 11
-    rep = refine_to_jsonl(demos, model, K, path, seed=SEED, rank=1, world_size=2)
-    assert rep.n_resumed == 11 and rep.complete and path.read_bytes() == ref.read_bytes()
+        refine_to_jsonl(demos, _DiesAfter(model, 3), K, path, seed=SEED, rank=1, world_size=2, batch_size=4)
+    assert len(path.read_text().splitlines()) == 12  # three chunks of 4 were written before the kill
+    resumed = _DiesAfter(model, -1)
+    rep = refine_to_jsonl(demos, resumed, K, path, seed=SEED, rank=1, world_size=2, batch_size=4)
+    assert rep.n_resumed == 12 and rep.complete and path.read_bytes() == ref.read_bytes()
+    assert resumed.proposed == 28 - 12  # rank 1 holds 7 chunks of 4; the 3 finished ones are not proposed again
     first = tmp_path / "first.jsonl"
     first.write_bytes(ref.read_bytes()[:40])
-    rep = refine_to_jsonl(demos, model, K, first, seed=SEED, rank=1, world_size=2)
+    rep = refine_to_jsonl(demos, model, K, first, seed=SEED, rank=1, world_size=2, batch_size=4)
     assert rep.truncated_bytes == 40 and rep.n_resumed == 0 and first.read_bytes() == ref.read_bytes()
+
+
+def test_partly_written_chunk_is_proposed_again_and_completed(world, tmp_path):
+    model, demos = world
+    full = tmp_path / "full.jsonl"
+    refine_to_jsonl(demos, model, K, full, seed=SEED, batch_size=8)
+    lines = full.read_bytes().split(b"\n")
+    cut = tmp_path / "cut.jsonl"
+    cut.write_bytes(b"\n".join(lines[:11]) + b"\n")  # chunk 2 (demos 8..15) holds 3 of its 8 records
+    counter = _DiesAfter(model, -1)
+    rep = refine_to_jsonl(demos, counter, K, cut, seed=SEED, batch_size=8)
+    assert (rep.n_resumed, rep.n_written) == (11, len(demos) - 11)
+    assert counter.proposed == len(demos) - 8  # chunk 1 skipped; chunk 2 proposed again in full
+    assert cut.read_bytes() == full.read_bytes()
 
 
 def test_resume_refuses_foreign_records(world, tmp_path):
     model, demos = world
     path = tmp_path / "r.jsonl"
-    refine_to_jsonl(demos[:10], model, K, path, seed=SEED)
+    refine_to_jsonl(demos[:10], model, K, path, seed=SEED, batch_size=2)
     with pytest.raises(ValueError, match=r"r\.jsonl:1: .* comes from run"):
-        refine_to_jsonl(demos[:10], model, K, path, seed=SEED + 1)
+        refine_to_jsonl(demos[:10], model, K, path, seed=SEED + 1, batch_size=2)
     with pytest.raises(ValueError, match="not in this rank's shard"):
-        refine_to_jsonl(demos[:10], model, K, path, seed=SEED, rank=0, world_size=2)
+        refine_to_jsonl(demos[:10], model, K, path, seed=SEED, rank=0, world_size=2, batch_size=2)
     text = path.read_text().splitlines()
     (tmp_path / "dup.jsonl").write_text("\n".join(text + text[:1]) + "\n")
     with pytest.raises(ValueError, match="dup.jsonl:11: demo .* appears twice"):
-        refine_to_jsonl(demos[:10], model, K, tmp_path / "dup.jsonl", seed=SEED)
+        refine_to_jsonl(demos[:10], model, K, tmp_path / "dup.jsonl", seed=SEED, batch_size=2)
     with pytest.raises(ValueError, match="flush_every"):
         refine_to_jsonl(demos[:10], model, K, path, seed=SEED, flush_every=0)
 
@@ -153,18 +170,18 @@ def test_merge_errors_and_missing(world, tmp_path):
     model, demos = world
     ids = [d.id for d in demos]
     a, b = tmp_path / "a.jsonl", tmp_path / "b.jsonl"
-    refine_to_jsonl(demos, model, K, a, seed=SEED, rank=0, world_size=2)
-    refine_to_jsonl(demos, model, K, b, seed=SEED, rank=1, world_size=2)
+    refine_to_jsonl(demos, model, K, a, seed=SEED, rank=0, world_size=2, batch_size=6)
+    refine_to_jsonl(demos, model, K, b, seed=SEED, rank=1, world_size=2, batch_size=6)
     with pytest.raises(ValueError, match="duplicated"):
         merge_shards([a, b, a], tmp_path / "m.jsonl", ids)
     with pytest.raises(ValueError, match="30 of 60 demos missing"):
         merge_shards([a], tmp_path / "m.jsonl", ids)
     part = merge_shards([a], tmp_path / "m.jsonl", ids, allow_missing=True)
-    assert [d["demo_id"] for d in part] == [i for i in ids if i in {d.id for d in shard_for_rank(demos, 0, 2)}]
+    assert [d["demo_id"] for d in part] == [i for i in ids if i in {d.id for d in shard_for_rank(demos, 0, 2, 6)}]
     with pytest.raises(ValueError, match="not among the expected ids"):
         merge_shards([a, b], tmp_path / "m.jsonl", ids[1:])
     c = tmp_path / "c.jsonl"
-    refine_to_jsonl(demos, model, K, c, seed=SEED + 1, rank=1, world_size=2)
+    refine_to_jsonl(demos, model, K, c, seed=SEED + 1, rank=1, world_size=2, batch_size=6)
     with pytest.raises(ValueError, match="different run configurations"):
         merge_shards([a, c], tmp_path / "m.jsonl", ids)
 
@@ -174,7 +191,9 @@ def test_report_and_read_refined_errors(world, tmp_path):
     path = tmp_path / "r.jsonl"
     rep = refine_to_jsonl(demos[:5], model, K, path, seed=SEED)
     d = rep.to_dict()
-    assert d["complete"] and d["run"] == {"seed": SEED, "k": K, "temperature": 1.0} and d["n_shard"] == 5
+    assert d["complete"] and d["n_shard"] == 5
+    assert d["run"] == {"seed": SEED, "k": K, "temperature": 1.0, "batch_size": 16, "weighting": "joint",
+                        "malformed": "keep"}
     lines = path.read_text().splitlines()
     bad = json.loads(lines[2])
     del bad["weights"]

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from rbencore_nav.core.records import ReasoningTrace
-from rbencore_nav.encore.refine import RefineRecord, importance_weights, refine
+from rbencore_nav.encore.refine import Candidate, RefineRecord, importance_weights, refine
 from rbencore_nav.encore.stats import demo_log_ratios, primitive_stats
 from rbencore_nav.encore.tabular import TabularConfig, TabularModel
 
@@ -18,13 +18,14 @@ N_DEMOS = 1500
 KS = (2, 8, 64)
 
 
-def _rec(demo_id, strategies, w, index):
-    traces = tuple(ReasoningTrace(tuple((n, f"{n} words here") for n in s)) for s in strategies)
+def _rec(demo_id, strategies, w, index, action=None):
+    cands = tuple(Candidate(ReasoningTrace(tuple((n, f"{n} words here") for n in s))) for s in strategies)
     lp = np.log(np.asarray(w, dtype=float)) if not isinstance(w, np.ndarray) else w
-    lq = np.zeros(len(traces))
+    lq = np.zeros(len(cands))
+    la = np.zeros(len(cands)) if action is None else np.asarray(action, dtype=float)
     with np.errstate(divide="ignore"):
         log_w, weights, bound, ess = importance_weights(lp, lq, demo_id)
-    return RefineRecord(demo_id, traces, lp, lq, log_w, weights, index, traces[index], bound, ess)
+    return RefineRecord(demo_id, cands, lp, lq, la, log_w, weights, index, bound, ess)
 
 
 def _hand_records():
@@ -156,3 +157,21 @@ def test_learned_proposal_biases_delta_i_but_sir_still_reaches_the_exact_posteri
     # the Proposition's assumption q(Z_R | C, A) = 1 - d fails here, and so does the Delta I estimate
     assert st["strong"].freq_candidates > 0.55
     assert st["strong"].delta_i < model.exact_delta_i("strong", demos) - 0.2
+
+
+def test_term_differences_and_health_counts_by_hand():
+    # d1: candidates {a}, {a,b}, {b}, {} with action terms 1, 2, 3, 4 and joint log w = log 0.4, log 0.2, ...
+    w = [0.4, 0.2, 0.1, 0.3]
+    rec = _rec("d1", [["a"], ["a", "b"], ["b"], []], w, index=3, action=[1.0, 2.0, 3.0, 4.0])
+    st = primitive_stats([rec], ["a", "b"])
+    # action term: a -> mean(1, 2) - mean(3, 4) = -2; b -> mean(2, 3) - mean(1, 4) = 0
+    assert st["a"].action_term_diff == pytest.approx(-2.0) and st["b"].action_term_diff == pytest.approx(0.0)
+    # reasoning term = log w - action (log q = 0): a -> mean(log .4 - 1, log .2 - 2) - mean(log .1 - 3, log .3 - 4)
+    ra = (math.log(0.4) - 1 + math.log(0.2) - 2) / 2 - (math.log(0.1) - 3 + math.log(0.3) - 4) / 2
+    assert st["a"].reasoning_term_diff == pytest.approx(ra, abs=1e-12)
+    assert st["a"].action_term_diff + st["a"].reasoning_term_diff == pytest.approx(
+        (math.log(0.4) + math.log(0.2)) / 2 - (math.log(0.1) + math.log(0.3)) / 2, abs=1e-12)
+    assert st.mean_action_term == pytest.approx(2.5)
+    assert st.n_well_formed == 4 and st.n_hit_cap == 0 and st.n_drawn_empty == 1 and st.n_drawn_malformed == 0
+    d = st.to_dict()
+    assert d["primitives"][0]["action_term_diff"] == pytest.approx(-2.0) and d["degenerate"] is True

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import re
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -12,8 +13,8 @@ import torch
 from rbencore_nav.core.records import DRIVING_PRIMITIVES, Context, Demonstration, ReasoningTrace
 from rbencore_nav.encore.protocol import ReasoningModel
 from rbencore_nav.encore.sequences import render
-from rbencore_nav.models.reasoner import Qwen3VLReasoner, TrainReport
-from rbencore_nav.models.records import Generation, ReasonerConfig
+from rbencore_nav.models.reasoner import SUPPRESSED_TOKENS, Qwen3VLReasoner
+from rbencore_nav.models.records import Generation, ReasonerConfig, TrainReport
 from rbencore_nav.models.training import IGNORE_INDEX
 
 TYPES = (DRIVING_PRIMITIVES[0], DRIVING_PRIMITIVES[4])  # Mission Goal, Driving Plan: short texts
@@ -113,21 +114,67 @@ def test_training_moves_adapter_only(trained):
     assert report.adapter_dir == str(trained["run"] / "adapter")
 
 
-def test_log_joint_matches_training_loss(trained):
-    """Parity with the model's own masked loss: log p(span) = -mean NLL x number of labelled tokens."""
+def _manual_logprobs(r, seq, temperature=1.0):
+    """Oracle: one full forward pass of the encoded row (logits at EVERY position), log-softmax at temperature T
+    over the vocabulary without the never-generated vision tokens, gathered at the trained label positions.
+    Shares nothing with the scoring code but the model and the row encoding."""
+    row = r.encode(seq)
+    batch = {k: v for k, v in r.collate([row]).items() if k not in ("labels", "logits_to_keep")}
+    with torch.no_grad():
+        logits = r.model(**batch).logits[0].double() / temperature
+    banned = [r.tokenizer.convert_tokens_to_ids(t) for t in SUPPRESSED_TOKENS]
+    logits[:, banned] = -torch.inf
+    logp = torch.log_softmax(logits, dim=-1)
+    labels = row["labels"]
+    pos = (labels != IGNORE_INDEX).nonzero()[:, 0]
+    return logp[pos - 1, labels[pos]].numpy(), pos
+
+
+@pytest.mark.parametrize("temperature", [1.0, 0.7])
+def test_log_posterior_equals_manual_log_softmax_gather(trained, temperature):
     r = trained["r"]
-    for trace in TRACES:
-        row = r.encode(render(DEMOS[0], trace, "prior", TYPES))
-        with torch.no_grad():
-            loss = r.model(**r.collate([row])).loss.item()
-        n_lab = int((row["labels"] != IGNORE_INDEX).sum())
-        assert r.log_joint(DEMOS[0], [trace])[0] == pytest.approx(-loss * n_lab, abs=1e-3)
+    for demo in DEMOS:
+        for trace in TRACES:
+            tok_lp, _ = _manual_logprobs(r, render(demo, trace, "posterior", TYPES), temperature)
+            got = r.log_posterior(demo, [trace], temperature=temperature)[0]
+            assert got == pytest.approx(tok_lp.sum(), abs=1e-5)
+
+
+def test_log_joint_and_action_term_equal_manual_gather(trained):
+    """log p(Z, A | C) over the whole prior completion; the action term over the action LIST tokens only (the
+    separator and header are the decision to stop reasoning and belong to log p(Z | C))."""
+    r = trained["r"]
+    for demo in DEMOS:
+        for trace in TRACES:
+            seq = render(demo, trace, "prior", TYPES)
+            tok_lp, pos = _manual_logprobs(r, seq)
+            n_list = len(r.tokenizer(seq.segments[-1], add_special_tokens=False)["input_ids"]) + 1  # + <|im_end|>
+            assert r.log_joint(demo, [trace])[0] == pytest.approx(tok_lp.sum(), abs=1e-5)
+            assert r.log_action(demo, [trace])[0] == pytest.approx(tok_lp[-n_list:].sum(), abs=1e-5)
+            decoded = r.tokenizer.decode(r.encode(seq)["input_ids"][pos[-n_list:]])
+            assert decoded == seq.segments[-1] + "<|im_end|>" and decoded.startswith("[(")
+
+
+def test_target_only_training_loss_equals_the_models_own_loss(trained):
+    """The training step's loss (logits only at trained positions, ``completion_loss``) equals the model's own
+    shifted cross-entropy over all positions, on a right-padded batch of three rows of different lengths."""
+    from rbencore_nav.models.training import completion_loss
+
+    r = trained["r"]
+    batch = r.collate([r.encode(render(d, t, "prior", TYPES)) for d, t in zip(DEMOS, TRACES, strict=True)])
+    keep = batch.pop("logits_to_keep")
+    assert int(keep.sum()) == int((batch["labels"] != IGNORE_INDEX).sum())  # one kept logit per trained label
+    with torch.no_grad():
+        full = r.model(**batch).loss.item()
+        labels = batch.pop("labels")
+        ours = completion_loss(r.model(**batch, logits_to_keep=keep), labels).item()
+    assert ours == pytest.approx(full, abs=1e-5)
 
 
 def test_batched_scoring_equals_one_by_one(trained):
     r = trained["r"]
     for demo in DEMOS:
-        for fn in (r.log_joint, r.log_posterior):
+        for fn in (r.log_joint, r.log_posterior, r.log_action):
             batched = fn(demo, TRACES)
             single = np.array([fn(demo, [t])[0] for t in TRACES])
             assert batched.shape == (3,) and np.all(np.isfinite(batched))
@@ -135,12 +182,37 @@ def test_batched_scoring_equals_one_by_one(trained):
     assert r.log_joint(DEMOS[0], []).shape == (0,)
 
 
-def test_sampled_log_q_equals_teacher_forced(trained):
+@pytest.mark.parametrize("temperature", [1.0, 0.7])
+def test_sampled_log_q_equals_teacher_forced_rescore_at_the_sampling_temperature(trained, temperature):
     r = trained["r"]
-    samples = r.sample_posterior_scored(DEMOS[0], 3, temperature=1.0, seed=5)
-    tf = r.score_ids(DEMOS[0], "posterior", [s.token_ids for s in samples])
-    np.testing.assert_allclose(tf, [s.log_q for s in samples], atol=1e-4, rtol=0)
-    assert all(s.trace == ReasoningTrace.parse(s.text, TYPES) for s in samples)
+    samples = r.posterior_samples(DEMOS[:2], 3, temperature=temperature, seed=5, max_new_tokens=10)
+    for demo, per_demo in zip(DEMOS[:2], samples, strict=True):
+        ids = [s[0] for s in per_demo]
+        tf = r.score_ids(demo, "posterior", ids, temperature=temperature)
+        np.testing.assert_allclose(tf, [s[2] for s in per_demo], atol=1e-4, rtol=0)
+        if temperature != 1.0:  # scored at T = 1 the same tokens get other numbers
+            assert np.abs(r.score_ids(demo, "posterior", ids) - tf).max() > 1e-2
+
+
+def test_proposal_scores_exactly_what_was_sampled(trained):
+    """propose: log q = the sampler's, log p = teacher-forced sampled reasoning ids + the action, split at the
+    first action-list token; candidate flags follow the parse / re-render rule."""
+    r = trained["r"]
+    [prop] = r.propose(DEMOS[:1], 4, temperature=0.7, seeds=[11])
+    [raw] = r.posterior_samples(DEMOS[:1], 4, temperature=0.7, seed=__import__(
+        "rbencore_nav.models.reasoner", fromlist=["combine_seeds"]).combine_seeds([11]))
+    np.testing.assert_allclose(prop.log_posterior, [s[2] for s in raw], atol=0)
+    head = r._head(render(DEMOS[0], None, "prior", TYPES))
+    for cand, (ids, ended, _), lp, la in zip(prop.candidates, raw, prop.log_joint, prop.log_action, strict=True):
+        body = ids[:-1] if ended else ids
+        lead = r.tokenizer(("\n\n" if body else "") + "Planned Trajectory:\n", add_special_tokens=False)["input_ids"]
+        tail = r.tokenizer(render(DEMOS[0], None, "noreason", TYPES).segments[-1],
+                           add_special_tokens=False)["input_ids"] + r.tokenizer("<|im_end|>")["input_ids"]
+        total, tail_lp = r.score_rows([head], [body + lead + tail], splits=[len(body) + len(lead)])
+        assert lp == pytest.approx(total[0], abs=1e-4) and la == pytest.approx(tail_lp[0], abs=1e-4)
+        text = r.tokenizer.decode(body, skip_special_tokens=True)
+        assert cand.text == text and cand.hit_cap == (not ended) and cand.n_tokens == len(ids)
+        assert cand.well_formed == (ended and ReasoningTrace.parse(text, TYPES).render(TYPES) == text)
 
 
 def test_canonical_trace_scored_like_its_tokens(trained):
@@ -155,16 +227,13 @@ def test_sampling_reproducible_and_rng_neutral(trained):
     torch.manual_seed(123)
     expected_next = torch.rand(3)
     torch.manual_seed(123)
-    a = r.sample_posterior_scored(DEMOS[1], 3, temperature=1.0, seed=0)
+    a = r.posterior_samples(DEMOS[1:2], 3, temperature=1.0, seed=0, max_new_tokens=10)
     assert torch.equal(torch.rand(3), expected_next)  # the caller's RNG stream is untouched
-    b = r.sample_posterior_scored(DEMOS[1], 3, temperature=1.0, seed=0)
-    c = r.sample_posterior_scored(DEMOS[1], 3, temperature=1.0, seed=1)
-    assert [s.token_ids for s in a] == [s.token_ids for s in b]
-    assert [s.token_ids for s in a] != [s.token_ids for s in c]
-    traces = r.sample_posterior(DEMOS[1], 3, temperature=1.0, seed=0)
-    assert traces == [s.trace for s in a] and all(isinstance(t, ReasoningTrace) for t in traces)
+    b = r.posterior_samples(DEMOS[1:2], 3, temperature=1.0, seed=0, max_new_tokens=10)
+    c = r.posterior_samples(DEMOS[1:2], 3, temperature=1.0, seed=1, max_new_tokens=10)
+    assert a == b and [s[0] for s in a[0]] != [s[0] for s in c[0]]
     with pytest.raises(ValueError, match="temperature"):
-        r.sample_posterior(DEMOS[1], 2, temperature=0.0, seed=0)
+        r.propose(DEMOS[1:2], 2, temperature=0.0, seeds=[0])
 
 
 def test_generate_batched_equals_single_and_forced_prefix(trained):
@@ -190,11 +259,20 @@ def test_save_load_identical_log_probs(trained, tmp_path):
     meta = json.loads((out / "reasoner.json").read_text())
     assert meta["domain"] == "driving" and [p["name"] for p in meta["primitive_types"]] == [t.name for t in TYPES]
     assert meta["lora_r"] == 8 and meta["device"] == "cpu" and meta["dtype"] == "float32" and "env" in meta
-    assert ReasonerConfig.from_dict(meta) == r.config
+    assert not Path(meta["base_path"]).is_absolute()  # saved relative to the adapter folder
+    assert (out / meta["base_path"]).resolve() == Path(r.config.base_path).resolve()
+    assert (out / meta["image_root"]).resolve() == Path(r.config.image_root).resolve()
+    assert ReasonerConfig.from_dict({**meta, "base_path": r.config.base_path,
+                                     "image_root": r.config.image_root}) == r.config
     for src in (out, trained["run"]):  # adapter folder, and the run folder holding adapter/
         r2 = Qwen3VLReasoner.load(src)
         assert np.array_equal(r2.log_joint(DEMOS[1], TRACES), ref_p)
         assert np.array_equal(r2.log_posterior(DEMOS[1], TRACES), ref_q)
+    merged = Qwen3VLReasoner.load(out, trainable=False)  # inference load: LoRA merged into the base
+    assert merged.merged and not r2.merged
+    np.testing.assert_allclose(merged.log_joint(DEMOS[1], TRACES), ref_p, atol=1e-4, rtol=0)
+    with pytest.raises(ValueError, match="loaded for inference"):
+        merged.save(tmp_path / "again")
     assert r2.types == TYPES and sum(r2.trainable_parameters().values()) == trained["report"].trainable_params
     (tmp_path / "empty").mkdir()
     with pytest.raises(FileNotFoundError, match="reasoner.json"):
@@ -227,5 +305,8 @@ def test_refine_runs_on_the_reasoner(trained):
 
     records = list(refine(DEMOS[:2], trained["r"], 2, seed=0))
     assert [rec.demo_id for rec in records] == ["d0", "d1"]
+    for rec in records:
+        np.testing.assert_allclose(rec.log_w, rec.log_joint - rec.log_posterior)
+        np.testing.assert_allclose(rec.reasoning_term + rec.log_action, rec.log_w)
     for rec in records:
         assert np.all(np.isfinite(rec.log_w)) and rec.weights.sum() == pytest.approx(1.0)

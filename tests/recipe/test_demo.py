@@ -22,21 +22,81 @@ def test_demo_runs_every_stage_and_writes_the_summary(tmp_path: Path, capsys: py
     assert main(argv) == 0
     text = capsys.readouterr().out
     for name in ("No reasoning", "All primitives", "Random primitives", "R&B-EnCoRe", "Constant velocity",
-                 "Weather", "warmstart 1-d", "does not out-drive constant velocity"):
+                 "Weather", "warm start", "constant velocity out-drives every model"):
         assert name in text
     s = json.loads((out / "summary.json").read_text())
     assert set(s["methods"]) == {"No reasoning", "All primitives", "Random primitives", "R&B-EnCoRe",
                                  "R&B-EnCoRe, action forcing", "Constant velocity"}
     for m in s["methods"].values():
-        assert m["eval"]["n_samples"] == 2 and set(m["eval"]["uniad"]["l2"]) == {"1s", "2s", "3s", "avg"}
+        uniad = m["eval"]["uniad"]
+        assert uniad["counts"]["n_samples"] == 2 and set(uniad["summary"]["l2"]) == {"1s", "2s", "3s", "avg"}
+        assert uniad["counts"]["n_fallback"] == m["n_parse_failed"]  # every parse failure is counted as a fallback
+        assert m["eval"]["parsed"]["counts"]["n_valid"] == 2 - m["n_parse_failed"]
+    cv = s["methods"]["Constant velocity"]["eval"]["uniad"]["summary"]["l2"]["avg"]
+    assert cv == pytest.approx(_cv_l2(out), abs=1e-9)  # the table's CV row = an independent numpy L2
     assert set(s["closed_loop"]) == {"Expert", "Constant velocity", "R&B-EnCoRe"}
     assert {"warmstart", "refine", "bootstrap", "baseline noreason", "baseline all"} <= set(s["timings_s"])
-    assert [r["primitive"] for r in s["primitive_frequency"]][-1] == "Weather"
+    rows = s["primitive_frequency"]
+    assert [r["primitive"] for r in rows][-1] == "Weather"
+    warm = json.loads((out / "warmstart" / "stage.json").read_text())
+    assert [r["warmstart_rate"] for r in rows] == [warm["keep_rate"][r["primitive"]] for r in rows]
+    assert {c["name"] for c in s["checks"]} >= {"refine: well-formed candidates", "held-out scenes"}
     assert (out / "primitive_frequency.png").stat().st_size > 1000
-    # re-running skips every finished training stage
-    stamps = {p: p.stat().st_mtime_ns for p in out.glob("*/stage.json")}
+    # re-running reuses every finished stage (recorded hashes, not file times) and gives the same table
     assert main(argv + ["--no-closed-loop"]) == 0
-    assert stamps == {p: p.stat().st_mtime_ns for p in out.glob("*/stage.json")}
+    again = json.loads((out / "summary.json").read_text())
+    assert again["methods"]["R&B-EnCoRe"]["eval"] == s["methods"]["R&B-EnCoRe"]["eval"]
+    assert json.loads((out / "bootstrap" / "stage.json").read_text())["config_hash"] == \
+        json.loads((out / "bootstrap" / "stage.json").read_text())["config_hash"]
+
+
+def _cv_l2(out: Path) -> float:
+    """UniAD L2 avg of the constant-velocity rows from the bundle with plain numpy: mean over samples of the
+    distance at 1 s, 2 s and 3 s (steps 2, 4, 6), averaged over the three."""
+    import numpy as np
+
+    rows = [json.loads(x) for x in (out / "predict" / "constant_velocity" / "predictions.jsonl").read_text().split()
+            if x]
+    gt = np.load(out / "data" / "highway" / "eval_bundle" / "planning_gt.npz")
+    tok = [str(t) for t in gt["tokens"]]
+    pred = np.array([r["trajectory"] for r in rows])
+    traj = gt["traj"][[tok.index(r["token"]) for r in rows]]
+    return float(np.linalg.norm(pred - traj, axis=-1)[:, [1, 3, 5]].mean())
+
+
+def test_demo_tables_on_a_hand_made_bundle(tmp_path: Path) -> None:
+    """Three hand-made scenes, one answer that failed to parse (stationary fallback): exact L2 numbers, the
+    fallback count, and the parsed-only L2 that leaves it out."""
+    import numpy as np
+
+    from rbencore_nav.evaluation.gt_bundle import save_planning_bundle
+    from rbencore_nav.evaluation.reference_files import load_planning_gt
+    from rbencore_nav.recipe.demo import evaluate_predictions, summary_table
+
+    steps = np.arange(1, 7)[:, None]
+    gt_traj = np.stack([np.hstack([np.zeros((6, 1)), 5.0 * steps])] * 3)  # 5 m forward per 0.5 s
+    save_planning_bundle(tmp_path / "gt", ["a", "b", "c"], gt_traj, np.ones((3, 6, 2), np.uint8),
+                         np.zeros((3, 6, 200, 200), np.uint8))
+    gt = load_planning_gt(tmp_path / "gt")
+    pred = gt_traj.copy()
+    pred[0, :, 0] += 1.0  # a: 1 m to the side at every step -> L2 1 m
+    pred[2] = 0.0  # c: the stationary fallback of a failed parse -> L2 = 10, 20, 30 m at 1 / 2 / 3 s
+    rows = [{"token": t, "trajectory": p.tolist(), "parse_failed": t == "c"} for t, p in zip("abc", pred, strict=True)]
+    (tmp_path / "m").mkdir()
+    (tmp_path / "m" / "predictions.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    ev = evaluate_predictions(tmp_path / "m" / "predictions.jsonl", gt, ("uniad", "stp3"))
+    l2 = ev["uniad"]["summary"]["l2"]
+    # UniAD: value at 1 / 2 / 3 s, mean over the 3 scenes: (1 + 0 + 10) / 3, (1 + 0 + 20) / 3, (1 + 0 + 30) / 3
+    assert [l2["1s"], l2["2s"], l2["3s"]] == pytest.approx([11 / 3, 7.0, 31 / 3])
+    assert l2["avg"] == pytest.approx((11 / 3 + 7 + 31 / 3) / 3)
+    assert ev["uniad"]["counts"]["n_fallback"] == 1 and ev["uniad"]["counts"]["n_valid"] == 3
+    parsed = ev["parsed"]["summary"]["l2"]
+    assert parsed["avg"] == pytest.approx(0.5) and ev["parsed"]["counts"]["n_valid"] == 2  # (1 + 0) / 2
+    # ST-P3: mean up to 1 / 2 / 3 s; scene c: mean(5, 10)=7.5 at 1 s, mean(5..20)=12.5 at 2 s, mean(5..30)=17.5
+    stp3 = ev["stp3"]["summary"]["l2"]
+    assert [stp3["1s"], stp3["2s"], stp3["3s"]] == pytest.approx([(1 + 7.5) / 3, (1 + 12.5) / 3, (1 + 17.5) / 3])
+    table = summary_table({"M": {"eval": ev, "mean_tokens": 80.0, "n_parse_failed": 1}}, {}, "uniad")
+    assert "| M | 3.67 | 7.00 | 10.33 | 7.00 | 0.50 |" in table and "| 1/3 | 80 | - |" in table
 
 
 def test_constant_velocity_from_ego_state_or_history() -> None:

@@ -11,7 +11,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from rbencore_nav.recipe.stages import STAGE_FILE, run_refine, run_train_stage
+import dataclasses
+
+from rbencore_nav.recipe.config import load_config
+from rbencore_nav.recipe.stages import STAGE_FILE, adapter_digest, run_refine, run_train_stage
+
+REPO = Path(__file__).resolve().parents[2]
+TINY_OVERRIDES = ["data.max_train=4", "data.max_val=3", "warmstart.m=2", "train.max_steps=3", "train.batch_size=4",
+                  "train.time_budget_s=0", "refine.k=3", "refine.max_new_tokens=24", "predict.max_new_tokens=32",
+                  "predict.batch_size=4"]
 
 
 def test_warmstart_record_and_adapter(tiny_recipe: dict) -> None:
@@ -24,12 +32,34 @@ def test_warmstart_record_and_adapter(tiny_recipe: dict) -> None:
     assert saved["config"]["recipe"]["warmstart"]["d"] == 0.5 and saved["env"]["versions"]["torch"]
 
 
-def test_finished_stage_is_skipped(tiny_recipe: dict, tiny_cfg) -> None:
+def test_finished_stage_is_skipped_by_its_recorded_hash(tiny_recipe: dict, tiny_cfg) -> None:
     d = tiny_recipe
-    before = (d["warm_dir"] / "adapter" / "adapter_model.safetensors").stat().st_mtime_ns
+    assert d["warm"]["reused"] is False
+    digest = adapter_digest(d["warm_dir"])
     again = run_train_stage(tiny_cfg, "warmstart", d["warm_dir"], d["data"], d["base"])
-    assert again["config_hash"] == d["warm"]["config_hash"]
-    assert (d["warm_dir"] / "adapter" / "adapter_model.safetensors").stat().st_mtime_ns == before
+    assert again["reused"] is True and again["config_hash"] == d["warm"]["config_hash"]
+    assert adapter_digest(d["warm_dir"]) == digest
+    # a field no training stage depends on does not change the stage's identity
+    other = load_config(REPO / "configs" / "tiny_driving.yaml", [*TINY_OVERRIDES, "refine.k=5", "predict.batch_size=2"])
+    assert run_train_stage(other, "warmstart", d["warm_dir"], d["data"], d["base"])["reused"] is True
+
+
+def test_changed_config_or_input_is_refused_unless_overwrite(tiny_recipe: dict, tmp_path: Path) -> None:
+    import shutil
+
+    d = tiny_recipe
+    run = tmp_path / "warm"
+    shutil.copytree(d["warm_dir"], run)
+    changed = load_config(REPO / "configs" / "tiny_driving.yaml", [*TINY_OVERRIDES, "train.lr=0.01"])
+    with pytest.raises(ValueError, match=r"another config or other inputs \(recipe\.train\.lr\); pass --overwrite"):
+        run_train_stage(changed, "warmstart", run, d["data"], d["base"])
+    fewer = dataclasses.replace(d["data"], train=d["data"].train[:3])
+    with pytest.raises(ValueError, match=r"\(data\)"):
+        run_train_stage(load_config(REPO / "configs" / "tiny_driving.yaml", TINY_OVERRIDES), "warmstart", run,
+                        fewer, d["base"])
+    rec = run_train_stage(changed, "warmstart", run, d["data"], d["base"], overwrite=True)
+    assert rec["reused"] is False and rec["config"]["recipe"]["train"]["lr"] == 0.01
+    assert adapter_digest(run) != adapter_digest(d["warm_dir"])
 
 
 def test_refine_bootstrap_predict(tiny_recipe: dict, tiny_cfg, tmp_path: Path) -> None:
@@ -46,14 +76,20 @@ def test_refine_bootstrap_predict(tiny_recipe: dict, tiny_cfg, tmp_path: Path) -
     boot = run_train_stage(tiny_cfg, "bootstrap", tmp_path / "boot", d["data"], d["base"],
                            refined=str(tmp_path / "refine" / "refined.jsonl"))
     assert boot["sequence_kinds"] == {"prior": 4}
+    n_bad = sum(not r["candidates"][r["index"]]["well_formed"] for r in rows)
+    assert boot["n_malformed"] == n_bad  # drawn candidates that are not well formed are trained as sampled text
     summary = predict_run(tmp_path / "boot", list(d["data"].val), tmp_path / "pred", max_new_tokens=16)
-    assert summary["n_samples"] == 3 and 0 <= summary["n_parse_failed"] <= 3
-    preds = json.loads((tmp_path / "pred" / "predictions.json").read_text())
-    assert sorted(preds) == sorted(x.id for x in d["data"].val)
-    assert all(np.asarray(v).shape == (6, 2) for v in preds.values())
-    rep = evaluate_planning_files("uniad", tmp_path / "pred" / "predictions.json", d["data"].eval_gt,
+    rows_p = [json.loads(x) for x in (tmp_path / "pred" / "predictions.jsonl").read_text().splitlines()]
+    per = [json.loads(x) for x in (tmp_path / "pred" / "per_sample.jsonl").read_text().splitlines()]
+    assert [r["token"] for r in rows_p] == [x.id for x in d["data"].val]
+    assert [r["parse_failed"] for r in rows_p] == [r["parse_failed"] for r in per]
+    assert summary["n_samples"] == 3 and summary["n_parse_failed"] == sum(r["parse_failed"] for r in per)
+    for r in rows_p:  # a failed parse carries the stationary fallback, a parsed one the model's numbers
+        assert np.asarray(r["trajectory"]).shape == (6, 2)
+        assert (not np.asarray(r["trajectory"]).any()) if r["parse_failed"] else True
+    rep = evaluate_planning_files("uniad", tmp_path / "pred" / "predictions.jsonl", d["data"].eval_gt,
                                   allow_missing=True)
-    assert rep.counts["n_valid"] == 3
+    assert rep.counts["n_valid"] == 3 and rep.counts["n_fallback"] == summary["n_parse_failed"]
 
 
 def test_bootstrap_requires_refined(tiny_recipe: dict, tiny_cfg, tmp_path: Path) -> None:
@@ -92,6 +128,9 @@ def test_refine_resumes_after_interruption(tiny_recipe: dict, tiny_cfg, tmp_path
     cut.mkdir()
     # a kill after two records, in the middle of writing the third
     (cut / shard.name).write_text("".join(lines[:2]) + lines[2][: len(lines[2]) // 2])
-    run_refine(tiny_cfg, d["warm_dir"], cut, d["data"])
+    out = run_refine(tiny_cfg, d["warm_dir"], cut, d["data"])
     assert (cut / shard.name).read_text() == shard.read_text()
     assert (cut / "refined.jsonl").read_text() == (full / "refined.jsonl").read_text()
+    # the two complete records were reused, the torn third and the fourth were written again
+    assert (out["shard"]["n_resumed"], out["shard"]["n_written"], out["shard"]["truncated_bytes"]) == \
+        (2, 2, len(lines[2][: len(lines[2]) // 2].encode()))
