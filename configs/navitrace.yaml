@@ -23,4 +23,4 @@ warmstart: {d: 0.5, m: 8, shuffle: false}
 train: {epochs: 8, lr: 1.0e-4, batch_size: 4, grad_accum: 1}   # per GPU: 4 GPUs x 4 = the paper's batch 16 (1 GPU: grad_accum 4)
 refine: {k: 4, temperature: 0.7, max_new_tokens: 1536}
 predict: {max_new_tokens: 2048, batch_size: 8, action_forcing: false}
-baselines: [noreason, all, random]
+baselines: [noreason, all, random, all_noreason, zeroshot]

@@ -20,4 +20,4 @@ warmstart: {d: 0.5, m: 32, shuffle: true}
 train: {epochs: 30, lr: 1.0e-4, batch_size: 8, grad_accum: 1}
 refine: {k: 16, temperature: 1.0, max_new_tokens: 768}
 predict: {max_new_tokens: 1024, batch_size: 16, action_forcing: true}
-baselines: [noreason, all, random]
+baselines: [noreason, all, random, all_noreason, zeroshot]

@@ -30,4 +30,4 @@ train: {epochs: 100, max_steps: 350, lr: 5.0e-3, batch_size: 8, warmup_steps: 0.
 refine: {k: 16, temperature: 1.0, max_new_tokens: 192, batch_size: 32, weighting: joint, malformed: keep}
 predict: {max_new_tokens: 320, batch_size: 32, action_forcing: true}
 closed_loop: {episodes: 3, duration_s: 8}
-baselines: [noreason, all, random]
+baselines: [noreason, all, random, all_noreason, zeroshot]

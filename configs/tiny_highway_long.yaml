@@ -24,4 +24,4 @@ train: {epochs: 100, max_steps: 1200, lr: 3.0e-3, batch_size: 16, time_budget_s:
 refine: {k: 16, temperature: 1.0, max_new_tokens: 320}
 predict: {max_new_tokens: 512, batch_size: 16, action_forcing: true}
 closed_loop: {episodes: 10, duration_s: 20}
-baselines: [noreason, all, random]
+baselines: [noreason, all, random, all_noreason, zeroshot]

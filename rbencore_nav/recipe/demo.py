@@ -62,10 +62,15 @@ class Method:
     mode: str
 
 
-# The random-primitives baseline is the warm-started prior itself (paper Sec. V).
-METHODS = (Method("No reasoning", "noreason", "noreason"), Method("All primitives", "all", "reason"),
+# The random-primitives baseline is the warm-started prior itself (paper Sec. V); the zero-shot baseline is the base
+# checkpoint without adapter (run "zeroshot" is not a trained stage).
+METHODS = (Method("Zero-shot (base, native CoT)", "zeroshot", "zeroshot"),
+           Method("No reasoning", "noreason", "noreason"), Method("All primitives", "all", "reason"),
+           Method("All primitives + no-reasoning post-training, forced", "all_noreason", "forced"),
            Method("Random primitives", "warmstart", "reason"), Method("R&B-EnCoRe", "bootstrap", "reason"),
            Method("R&B-EnCoRe, action forcing", "bootstrap", "forced"))
+BASELINE_RUNS = {"random": "warmstart"}
+"""Baseline names of ``cfg.baselines`` whose run is another stage's (the random baseline is the warm start)."""
 RBE = "R&B-EnCoRe"
 
 
@@ -88,11 +93,22 @@ def _train_all(cfg: RecipeConfig, out: Path, data: Any, base: Path, timer: Stage
     with timer("bootstrap"):
         records["bootstrap"] = run_train_stage(cfg, "bootstrap", out / "bootstrap", data, base, overwrite=True,
                                                refined=str(out / "refine" / "refined.jsonl"))
-    for name in ("noreason", "all"):
+    for name in ("noreason", "all", "all_noreason"):
         if name in cfg.baselines:
+            parent = out / "all" if name == "all_noreason" else None
+            if parent is not None and "all" not in cfg.baselines:
+                raise ValueError("baseline all_noreason continues the all run: list 'all' in baselines too")
             with timer(f"baseline {name}"):
-                records[name] = run_train_stage(cfg, name, out / name, data, base, overwrite=True)
+                records[name] = run_train_stage(cfg, name, out / name, data, base, parent=parent, overwrite=True)
     return records
+
+
+def method_enabled(m: Method, cfg: RecipeConfig) -> bool:
+    """Whether the demo runs method ``m`` under ``cfg`` (its baseline listed; action forcing of R&B-EnCoRe on)."""
+    if m.run == "bootstrap":
+        return m.mode != "forced" or bool(cfg.predict.action_forcing)
+    listed = {BASELINE_RUNS.get(b, b) for b in cfg.baselines}
+    return m.run in listed
 
 
 def constant_velocity_predictions(demos: list[Any]) -> dict[str, list[list[float]]]:
@@ -128,26 +144,33 @@ def _answer_primitives(pred_dir: Path, names: list[str]) -> dict[str, float]:
     return {n: sum(n in r["primitives"] for r in rows) / max(len(rows), 1) for n in names}
 
 
-def _predict_all(cfg: RecipeConfig, out: Path, data: Any, timer: StageTimer) -> dict[str, dict[str, Any]]:
-    from rbencore_nav.recipe.predict import predict_run
+def _predict_all(cfg: RecipeConfig, out: Path, data: Any, base: Path, timer: StageTimer
+                 ) -> dict[str, dict[str, Any]]:
+    from rbencore_nav.recipe.predict import predict_run, predict_zero_shot
 
     names = [t.name for t in data.types]
     results: dict[str, dict[str, Any]] = {}
+    p = cfg.predict
     for m in METHODS:
-        if m.run not in ("warmstart", "bootstrap") and m.run not in cfg.baselines:
-            continue
-        if m.mode == "forced" and not cfg.predict.action_forcing:
+        if not method_enabled(m, cfg):
             continue
         pdir = out / "predict" / f"{m.run}_{m.mode}"
         with timer(f"predict {m.label}"):
-            res = predict_run(out / m.run, list(data.val), pdir, mode=m.mode,
-                              max_new_tokens=cfg.predict.max_new_tokens, batch_size=cfg.predict.batch_size)
-        results[m.label] = {**res, "dir": str(pdir), "answer_primitives": _answer_primitives(pdir, names)}
+            if m.run == "zeroshot":
+                res = predict_zero_shot(base, list(data.val), pdir, types=data.types, max_new_tokens=p.max_new_tokens,
+                                        batch_size=p.batch_size, min_pixels=cfg.model.min_pixels,
+                                        max_pixels=cfg.model.max_pixels)
+            else:
+                res = predict_run(out / m.run, list(data.val), pdir, mode=m.mode, max_new_tokens=p.max_new_tokens,
+                                  batch_size=p.batch_size)
+        results[m.label] = {**res, "dir": str(pdir), "trained": m.run != "zeroshot",
+                            "answer_primitives": _answer_primitives(pdir, names)}
     cv_dir = out / "predict" / "constant_velocity"
     rows = [{"token": t, "trajectory": traj, "parse_failed": False}
             for t, traj in constant_velocity_predictions(list(data.val)).items()]
     atomic_write_text(cv_dir / "predictions.jsonl", "".join(json.dumps(r) + "\n" for r in rows))
-    results["Constant velocity"] = {"dir": str(cv_dir), "n_parse_failed": 0, "n_hit_cap": 0, "mean_tokens": None}
+    results["Constant velocity"] = {"dir": str(cv_dir), "n_parse_failed": 0, "n_hit_cap": 0, "mean_tokens": None,
+                                    "trained": False}
     return results
 
 
@@ -272,7 +295,7 @@ def acceptance_checks(methods: dict[str, dict[str, Any]], rows: list[dict[str, A
     1 - d, R&B-EnCoRe's L2 against All / Random primitives, its answer length, the Weather distractor."""
     checks = [Check("held-out scenes", str(n_val), ">= 64", n_val >= 64)]
     for label, m in methods.items():
-        if m.get("mean_tokens") is None:
+        if not m.get("trained"):
             continue
         n = m["eval"][metric]["counts"]["n_samples"]
         rate = 1.0 - m["n_parse_failed"] / max(n, 1)
@@ -354,7 +377,7 @@ def run_demo(out_dir: str | Path = "runs/demo", *, long: bool = False, config: s
     with timer("base model"):
         base = resolve_base(cfg, out, data.train, data.types)
     records = _train_all(cfg, out, data, base, timer)
-    methods = _predict_all(cfg, out, data, timer)
+    methods = _predict_all(cfg, out, data, base, timer)
     metrics = tuple(cfg.eval.metrics)
     with timer("open-loop eval"):
         gt = load_planning_gt(data.eval_gt).subset([d.id for d in data.val])

@@ -136,16 +136,32 @@ def predict_run(run_dir: str | Path, demos: Sequence[Demonstration], out_dir: st
     return write_predictions(preds, demos, out_dir, meta)
 
 
-def predict_zero_shot(cfg: Any, base: str | Path, types: Sequence[Any], demos: Sequence[Demonstration],
-                      out_dir: str | Path) -> dict[str, Any]:
+def predict_zero_shot(base: str | Path, demos: Sequence[Demonstration], out_dir: str | Path, *,
+                      types: Sequence[Any] | None = None, max_new_tokens: int | None = None, batch_size: int = 16,
+                      min_pixels: int | None = None, max_pixels: int | None = None) -> dict[str, Any]:
     """The zero-shot baseline: the BASE checkpoint (no trained adapter) answering the native chain-of-thought
-    prompt (sequence kind ``zeroshot``); answers that do not parse are fallbacks, counted like everywhere."""
-    from rbencore_nav.recipe.stages import create_reasoner
+    prompt (sequence kind ``zeroshot``); answers that do not parse are fallbacks, counted like everywhere.
 
-    reasoner = create_reasoner(cfg, Path(base), types)  # a fresh LoRA adapter is the identity: LoRA B = 0
-    preds = predict_demos(reasoner, demos, mode="zeroshot", max_new_tokens=cfg.predict.max_new_tokens,
-                          batch_size=cfg.predict.batch_size)
-    meta = {"base": str(base), "mode": "zeroshot", "max_new_tokens": cfg.predict.max_new_tokens,
+    Args:
+        base: A local base checkpoint folder (Qwen3-VL, or the tiny demo base).
+        demos: Demonstrations to answer (one domain).
+        out_dir: Output folder (``predictions.jsonl``, ``per_sample.jsonl``, ``predict.json``).
+        types: Primitive types recognised in the answers (default: the domain's built-in set).
+        max_new_tokens, batch_size: Generation cap and demos per generate call.
+        min_pixels, max_pixels: Image pixel budget (default: the reasoner's).
+    """
+    from rbencore_nav.core.records import primitive_set
+    from rbencore_nav.models.reasoner import Qwen3VLReasoner
+
+    if not demos:
+        raise ValueError("predict zero-shot: no demonstrations")
+    domain = demos[0].domain
+    pixels = {k: v for k, v in (("min_pixels", min_pixels), ("max_pixels", max_pixels)) if v is not None}
+    # a fresh LoRA adapter is the identity (LoRA B = 0): the answers are the base checkpoint's own
+    reasoner = Qwen3VLReasoner.create(base, primitive_types=tuple(types or primitive_set(domain)), domain=domain,
+                                      max_new_tokens=max_new_tokens or 256, **pixels)
+    preds = predict_demos(reasoner, demos, mode="zeroshot", max_new_tokens=max_new_tokens, batch_size=batch_size)
+    meta = {"base": str(base), "mode": "zeroshot", "max_new_tokens": max_new_tokens,
             "device": str(reasoner.device), "dtype": str(reasoner.dtype)}
     return write_predictions(preds, demos, out_dir, meta)
 

@@ -6,8 +6,11 @@ Stages (paper Alg. 1-2, Sec. IV; baselines of Sec. V):
     * ``refine``     SIR over K posterior samples per training demonstration (:func:`run_refine`);
     * ``bootstrap``  a FRESH adapter from the base initialisation on the refined traces (prior format);
     * ``all``        baseline: every primitive, prior format;
-    * ``noreason``   baseline: ``prompt(C) -> A``.
-All training stages start from the base checkpoint with a fresh LoRA and share ``cfg.train`` (same budget).
+    * ``noreason``   baseline: ``prompt(C) -> A``;
+    * ``all_noreason`` baseline: the ``all`` run's adapter trained further on ``prompt(C) -> A`` (reasoning-free
+      post-training, so that action forcing is in-distribution for an all-primitives model).
+Every training stage but ``all_noreason`` starts from the base checkpoint with a fresh LoRA; all share ``cfg.train``
+(the same step budget ``train.max_steps``; the warm start may set its own, ``warmstart.steps``).
 Each stage writes into its run directory: ``adapter/``, ``stage.json`` (report, resolved config, env block).
 A finished stage (``stage.json`` present with the same config hash) is skipped when run again.
 """
@@ -40,6 +43,8 @@ class StageSpec:
     name: str
     description: str
     build: Callable[[RecipeConfig, DataBundle, str | None], tuple[list, dict[str, Any]]]
+    parent: str | None = None
+    """The stage whose trained adapter this one continues (None: a fresh LoRA on the base checkpoint)."""
 
 
 def _warmstart_sequences(cfg: RecipeConfig, data: DataBundle, _refined: str | None) -> tuple[list, dict[str, Any]]:
@@ -97,6 +102,8 @@ STAGES: dict[str, StageSpec] = {
     "bootstrap": StageSpec("bootstrap", "fresh adapter on the refined traces", _bootstrap_sequences),
     "all": StageSpec("all", "baseline: all primitives", _all_sequences),
     "noreason": StageSpec("noreason", "baseline: no reasoning", _noreason_sequences),
+    "all_noreason": StageSpec("all_noreason", "baseline: the all-primitives adapter post-trained without reasoning",
+                              _noreason_sequences, parent="all"),
 }
 
 
@@ -189,6 +196,15 @@ def create_reasoner(cfg: RecipeConfig, base: Path, types: Sequence[PrimitiveType
                                   modules_to_save=("embed_tokens", "lm_head") if cfg.model.train_embeddings else ())
 
 
+def continue_reasoner(parent: str | Path, base: Path) -> Any:
+    """The trained reasoner of run ``parent``, loaded trainable on ``base`` to train further."""
+    from rbencore_nav.models.reasoner import Qwen3VLReasoner
+
+    if not (Path(parent) / "adapter").is_dir():
+        raise FileNotFoundError(f"parent run {parent}: no adapter/ (train that stage first)")
+    return Qwen3VLReasoner.load(parent, base_path=base, trainable=True)
+
+
 @contextmanager
 def stage_log(run_dir: Path) -> Iterator[None]:
     """Copy this package's INFO-and-above log records into ``run_dir/log.txt`` while a stage runs."""
@@ -210,30 +226,43 @@ def stage_log(run_dir: Path) -> Iterator[None]:
 
 
 def run_train_stage(cfg: RecipeConfig, stage: str, run_dir: str | Path, data: DataBundle, base: Path, *,
-                    refined: str | None = None, overwrite: bool = False, callbacks: Sequence[Any] = ()
-                    ) -> dict[str, Any]:
-    """Train one stage (``warmstart``, ``bootstrap``, ``all`` or ``noreason``) into ``run_dir``.
+                    refined: str | None = None, parent: str | Path | None = None, overwrite: bool = False,
+                    callbacks: Sequence[Any] = ()) -> dict[str, Any]:
+    """Train one stage of :data:`STAGES` into ``run_dir``.
+
+    Args:
+        refined: ``refined.jsonl`` of a refine run (stage ``bootstrap``).
+        parent: The run directory of the stage this one continues (``all_noreason``: the ``all`` run).
+        overwrite: Replace a finished run made with another config or other inputs (else refuse).
+        callbacks: Extra HF ``TrainerCallback`` objects (e.g. a progress bar).
 
     Returns:
         The stage record (also written to ``run_dir/stage.json``; the log goes to ``run_dir/log.txt``).
     """
     with stage_log(Path(run_dir)):
-        return _run_train_stage(cfg, stage, Path(run_dir), data, base, refined, overwrite, callbacks)
+        return _run_train_stage(cfg, stage, Path(run_dir), data, base, refined, parent, overwrite, callbacks)
 
 
 def _run_train_stage(cfg: RecipeConfig, stage: str, run_dir: Path, data: DataBundle, base: Path,
-                     refined: str | None, overwrite: bool, callbacks: Sequence[Any]) -> dict[str, Any]:
+                     refined: str | None, parent: str | Path | None, overwrite: bool, callbacks: Sequence[Any]
+                     ) -> dict[str, Any]:
     if stage not in STAGES:
         raise KeyError(f"unknown stage {stage!r}; valid: {', '.join(STAGES)}")
-    extra = {"refined": None if refined is None else file_digest(refined)}
+    spec = STAGES[stage]
+    if (spec.parent is None) != (parent is None):
+        raise ValueError(f"stage {stage!r} " + (f"continues the {spec.parent!r} run: give its run directory "
+                                                f"(--parent runs/{spec.parent})" if spec.parent else
+                                                "starts from the base checkpoint; it takes no parent run"))
+    extra = {"refined": None if refined is None else file_digest(refined),
+             "parent": None if parent is None else adapter_digest(parent)}
     resolved = stage_config(cfg, stage, base, data, extra)
     if finished(run_dir, resolved, overwrite=overwrite):
         log.info("stage %s already finished in %s with the same config and inputs; skipping", stage, run_dir)
         return {**json.loads((run_dir / STAGE_FILE).read_text()), "reused": True}
-    seqs, facts = STAGES[stage].build(cfg, data, refined)
+    seqs, facts = spec.build(cfg, data, refined)
     if not seqs:
         raise ValueError(f"stage {stage!r}: no training sequences (no training demonstrations?)")
-    reasoner = create_reasoner(cfg, base, data.types)
+    reasoner = create_reasoner(cfg, base, data.types) if parent is None else continue_reasoner(parent, base)
     t = cfg.train
     steps = cfg.warmstart.steps if stage == "warmstart" and cfg.warmstart.steps > 0 else t.max_steps
     report = reasoner.train(seqs, output_dir=run_dir, epochs=t.epochs, lr=t.lr, batch_size=t.batch_size,

@@ -116,7 +116,7 @@ def _check_planning(result: dict, rows: list[dict[str, str]], exp: dict, preset:
         assert s["collision"][key] == pytest.approx(col[key], rel=2e-6, abs=1e-9)
     assert s["collision_counts"] == exp["col"].sum(axis=0).tolist()
     assert result["counts"] == {"n_samples": len(tokens), "n_valid": len(tokens), "n_invalid": 0, "n_missing": 0,
-                                "n_extra": 0, "n_gt_collision": exp["n_gt_collision"], "n_masked_steps": n_masked}
+                                "n_extra": 0, "n_fallback": 0, "n_gt_collision": exp["n_gt_collision"], "n_masked_steps": n_masked}
     assert [r["sample_id"] for r in rows] == tokens
     steps = ("0.5s", "1s", "1.5s", "2s", "2.5s", "3s")
     got = np.array([[float(r[f"l2_{h}"]) for h in steps] for r in rows])
@@ -137,7 +137,7 @@ def test_bundled_planning_numbers(bundled: dict, preset: str, pred_name: str) ->
     _check_planning(result, rows, exp, preset, tokens, n_masked=int((z["mask"] == 0).all(axis=-1).sum()))
     # the printed table shows the same numbers to 2 decimals
     l2 = _columns(exp["l2_step"], "at" if preset == "uniad" else "mean_upto")
-    row = [pred_name, "L2 (m)", *(f"{l2[k]:.2f}" for k in ("1s", "2s", "3s", "avg")), "8", "0", "0", "0"]
+    row = [pred_name, "L2 (m)", *(f"{l2[k]:.2f}" for k in ("1s", "2s", "3s", "avg")), "8", "0", "0", "0", "0"]
     title = f"{preset} (metric v1)"
     section = bundled["text"].split(title, 1)[1].split("(metric v1", 1)[0]
     assert row in _table_rows(section)
@@ -208,8 +208,8 @@ def test_collisions_on_the_bundled_gt(tmp_path: Path, gt_kind: str) -> None:
         assert results[preset]["summary"]["collision_float64"] == pytest.approx(
             {"1s": pct, "2s": pct, "3s": pct, "avg": pct}, abs=1e-12)
     rows = _table_rows(text)
-    assert ["", "Col. (%)", "62.50", "62.50", "62.50", "62.50", "", "", "", ""] in rows
-    assert ["", "Col. (%)", "31.25", "31.25", "31.25", "31.25", "", "", "", ""] in rows
+    assert ["", "Col. (%)", "62.50", "62.50", "62.50", "62.50", "", "", "", "", ""] in rows
+    assert ["", "Col. (%)", "31.25", "31.25", "31.25", "31.25", "", "", "", "", ""] in rows
 
 
 def test_reference_pickles_hold_the_bundle_arrays() -> None:

@@ -44,10 +44,10 @@ def test_planning_end_to_end(tmp_path, capsys):
     assert "L2 (m)" in out and "Col. (%)" in out and "Avg." in out
     rows = [[c.strip() for c in ln.split("│")[1:-1]] for ln in out.splitlines() if "│" in ln]
     # uniad: Col at 1s/2s/3s = 0 / 50 / 0 %, Avg 16.67; stp3: 0 / 12.5 / 8.33, Avg 6.94; L2 = 3 m everywhere
-    assert ["shift", "L2 (m)", "3.00", "3.00", "3.00", "3.00", "2", "0", "0", "0"] in rows
-    assert ["", "Col. (%)", "0.00", "50.00", "0.00", "16.67", "", "", "", ""] in rows
-    assert ["", "Col. (%)", "0.00", "12.50", "8.33", "6.94", "", "", "", ""] in rows
-    assert ["replay", "L2 (m)", "0.00", "0.00", "0.00", "0.00", "2", "0", "0", "0"] in rows
+    assert ["shift", "L2 (m)", "3.00", "3.00", "3.00", "3.00", "2", "0", "0", "0", "0"] in rows
+    assert ["", "Col. (%)", "0.00", "50.00", "0.00", "16.67", "", "", "", "", ""] in rows
+    assert ["", "Col. (%)", "0.00", "12.50", "8.33", "6.94", "", "", "", "", ""] in rows
+    assert ["replay", "L2 (m)", "0.00", "0.00", "0.00", "0.00", "2", "0", "0", "0", "0"] in rows
     summary = json.loads((tmp_path / "out" / "summary.json").read_text())
     assert summary["format"] == "rbencore-eval"
     assert set(summary["env"]) >= {"versions", "git_sha", "config_hash"}
@@ -58,7 +58,7 @@ def test_planning_end_to_end(tmp_path, capsys):
     assert u["spec"]["parameters"]["averaging"] == "at" and u["metric_version"] == "1"
     assert res[("stp3", "shift")]["spec"]["parameters"]["averaging"] == "mean_upto"
     assert u["counts"] == {"n_samples": 2, "n_valid": 2, "n_invalid": 0, "n_missing": 0, "n_extra": 0,
-                           "n_gt_collision": 0, "n_masked_steps": 0}
+                           "n_fallback": 0, "n_gt_collision": 0, "n_masked_steps": 0}
     assert u["summary"]["collision"]["2s"] == pytest.approx(50.0)
     with open(tmp_path / "out" / u["per_sample_csv"], newline="") as fh:
         rows = list(csv.DictReader(fh))

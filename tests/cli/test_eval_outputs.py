@@ -44,7 +44,7 @@ def test_summary_csv_and_markdown(cli, case: dict[str, Path], tmp_path: Path) ->
     with open(tmp_path / "o" / "summary.csv", newline="") as fh:
         rows = list(csv.DictReader(fh))
     assert list(rows[0]) == ["metric", "kind", "method", "group", "horizon", "quantity", "value", "n_rows",
-                             "n_scored", "n_unscored"]
+                             "n_scored", "n_fallback", "n_unscored"]
     assert len(rows) == 2 * 4 * 2  # methods x (1s 2s 3s avg) x (l2_m, collision_pct)
     got = {(r["method"], r["horizon"], r["quantity"]): r for r in rows}
     # L2 of a constant 3 m offset is 3 m at every step; UniAD collision of shift: 0 / 50 / 0 %, avg 16.67 %
@@ -56,9 +56,9 @@ def test_summary_csv_and_markdown(cli, case: dict[str, Path], tmp_path: Path) ->
     assert (r["metric"], r["kind"], r["group"], r["n_rows"], r["n_scored"], r["n_unscored"]) == (
         "uniad", "planning", "all", "2", "2", "0")
     md = (tmp_path / "o" / "summary.md").read_text()
-    assert "| Method | Metric | 1s | 2s | 3s | Avg. | n_valid | n_invalid | n_missing | n_gt_col |" in md
-    assert "| shift | L2 (m) | 3.00 | 3.00 | 3.00 | 3.00 | 2 | 0 | 0 | 0 |" in md
-    assert "|  | Col. (%) | 0.00 | 50.00 | 0.00 | 16.67 |  |  |  |  |" in md
+    assert "| Method | Metric | 1s | 2s | 3s | Avg. | n_valid | n_fallback | n_invalid | n_missing | n_gt_col |" in md
+    assert "| shift | L2 (m) | 3.00 | 3.00 | 3.00 | 3.00 | 2 | 0 | 0 | 0 | 0 |" in md
+    assert "|  | Col. (%) | 0.00 | 50.00 | 0.00 | 16.67 |  |  |  |  |  |" in md
 
 
 def test_navitrace_summary_rows(cli, tmp_path: Path) -> None:
@@ -207,5 +207,5 @@ def test_console_tables_never_truncate_headers_or_cells(cli, case: dict[str, Pat
     assert res.rc == 0 and "…" not in res.out
     header = next(line for line in res.out.splitlines() if "Method" in line)
     assert [c.strip() for c in header.split("┃")[1:-1]] == ["Method", "Metric", "1s", "2s", "3s", "Avg.", "n_valid",
-                                                            "n_invalid", "n_missing", "n_gt_col"]
+                                                            "n_fallback", "n_invalid", "n_missing", "n_gt_col"]
     assert sum(line.count(name) for line in res.out.splitlines()) == 2  # one row per metric, unwrapped

@@ -80,8 +80,8 @@ def test_convert_highway_module(tmp_path, capsys):
     for r in (rows[0], rows[3]):
         assert r["meta"]["ego_state"]["speed"] == 25.0
         assert " - Velocity (vx,vy): (0.00,12.50)" in r["context"]["text"]
-        assert ("Historical Trajectory (last 2 seconds): [(0.00,-50.00), (0.00,-37.50), (0.00,-25.00), "
-                "(0.00,-12.50)]") in r["context"]["text"]
+        assert ("Historical Trajectory (last 2 seconds): [(0.0,-50.0), (0.0,-37.5), (0.0,-25.0), "
+                "(0.0,-12.5)]") in r["context"]["text"]
     # the eval bundle holds the val demonstrations, read with plain numpy
     with np.load(tmp_path / "eval_bundle" / "planning_gt.npz") as z:
         assert z["tokens"].tolist() == [r["id"] for r in rows[3:]]

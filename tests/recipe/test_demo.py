@@ -25,8 +25,14 @@ def test_demo_runs_every_stage_and_writes_the_summary(tmp_path: Path, capsys: py
                  "Weather", "warm start", "constant velocity out-drives every model"):
         assert name in text
     s = json.loads((out / "summary.json").read_text())
-    assert set(s["methods"]) == {"No reasoning", "All primitives", "Random primitives", "R&B-EnCoRe",
-                                 "R&B-EnCoRe, action forcing", "Constant velocity"}
+    assert set(s["methods"]) == {"Zero-shot (base, native CoT)", "No reasoning", "All primitives",
+                                 "All primitives + no-reasoning post-training, forced", "Random primitives",
+                                 "R&B-EnCoRe", "R&B-EnCoRe, action forcing", "Constant velocity"}
+    post = json.loads((out / "all_noreason" / "stage.json").read_text())
+    assert post["config"]["parent"] and post["sequence_kinds"] == {"noreason": 3}  # continues `all`, no reasoning
+    assert post["train"]["steps"] == 2  # the same step budget as every trained baseline
+    zs = json.loads((out / "predict" / "zeroshot_zeroshot" / "predict.json").read_text())
+    assert zs["mode"] == "zeroshot" and s["methods"]["Zero-shot (base, native CoT)"]["trained"] is False
     for m in s["methods"].values():
         uniad = m["eval"]["uniad"]
         assert uniad["counts"]["n_samples"] == 2 and set(uniad["summary"]["l2"]) == {"1s", "2s", "3s", "avg"}
@@ -35,7 +41,8 @@ def test_demo_runs_every_stage_and_writes_the_summary(tmp_path: Path, capsys: py
     cv = s["methods"]["Constant velocity"]["eval"]["uniad"]["summary"]["l2"]["avg"]
     assert cv == pytest.approx(_cv_l2(out), abs=1e-9)  # the table's CV row = an independent numpy L2
     assert set(s["closed_loop"]) == {"Expert", "Constant velocity", "R&B-EnCoRe"}
-    assert {"warmstart", "refine", "bootstrap", "baseline noreason", "baseline all"} <= set(s["timings_s"])
+    assert {"warmstart", "refine", "bootstrap", "baseline noreason", "baseline all",
+            "baseline all_noreason"} <= set(s["timings_s"])
     rows = s["primitive_frequency"]
     assert [r["primitive"] for r in rows][-1] == "Weather"
     warm = json.loads((out / "warmstart" / "stage.json").read_text())
@@ -43,11 +50,15 @@ def test_demo_runs_every_stage_and_writes_the_summary(tmp_path: Path, capsys: py
     assert {c["name"] for c in s["checks"]} >= {"refine: well-formed candidates", "held-out scenes"}
     assert (out / "primitive_frequency.png").stat().st_size > 1000
     # re-running reuses every finished stage (recorded hashes, not file times) and gives the same table
+    stages = ("warmstart", "refine", "bootstrap", "noreason", "all", "all_noreason")
+    before = {st: (out / st / "stage.json").read_bytes() for st in stages}
+    adapters = {st: (out / st / "adapter" / "adapter_model.safetensors").read_bytes() for st in stages
+                if st != "refine"}
     assert main(argv + ["--no-closed-loop"]) == 0
     again = json.loads((out / "summary.json").read_text())
-    assert again["methods"]["R&B-EnCoRe"]["eval"] == s["methods"]["R&B-EnCoRe"]["eval"]
-    assert json.loads((out / "bootstrap" / "stage.json").read_text())["config_hash"] == \
-        json.loads((out / "bootstrap" / "stage.json").read_text())["config_hash"]
+    assert {k: m["eval"] for k, m in again["methods"].items()} == {k: m["eval"] for k, m in s["methods"].items()}
+    assert {st: (out / st / "stage.json").read_bytes() for st in stages} == before
+    assert {st: (out / st / "adapter" / "adapter_model.safetensors").read_bytes() for st in adapters} == adapters
 
 
 def _cv_l2(out: Path) -> float:

@@ -51,7 +51,7 @@ def test_labels_and_context_text():
     text = texts.context_text(state, hist)
     assert " - Velocity (vx,vy): (0.00,10.00)" in text
     assert " - Acceleration (ax,ay): (-1.00,-2.00)" in text  # (-0.5, 9) - (0.5, 11)
-    assert "Historical Trajectory (last 2 seconds): [(0.00,-40.00), (0.00,-30.00), (0.00,-20.00), (0.50,-9.00)]" in text
+    assert "Historical Trajectory (last 2 seconds): [(0.0,-40.0), (0.0,-30.0), (0.0,-20.0), (0.5,-9.0)]" in text
     assert "Mission Goal" not in text
     names = [p.name for p in texts.HIGHWAY_PRIMITIVES]
     assert names[-1] == "Weather" and texts.WEATHER.tag == "<What is the weather like?>"

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from rbencore_nav.metrics.navitrace import reference as ref
-from rbencore_nav.metrics.navitrace import scoring as nt
+from rbencore_nav.metrics.navitrace import geometry, parse, presets, scoring, summary
 from rbencore_nav.metrics.registry import get_metric
 
 ROAD = 13  # Human/Legged/Wheeled raw 400 -> 320; Bicycle 0
@@ -42,43 +42,43 @@ VERTICAL_GT = np.array([[50.0, 10.0], [50.0, 90.0]])
 @pytest.mark.parametrize("preset", ["navitrace", "navitrace-strict"])
 def test_prediction_equal_to_gt_scores_100(preset: str) -> None:
     gt = np.array([[70.0, 95.0], [72.0, 60.0], [90.0, 20.0]])
-    r = nt.score_trace(gt.astype(int), [gt.copy(), gt + 30], _road(), "Human", preset)
+    r = scoring.score_trace(gt.astype(int), [gt.copy(), gt + 30], _road(), "Human", preset)
     assert (r.score, r.cost, r.dtw, r.fde, r.penalty, r.valid, r.reason, r.best_gt) == (100.0, 0, 0, 0, 0, True, "", 0)
 
 
 def test_constant_offset_dtw_in_score() -> None:
     gt = np.column_stack([np.full(5, 60.0), np.linspace(90.0, 10.0, 5)])
-    r = nt.score_trace(gt + [10, 0], [gt], _road(), "Human")
+    r = scoring.score_trace(gt + [10, 0], [gt], _road(), "Human")
     assert (r.dtw, r.fde, r.penalty) == (pytest.approx(50.0), pytest.approx(10.0), 0.0)
     assert r.score == pytest.approx(_score(60.0), abs=1e-12)
 
 
 def test_band_edge_35px_is_free_36px_pays_full_value() -> None:
-    at35 = nt.score_trace([[85, 10], [85, 90]], [VERTICAL_GT], _road(), "Human")
+    at35 = scoring.score_trace([[85, 10], [85, 90]], [VERTICAL_GT], _road(), "Human")
     assert (at35.dtw, at35.fde, at35.penalty) == (70.0, 35.0, 0.0)
     assert at35.score == pytest.approx(_score(105.0), abs=1e-12)
-    at36 = nt.score_trace([[86, 10], [86, 90]], [VERTICAL_GT], _road(), "Human")
+    at36 = scoring.score_trace([[86, 10], [86, 90]], [VERTICAL_GT], _road(), "Human")
     assert at36.penalty == 400 * 0.8
     assert at36.score == pytest.approx(_score(72.0 + 36.0 + 320.0), abs=1e-12)
-    bike = nt.score_trace([[86, 10], [86, 90]], [VERTICAL_GT], _road(), "Bicycle")  # Road costs a bicycle 0
+    bike = scoring.score_trace([[86, 10], [86, 90]], [VERTICAL_GT], _road(), "Bicycle")  # Road costs a bicycle 0
     assert bike.penalty == 0.0
 
 
 def test_ignore_label_and_unknown_ids_cost_nothing() -> None:
     seg = np.full((100, 140), 65, dtype=np.int64)
     seg[:, 120:] = 200
-    r = nt.score_trace([[100, 10], [130, 90]], [VERTICAL_GT], seg, "Human")
+    r = scoring.score_trace([[100, 10], [130, 90]], [VERTICAL_GT], seg, "Human")
     assert r.penalty == 0.0
 
 
 def test_class_values_table() -> None:
-    human = nt.class_values("Human")
+    human = presets.class_values("Human")
     assert human.shape == (65,) and human[ROAD] == 320.0 and human[28] == 150 * 0.8 and human[SIDEWALK] == 0.0
-    assert nt.class_values("Bicycle")[SIDEWALK] == 320.0 and nt.class_values("Wheeled Robot")[28] == 640.0
-    assert np.array_equal(nt.class_values("Human"), nt.class_values("Legged Robot"))
-    assert nt.EMBODIMENTS == ("Human", "Legged Robot", "Wheeled Robot", "Bicycle")
+    assert presets.class_values("Bicycle")[SIDEWALK] == 320.0 and presets.class_values("Wheeled Robot")[28] == 640.0
+    assert np.array_equal(presets.class_values("Human"), presets.class_values("Legged Robot"))
+    assert presets.EMBODIMENTS == ("Human", "Legged Robot", "Wheeled Robot", "Bicycle")
     with pytest.raises(ValueError, match="unknown embodiment 'human'"):
-        nt.class_values("human")
+        presets.class_values("human")
 
 
 # The published NaviTrace penalty table, typed here value by value: leggedrobotics/navitrace_evaluation
@@ -161,26 +161,26 @@ def test_penalty_table_equals_the_published_table_value_by_value() -> None:
     from importlib import resources
 
     assert [row[0] for row in PUBLISHED_PENALTIES] == list(range(65))
-    data = json.loads(resources.files("rbencore_nav.metrics").joinpath("data", "navitrace_penalties.json")
+    data = json.loads(resources.files("rbencore_nav.metrics.navitrace").joinpath("penalties.json")
                       .read_text(encoding="utf-8"))
-    assert data["embodiments"] == list(nt.EMBODIMENTS) and data["ignore_value"] == 65
-    assert [(c["id"], c["name"], *(c["raw"][e] for e in nt.EMBODIMENTS)) for c in data["classes"]] == [
+    assert data["embodiments"] == list(presets.EMBODIMENTS) and data["ignore_value"] == 65
+    assert [(c["id"], c["name"], *(c["raw"][e] for e in presets.EMBODIMENTS)) for c in data["classes"]] == [
         tuple(row) for row in PUBLISHED_PENALTIES]
-    for k, emb in enumerate(nt.EMBODIMENTS):
+    for k, emb in enumerate(presets.EMBODIMENTS):
         published = [0.8 * row[2 + k] for row in PUBLISHED_PENALTIES]
-        assert nt.class_values(emb).tolist() == published, emb
+        assert presets.class_values(emb).tolist() == published, emb
         assert ref.penalty_lookup(emb) == dict(enumerate(published)), emb
     # effective values named in the spec: 1000 -> 800, 400 -> 320, 150 -> 120
-    assert (nt.class_values("Human")[6], nt.class_values("Human")[13], nt.class_values("Human")[28]) == (
+    assert (presets.class_values("Human")[6], presets.class_values("Human")[13], presets.class_values("Human")[28]) == (
         800.0, 320.0, 120.0)
 
 
 def test_to_pixels_truncates_and_never_clips() -> None:
-    px = nt.to_pixels(np.array([[0.5, 0.95], [0.9999, 0.0], [-0.0005, 1.2], [-0.3, 0.5]]), 1441, 1081)
+    px = parse.to_pixels(np.array([[0.5, 0.95], [0.9999, 0.0], [-0.0005, 1.2], [-0.3, 0.5]]), 1441, 1081)
     assert px.dtype == np.int64
     assert px.tolist() == [[720, 1026], [1440, 0], [0, 1297], [-432, 540]]
     with pytest.raises(ValueError, match="non-finite"):
-        nt.to_pixels([[np.nan, 0.5]], 10, 10)
+        parse.to_pixels([[np.nan, 0.5]], 10, 10)
 
 
 # ---------------------------------------------------------------------------------------------- parsing
@@ -197,7 +197,7 @@ def test_to_pixels_truncates_and_never_clips() -> None:
     ("[[0.5], [0.5, 0.5]]", None),  # pair check fails, fallback has 3 numbers
 ])
 def test_parse_trace_reference_rules(text: str | None, expected: list | None) -> None:
-    got = nt.parse_trace(text)
+    got = parse.parse_trace(text)
     if expected is None:
         assert got is None
     else:
@@ -205,18 +205,18 @@ def test_parse_trace_reference_rules(text: str | None, expected: list | None) ->
 
 
 def test_parse_trace_strict_has_no_fallback() -> None:
-    assert nt.parse_trace_strict("[[0.5, 0.95], [0.5, 0.6]]").tolist() == [[0.5, 0.95], [0.5, 0.6]]
-    assert nt.parse_trace_strict("((0.1, 0.2))").tolist() == [[0.1, 0.2]]
+    assert parse.parse_trace_strict("[[0.5, 0.95], [0.5, 0.6]]").tolist() == [[0.5, 0.95], [0.5, 0.6]]
+    assert parse.parse_trace_strict("((0.1, 0.2))").tolist() == [[0.1, 0.2]]
     for text in ("0.5 0.9 0.4 0.3", "[[0.1, 0.2, 0.3, 0.4]]", "[[1., 2.]]", "[]", None):
-        assert nt.parse_trace_strict(text) is None
+        assert parse.parse_trace_strict(text) is None
 
 
 def test_score_response_uses_the_preset_parser() -> None:
     seg = _road()
     text = "go 0.357 0.1 then 0.357 0.9"  # x = int(0.357 * 140) = 49, y = 10 / 90
-    lax = nt.score_response(text, [VERTICAL_GT], seg, "Human", image_size=(140, 100))
+    lax = scoring.score_response(text, [VERTICAL_GT], seg, "Human", image_size=(140, 100))
     assert lax.valid and lax.dtw == pytest.approx(2.0)  # 1 px off at both ends
-    strict = nt.score_response(text, [VERTICAL_GT], seg, "Human", image_size=(140, 100), preset="navitrace-strict")
+    strict = scoring.score_response(text, [VERTICAL_GT], seg, "Human", image_size=(140, 100), preset="navitrace-strict")
     assert (strict.valid, strict.reason) == (False, "unparseable")
 
 
@@ -225,54 +225,54 @@ def test_score_response_uses_the_preset_parser() -> None:
 
 def test_q1_single_point_prediction_is_nan_but_strict_repeats_it() -> None:
     gt = np.array([[50.0, 50.0], [50.0, 60.0], [50.0, 70.0]])
-    r = nt.score_trace([[50, 50]], [gt], _road(), "Human")
+    r = scoring.score_trace([[50, 50]], [gt], _road(), "Human")
     assert math.isnan(r.score) and (r.valid, r.reason) == (False, "single_point")
     assert math.isnan(_ref_score([[50, 50]], [gt], _road(), "Human"))
-    s = nt.score_trace([[50, 50]], [gt], _road(), "Human", "navitrace-strict")
+    s = scoring.score_trace([[50, 50]], [gt], _road(), "Human", "navitrace-strict")
     # Strict: 3 copies of (50, 50): DTW 0 + 10 + 20, FDE 20, pixel (50, 50) lies on the GT: no penalty.
     assert (s.dtw, s.fde, s.penalty) == (30.0, 20.0, 0.0) and s.score == pytest.approx(_score(50.0))
 
 
 def test_q2_single_point_gt_swap_is_nan_but_strict_never_swaps() -> None:
     pred = [[50, 50], [50, 60], [50, 70]]
-    r = nt.score_trace(pred, [[[50.0, 50.0]]], _road(), "Human")
+    r = scoring.score_trace(pred, [[[50.0, 50.0]]], _road(), "Human")
     assert math.isnan(r.score) and r.reason == "single_point"
     assert math.isnan(_ref_score(pred, [[[50.0, 50.0]]], _road(), "Human"))
-    s = nt.score_trace(pred, [[[50.0, 50.0]]], _road(), "Human", "navitrace-strict")
+    s = scoring.score_trace(pred, [[[50.0, 50.0]]], _road(), "Human", "navitrace-strict")
     assert (s.dtw, s.fde, s.penalty) == (30.0, 20.0, 0.0) and s.valid
 
 
 def test_gt_order_python_min_semantics() -> None:
     good = np.array([[60.0, 90.0], [60.0, 20.0]])
     pred = [[62, 90], [62, 20]]
-    alone = nt.score_trace(pred, [good], _road(), "Human")
-    finite_nan = nt.score_trace(pred, [good, [[10.0, 10.0]]], _road(), "Human")  # costs [finite, NaN]
+    alone = scoring.score_trace(pred, [good], _road(), "Human")
+    finite_nan = scoring.score_trace(pred, [good, [[10.0, 10.0]]], _road(), "Human")  # costs [finite, NaN]
     assert finite_nan.score == alone.score and finite_nan.best_gt == 0
-    nan_first = nt.score_trace(pred, [[[10.0, 10.0]], good], _road(), "Human")  # NaN first (and carried over)
+    nan_first = scoring.score_trace(pred, [[[10.0, 10.0]], good], _road(), "Human")  # NaN first (and carried over)
     assert math.isnan(nan_first.score) and nan_first.best_gt == 0
     assert math.isnan(_ref_score(pred, [[[10.0, 10.0]], good], _road(), "Human"))
-    costs = [nt._GTCost(c, 0, 0, 0, 2, 1) for c in (math.nan, 5.0)]
-    assert nt._select_python_min(costs) == 0 and nt._select_python_min(costs[::-1]) == 0
+    costs = [scoring._GTCost(c, 0, 0, 0, 2, 1) for c in (math.nan, 5.0)]
+    assert scoring._select_python_min(costs) == 0 and scoring._select_python_min(costs[::-1]) == 0
     assert min([math.nan, 5.0]) != min([math.nan, 5.0]) and min([5.0, math.nan]) == 5.0  # what is reproduced
 
 
 def test_coincident_points_are_finite() -> None:
     gt = np.array([[40.0, 90.0], [45.0, 70.0], [50.0, 50.0], [55.0, 30.0], [60.0, 10.0]])
     pred = [[40, 90]] * 3  # zero arc length: the reference's 0/0 gives a constant trace
-    r = nt.score_trace(pred, [gt], _road(), "Human")
+    r = scoring.score_trace(pred, [gt], _road(), "Human")
     assert r.valid and r.score == pytest.approx(_ref_score(pred, [gt], _road(), "Human"), abs=1e-9)
-    assert r.score == nt.score_trace(pred, [gt], _road(), "Human", "navitrace-strict").score
+    assert r.score == scoring.score_trace(pred, [gt], _road(), "Human", "navitrace-strict").score
     flat_gt = [[50.0, 50.0]] * 2
-    g = nt.score_trace([[50, 50], [50, 60], [50, 70]], [flat_gt], _road(), "Human")
+    g = scoring.score_trace([[50, 50], [50, 60], [50, 70]], [flat_gt], _road(), "Human")
     assert g.valid and (g.dtw, g.fde) == (30.0, 20.0)
 
 
 def test_off_image_prediction() -> None:
     pred = [[200, 10], [260, 90]]
-    r = nt.score_trace(pred, [VERTICAL_GT], _road(), "Human")
+    r = scoring.score_trace(pred, [VERTICAL_GT], _road(), "Human")
     assert math.isnan(r.score) and r.reason == "off_image"
     assert math.isnan(_ref_score(pred, [VERTICAL_GT], _road(), "Human"))
-    s = nt.score_trace(pred, [VERTICAL_GT], _road(), "Human", "navitrace-strict")
+    s = scoring.score_trace(pred, [VERTICAL_GT], _road(), "Human", "navitrace-strict")
     assert (s.valid, s.reason) == (False, "off_image")
 
 
@@ -280,14 +280,14 @@ def test_carry_over_differs_from_per_gt_scoring() -> None:
     gt1 = np.column_stack([np.full(20, 20.0), np.linspace(95.0, 5.0, 20)])  # long, far from the prediction
     gt2 = np.array([[100.0, 90.0], [110.0, 60.0], [105.0, 40.0], [115.0, 25.0], [120.0, 10.0]])
     pred = np.array([[100, 90], [108, 50], [120, 10]])
-    quirky = nt.score_trace(pred, [gt1, gt2], _road(), "Human")
-    alone = nt.score_trace(pred, [gt2], _road(), "Human")
-    strict = nt.score_trace(pred, [gt1, gt2], _road(), "Human", "navitrace-strict")
+    quirky = scoring.score_trace(pred, [gt1, gt2], _road(), "Human")
+    alone = scoring.score_trace(pred, [gt2], _road(), "Human")
+    strict = scoring.score_trace(pred, [gt1, gt2], _road(), "Human", "navitrace-strict")
     assert quirky.best_gt == 1 and strict.best_gt == 1
     assert strict.score == alone.score
     assert quirky.cost > alone.cost + 10.0  # GT 2 sees the prediction resampled to 20 points (39.9 vs 26.3)
     assert quirky.score == pytest.approx(_ref_score(pred, [gt1, gt2], _road(), "Human"), abs=1e-9)
-    reordered = nt.score_trace(pred, [gt2, gt1], _road(), "Human")
+    reordered = scoring.score_trace(pred, [gt2, gt1], _road(), "Human")
     assert reordered.score == alone.score  # order dependence of the reference
 
 
@@ -296,40 +296,40 @@ def test_strict_matches_any_gt_and_is_order_invariant() -> None:
            np.array([[70.0, 95.0], [80.0, 70.0], [90.0, 40.0], [100.0, 20.0]]),
            np.array([[120.0, 90.0], [110.0, 10.0]])]
     for j in range(3):
-        r = nt.score_trace(gts[j], gts, _road(), "Human", "navitrace-strict")
+        r = scoring.score_trace(gts[j], gts, _road(), "Human", "navitrace-strict")
         assert (r.score, r.best_gt) == (100.0, j)
     pred = np.array([[60, 90], [75, 50], [95, 15]])
-    a = nt.score_trace(pred, gts, _road(), "Human", "navitrace-strict")
-    b = nt.score_trace(pred, gts[::-1], _road(), "Human", "navitrace-strict")
+    a = scoring.score_trace(pred, gts, _road(), "Human", "navitrace-strict")
+    b = scoring.score_trace(pred, gts[::-1], _road(), "Human", "navitrace-strict")
     assert a.score == b.score and a.cost == b.cost and b.best_gt == 2 - a.best_gt
 
 
 def test_reference_crashes_become_invalid_rows() -> None:
     seg = _road()
     off_gt = [[300.0, 10.0], [300.0, 90.0]]
-    r = nt.score_trace([[50, 10], [50, 90]], [VERTICAL_GT, off_gt], seg, "Human")
+    r = scoring.score_trace([[50, 10], [50, 90]], [VERTICAL_GT, off_gt], seg, "Human")
     assert (r.valid, r.reason) == (False, "gt_off_image")
     with pytest.raises(ValueError, match="data must be of shape"):  # scipy's KDTree of an empty GT raster
         _ref_score([[50, 10], [50, 90]], [VERTICAL_GT, off_gt], seg, "Human")
     nan_pred = [[50.0, 10.0], [np.nan, 90.0]]
-    assert nt.score_trace(nan_pred, [VERTICAL_GT], seg, "Human").reason == "non_finite"
+    assert scoring.score_trace(nan_pred, [VERTICAL_GT], seg, "Human").reason == "non_finite"
     with pytest.raises(ValueError, match="cannot convert float NaN to integer"):  # int(round(nan))
         _ref_score(nan_pred, [VERTICAL_GT], seg, "Human")
-    assert nt.score_trace(np.zeros((0, 2)), [VERTICAL_GT], seg, "Human").reason == "empty"
+    assert scoring.score_trace(np.zeros((0, 2)), [VERTICAL_GT], seg, "Human").reason == "empty"
 
 
 def test_bad_inputs_raise_clear_errors() -> None:
     seg = _road()
     with pytest.raises(ValueError, match="unknown embodiment 'Robot'"):
-        nt.score_trace([[1, 1], [2, 2]], [VERTICAL_GT], seg, "Robot")
+        scoring.score_trace([[1, 1], [2, 2]], [VERTICAL_GT], seg, "Robot")
     with pytest.raises(ValueError, match="no ground-truth"):
-        nt.score_trace([[1, 1], [2, 2]], None, seg, "Human")
+        scoring.score_trace([[1, 1], [2, 2]], None, seg, "Human")
     with pytest.raises(ValueError, match="ground truth trace 1"):
-        nt.score_trace([[1, 1], [2, 2]], [VERTICAL_GT, np.zeros((0, 2))], seg, "Human")
+        scoring.score_trace([[1, 1], [2, 2]], [VERTICAL_GT, np.zeros((0, 2))], seg, "Human")
     with pytest.raises(ValueError, match="integer label ids"):
-        nt.score_trace([[1, 1], [2, 2]], [VERTICAL_GT], seg.astype(float), "Human")
+        scoring.score_trace([[1, 1], [2, 2]], [VERTICAL_GT], seg.astype(float), "Human")
     with pytest.raises(KeyError, match="navitrace-strict"):
-        nt.score_trace([[1, 1], [2, 2]], [VERTICAL_GT], seg, "Human", "navitrace-lenient")
+        scoring.score_trace([[1, 1], [2, 2]], [VERTICAL_GT], seg, "Human", "navitrace-lenient")
 
 
 def test_inputs_are_not_mutated() -> None:
@@ -339,7 +339,7 @@ def test_inputs_are_not_mutated() -> None:
     pred = np.array([[80, 90], [70, 40]])
     copies = (seg.copy(), [g.copy() for g in gts], pred.copy())
     for preset in ("navitrace", "navitrace-strict"):
-        nt.score_trace(pred, gts, seg, "Human", preset)
+        scoring.score_trace(pred, gts, seg, "Human", preset)
     assert np.array_equal(seg, copies[0]) and np.array_equal(pred, copies[2])
     assert all(np.array_equal(g, c) for g, c in zip(gts, copies[1], strict=True))
 
@@ -362,7 +362,7 @@ def _random_case(rng: np.random.Generator) -> tuple:
     if rng.random() < 0.2:  # a GT-like prediction (small perturbation, half-pixel coordinates)
         g = gts[int(rng.integers(len(gts)))]
         pred = np.round(g + rng.normal(0, 3, g.shape) * 2) / 2
-    return pred, gts, _blob_mask(rng, h, w), nt.EMBODIMENTS[int(rng.integers(4))]
+    return pred, gts, _blob_mask(rng, h, w), presets.EMBODIMENTS[int(rng.integers(4))]
 
 
 def test_randomized_parity_with_reference() -> None:
@@ -370,7 +370,7 @@ def test_randomized_parity_with_reference() -> None:
     n_nan = n_finite = 0
     for _ in range(220):
         pred, gts, seg, emb = _random_case(rng)
-        ours = nt.score_trace(pred, gts, seg, emb)
+        ours = scoring.score_trace(pred, gts, seg, emb)
         theirs = _ref_score(pred, gts, seg, emb)
         if math.isnan(theirs):
             n_nan += 1
@@ -389,7 +389,7 @@ def test_strict_equals_reference_without_quirks() -> None:
         gts = gts[:1]
         if len(pred) < 2 or len(gts[0]) < 2 or np.all(pred == pred[0]):
             continue
-        ours = nt.score_trace(pred, gts, seg, emb, "navitrace-strict")
+        ours = scoring.score_trace(pred, gts, seg, emb, "navitrace-strict")
         theirs = _ref_score(pred, gts, seg, emb)
         if math.isfinite(theirs):
             checked += 1
@@ -402,29 +402,29 @@ def test_penalty_mask_equals_reference_full_image_mask() -> None:
     for _ in range(15):
         pred, gts, seg, emb = _random_case(rng)
         for gt in gts:
-            if len(nt.rasterize_gt(gt, *seg.shape)):
-                assert np.array_equal(nt.penalty_mask(seg, gt, emb), ref.create_penalty_mask(seg, gt, emb))
+            if len(geometry.rasterize_gt(gt, *seg.shape)):
+                assert np.array_equal(geometry.penalty_mask(seg, gt, emb), ref.create_penalty_mask(seg, gt, emb))
 
 
 # ------------------------------------------------------------------------------------ presets & records
 
 
 def test_presets_registered_and_round_trip() -> None:
-    assert get_metric("navitrace").preset is nt.NAVITRACE
-    assert get_metric("navitrace-strict").preset is nt.NAVITRACE_STRICT
+    assert get_metric("navitrace").preset is presets.NAVITRACE
+    assert get_metric("navitrace-strict").preset is presets.NAVITRACE_STRICT
     d = get_metric("navitrace-strict").to_dict()
     assert d["parameters"]["reference_commit"] == "2a7bfcb" and d["kind"] == "navitrace"
-    for p in (nt.NAVITRACE, nt.NAVITRACE_STRICT):
-        assert nt.NaviTracePreset.from_dict(json.loads(json.dumps(p.to_dict()))) == p
+    for p in (presets.NAVITRACE, presets.NAVITRACE_STRICT):
+        assert presets.NaviTracePreset.from_dict(json.loads(json.dumps(p.to_dict()))) == p
     with pytest.raises(ValueError, match="invalid_score"):
-        nt.NaviTracePreset("x", reproduce_quirks=True, strict_parse=False, invalid_score=0.0)
+        presets.NaviTracePreset("x", reproduce_quirks=True, strict_parse=False, invalid_score=0.0)
 
 
 def test_trace_score_round_trip_through_json() -> None:
-    ok = nt.score_trace([[85, 10], [85, 90]], [VERTICAL_GT], _road(), "Human")
-    bad = nt.score_trace([[50, 50]], [VERTICAL_GT], _road(), "Human")
+    ok = scoring.score_trace([[85, 10], [85, 90]], [VERTICAL_GT], _road(), "Human")
+    bad = scoring.score_trace([[50, 50]], [VERTICAL_GT], _road(), "Human")
     for r in (ok, bad):
-        back = nt.TraceScore.from_dict(json.loads(json.dumps(r.to_dict())))
+        back = summary.TraceScore.from_dict(json.loads(json.dumps(r.to_dict())))
         assert back.valid == r.valid and back.reason == r.reason and back.best_gt == r.best_gt
         assert (math.isnan(back.score) and math.isnan(r.score)) or back.score == r.score
 
@@ -432,9 +432,9 @@ def test_trace_score_round_trip_through_json() -> None:
 # ----------------------------------------------------------------------------------------- aggregation
 
 
-def _ts(score: float) -> nt.TraceScore:
+def _ts(score: float) -> summary.TraceScore:
     ok = math.isfinite(score)
-    return nt.TraceScore(score, 0.0 if ok else math.nan, 0.0, 0.0, 0.0, ok, "" if ok else "single_point", 0)
+    return summary.TraceScore(score, 0.0 if ok else math.nan, 0.0, 0.0, 0.0, ok, "" if ok else "single_point", 0)
 
 
 ROWS = [("s1", "Human", ["A", "B"], _ts(80.0)), ("s1", "Bicycle", ["A", "B"], _ts(math.nan)),
@@ -442,36 +442,36 @@ ROWS = [("s1", "Human", ["A", "B"], _ts(80.0)), ("s1", "Bicycle", ["A", "B"], _t
 
 
 def test_aggregate_drops_nan_and_explodes_categories() -> None:
-    s = nt.aggregate(ROWS)
+    s = summary.aggregate(ROWS)
     assert s.overall.mean == pytest.approx(130 / 3) and (s.overall.n_rows, s.overall.n_valid) == (4, 3)
     assert s.overall.n_invalid == 1 and s.overall.penalized_mean is None
     assert list(s.per_embodiment) == ["Bicycle", "Human", "Wheeled Robot"]
     assert s.per_embodiment["Human"].mean == 60.0 and math.isnan(s.per_embodiment["Bicycle"].mean)
     assert (s.per_category["A"].mean, s.per_category["A"].n_rows, s.per_category["A"].n_invalid) == (80.0, 2, 1)
     assert (s.per_category["B"].mean, s.per_category["B"].n_rows) == (60.0, 3)
-    back = nt.NaviTraceSummary.from_dict(json.loads(json.dumps(s.to_dict())))
+    back = summary.NaviTraceSummary.from_dict(json.loads(json.dumps(s.to_dict())))
     assert back.per_category == s.per_category and back.overall == s.overall
 
 
 def test_aggregate_invalid_score_strict_only() -> None:
-    s = nt.aggregate(ROWS, preset="navitrace-strict", invalid_score=0.0)
+    s = summary.aggregate(ROWS, preset="navitrace-strict", invalid_score=0.0)
     assert s.overall.penalized_mean == pytest.approx(32.5) and s.overall.mean == pytest.approx(130 / 3)
     assert s.per_category["A"].penalized_mean == 40.0 and s.invalid_score == 0.0
     with pytest.raises(ValueError, match="drops invalid rows"):
-        nt.aggregate(ROWS, preset="navitrace", invalid_score=0.0)
+        summary.aggregate(ROWS, preset="navitrace", invalid_score=0.0)
     with pytest.raises(ValueError, match="row 0"):
-        nt.aggregate([("s1", "human", ["A"], _ts(1.0))])
+        summary.aggregate([("s1", "human", ["A"], _ts(1.0))])
 
 
 def test_aggregate_matches_pandas_reference_summary() -> None:
     pd = pytest.importorskip("pandas")
     rng = np.random.default_rng(3)
     cats = ["Accessibility", "Visibility", "Social Norms"]
-    rows = [(f"s{i}", nt.EMBODIMENTS[int(rng.integers(4))], list(rng.choice(cats, int(rng.integers(1, 3)), False)),
+    rows = [(f"s{i}", presets.EMBODIMENTS[int(rng.integers(4))], list(rng.choice(cats, int(rng.integers(1, 3)), False)),
              _ts(math.nan if rng.random() < 0.2 else float(rng.uniform(-50, 100)))) for i in range(60)]
     df = pd.DataFrame({"embodiment": [r[1] for r in rows], "category": [r[2] for r in rows],
                        "score": [r[3].score for r in rows]})
-    s = nt.aggregate(rows)
+    s = summary.aggregate(rows)
     assert s.overall.mean == pytest.approx(df["score"].mean(), abs=1e-9)
     assert s.overall.n_invalid == int(df["score"].isna().sum())
     for emb, mean in df.groupby("embodiment")["score"].mean().items():
