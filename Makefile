@@ -56,8 +56,10 @@ bench: $(STAMP)
 	$(BIN)/python benchmarks/bench_metrics.py
 	$(BIN)/python benchmarks/bench_refine.py
 
+# Style (ruff) and the package layer contract (pyproject [tool.importlinter], docs/architecture.md).
 lint: $(STAMP)
 	$(BIN)/ruff check rbencore_nav tests benchmarks scripts
+	$(BIN)/lint-imports
 
 clean:
 	rm -rf $(VENV) $(DEVKIT_VENV) build *.egg-info
