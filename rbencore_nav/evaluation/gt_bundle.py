@@ -1,7 +1,9 @@
 """Planning ground truth: the :class:`PlanningGT` record and our GT bundle folder (write and read).
 
-Split out of :mod:`rbencore_nav.metrics.io`, which re-exports every name; the frame and the bundle layout are
-described in that module's docstring.
+A bundle folder holds ``planning_gt.npz`` (arrays ``tokens``, ``traj``, ``mask``, ``occ`` and optionally
+``occ_stp3``, shapes in :class:`PlanningGT`) and ``bundle.json`` (format, version, frame, counts, free-form meta).
+Frame (:data:`FRAME`): the current keyframe's LIDAR_TOP frame in metres, x right, y forward; occupancy
+``[step, row = y index, col = x index]`` on the preset grid. Conventions: ``docs/metrics.md``.
 """
 
 from __future__ import annotations

@@ -1,7 +1,7 @@
 """NaviTrace evaluation: prediction JSONLs scored against the parquet dataset, one :class:`EvalReport` each.
 
-Split out of :mod:`rbencore_nav.evaluation.planning`, which re-exports every name; the counting rules (including
-the ``sample_ids`` filter) are in that module's docstring.
+The counting rules (including the ``sample_ids`` filter) are in the docstring of
+:mod:`rbencore_nav.evaluation.planning`; the score itself is described in ``docs/metrics.md``.
 """
 
 from __future__ import annotations

@@ -1,7 +1,8 @@
 """Evaluation plumbing: files in, :class:`EvalReport` out, plus result writing and table rendering.
 
 The metric maths lives in :mod:`rbencore_nav.metrics.planning.scoring` and :mod:`rbencore_nav.metrics.navitrace.scoring`;
-this module only loads inputs (:mod:`rbencore_nav.metrics.io`), calls them, counts and writes.
+this module only loads inputs (:mod:`rbencore_nav.evaluation.reference_files`,
+:mod:`rbencore_nav.evaluation.predictions`), calls them, counts and writes. Conventions: ``docs/metrics.md``.
 
 Counting rules (both kinds):
 
@@ -54,7 +55,7 @@ def evaluate_planning_files(spec: str | MetricSpec, pred_path: str | Path, gt_pa
 
     Args:
         spec: Planning metric name or spec (``uniad``, ``stp3``, ...).
-        pred_path: Predictions (``.json`` / ``.jsonl`` / ``.pkl``; see :mod:`rbencore_nav.metrics.io`).
+        pred_path: Predictions (``.json`` / ``.jsonl`` / ``.pkl``; see :mod:`rbencore_nav.evaluation.predictions`).
         gt_path: GT bundle folder or reference folder.
         allow_pickle: Allow pickle inputs (they can run code).
         allow_missing: Count GT tokens without a prediction instead of failing.

@@ -1,7 +1,11 @@
 """Planning GT loading: :func:`load_planning_gt` and the reference (GPT-Driver/Agent-Driver/OpenDriveVLA) pickles.
 
-Split out of :mod:`rbencore_nav.metrics.io`, which re-exports every name; the per-file quirks applied here are
-listed in that module's docstring.
+A reference folder holds ``gt_traj.pkl`` (token -> (6, 2) or (7, 2) with the current step first),
+``gt_traj_mask.pkl`` (12 values, or 14 / 6 / 7), a vehicle-only segmentation pickle (``uniad_gt_seg.pkl``;
+OpenDriveVLA's ``planing_gt_segmentation_val``) and optionally a vehicle + pedestrian one (``stp3_gt_seg.pkl`` /
+``vad_gt_seg.pkl``). Quirks applied while loading, each recorded in :attr:`PlanningGT.notes`: a leading current
+step is dropped (GT files only, never predictions), and the vehicle + pedestrian grid is flipped on the row axis
+into our layout. Conventions: ``docs/metrics.md``.
 """
 
 from __future__ import annotations

@@ -1,8 +1,7 @@
 """Result writing: ``summary.json`` (:func:`results_dict`), ``summary.csv`` (:func:`summary_csv`),
 ``summary.md`` and the per-sample CSVs (:func:`per_sample_csv`), staged and moved into place together.
 
-Split out of :mod:`rbencore_nav.evaluation.planning`, which re-exports the public names; the output layout is
-described in that module's docstring.
+The output layout is described in the docstring of :mod:`rbencore_nav.evaluation.planning`.
 
 ``summary.csv`` is tidy, one value per row, columns :data:`SUMMARY_COLUMNS`:
 

@@ -1,4 +1,4 @@
-"""VQA backends, split out of :mod:`rbencore_nav.vqa.runs`.
+"""VQA backends (the model behind :func:`rbencore_nav.vqa.runs.run_vqa`).
 
 Backends sit behind :class:`VQABackend` and are registered by name in :data:`VQA_BACKENDS`:
 
@@ -29,7 +29,6 @@ from typing import Any
 from rbencore_nav.core.records import read_jsonl
 from rbencore_nav.core.registry import Registry
 
-# Same logger name as before the split, so log records and logging configuration are unchanged.
 logger = logging.getLogger(__name__)
 
 

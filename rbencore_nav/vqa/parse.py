@@ -1,4 +1,4 @@
-"""Robust parsing of VQA responses into primitive texts, split out of :mod:`rbencore_nav.vqa.runs`.
+"""Robust parsing of VQA responses into primitive texts.
 
 :func:`parse_vqa_response` pulls one ``<Tag>...</Tag>`` block per primitive out of a VLM answer and reports
 what went wrong in a :class:`VQAParse`.

@@ -1,4 +1,4 @@
-"""VQA prompt building and path overlay (paper App. D legged prompt), split out of :mod:`rbencore_nav.vqa.runs`.
+"""VQA prompt building and path overlay (paper App. D legged prompt).
 
 :func:`build_vqa_prompt` generates the user-turn text from the primitive list; :func:`draw_path_overlay` draws
 the ground-truth path on the scene image. :data:`OVERLAY_VERSION` is part of the VQA cache key.

@@ -1,7 +1,7 @@
 """Adapter for the Mao-style nuScenes language annotations (Agent-Driver ``data_samples_{train,val}.json``).
 
 Each record (keyed by a nuScenes keyframe ``sample`` token) becomes one driving :class:`Demonstration`
-(spec: ``mao-annotations.md`` §6 and §9; paper App. D "Autonomous Driving"):
+(the record layout of the Agent-Driver release; paper App. D "Autonomous Driving"):
 
 * **context**: the ``ego`` block **without** its ``Mission Goal:`` line (current state, CAN bus, 2 s history),
   under the normalised header ``*****Ego States:*****``, plus the front camera image: ``<images_dir>/<token>.jpg``
@@ -18,7 +18,7 @@ Each record (keyed by a nuScenes keyframe ``sample`` token) becomes one driving 
   leniently (``Ego States`` / ``Ego-States``, any number of ``*``); source text bugs ("CHANE LANE", "in 6s")
   are kept verbatim. A primitive whose source is missing or empty is absent and counted in the report.
 
-**Our extension fields** (not in the released files; written by :mod:`.samples_nuscenes`):
+**Our extension fields** (not in the released files; written by :mod:`rbencore_nav.datasets.nuscenes.samples`):
 
 * ``ego_fut_traj``: ``(7, 2)`` future ego positions, index 0 = current (0, 0); metres, current LiDAR frame.
 * ``ego_fut_mask``: ``(6,)`` or ``(6, 2)`` 0/1 validity of the future steps (default all 1).
@@ -28,7 +28,7 @@ Each record (keyed by a nuScenes keyframe ``sample`` token) becomes one driving 
   and length (m), yaw (rad, counter-clockwise from +x, the devkit's ``quaternion_yaw`` convention).
 
 When every converted record has ``gt_boxes`` (or ``dataroot`` is given), ``eval_bundle/`` holds the planning GT
-(:func:`rbencore_nav.metrics.io.save_planning_bundle`): trajectories, masks, vehicle-only occupancy and the
+(:func:`rbencore_nav.evaluation.gt_bundle.save_planning_bundle`): trajectories, masks, vehicle-only occupancy and the
 vehicle + pedestrian (``stp3``) occupancy of future frames 1..6.
 """
 
@@ -423,7 +423,7 @@ def devkit_boxes(nusc: Any, token: str, n_future: int = 6) -> list[list[dict[str
 
 def boxes_occupancy(frames: Sequence[Sequence[Mapping[str, Any]] | None], token: str, *,
                     include_current: bool = False) -> tuple[np.ndarray, np.ndarray]:
-    """``(occ, occ_stp3)`` from the ``gt_boxes`` extension, via :func:`metrics.occupancy.occupancy_from_boxes`.
+    """``(occ, occ_stp3)`` from the ``gt_boxes`` extension, via :func:`rbencore_nav.metrics.planning.occupancy.occupancy_from_boxes`.
 
     Args:
         frames: The 7 frames (current + 6 future); a None frame (past the scene end) becomes all 255.

@@ -1,9 +1,9 @@
 """Deterministic generator of Agent-Driver-style nuScenes language samples (synthetic, CI-sized).
 
-Every record has the real layout and text formats of ``mao-annotations.md`` §6 (``token, ego, perception,
+Every record has the real layout and text formats of the Agent-Driver release (``token, ego, perception,
 commonsense, experiences`` (None for ~20 %), ``reasoning`` and/or ``chain_of_thoughts``, ``planning_target``)
 plus our extension fields ``ego_fut_traj``, ``ego_fut_mask`` and ``gt_boxes`` (documented in
-:mod:`.nuscenes_lang`). The numbers come from a simple kinematic scene: a unicycle ego (speed, acceleration,
+:mod:`rbencore_nav.datasets.nuscenes.convert`). The numbers come from a simple kinematic scene: a unicycle ego (speed, acceleration,
 yaw rate, optional lane change) integrated at 20 Hz, and 0-4 constant-velocity objects whose boxes never
 overlap the ego's future path (so GT replay never collides).
 
@@ -410,7 +410,7 @@ def _token(seed: int, split: str, i: int) -> str:
 
 
 def write_reference_metrics(folder: Path, records: list[dict[str, Any]]) -> None:
-    """Reference-layout GT pickles (``mao-annotations.md`` §4, ``planning-metrics.md`` §1) for ``records``."""
+    """Reference-layout GT pickles (Agent-Driver ``data/metrics/``; ``docs/metrics.md``) for ``records``."""
     traj, mask, uniad, stp3 = {}, {}, {}, {}
     for r in records:
         fut = np.asarray(r["ego_fut_traj"], dtype=np.float64)[1:]
@@ -418,7 +418,7 @@ def write_reference_metrics(folder: Path, records: list[dict[str, Any]]) -> None
         mask[r["token"]] = np.repeat(np.asarray(r["ego_fut_mask"], dtype=np.float64)[:, None], 2, axis=1)[None]
         occ_now, occ3_now = boxes_occupancy(r["gt_boxes"], r["token"], include_current=True)
         uniad[r["token"]] = occ_now[None]
-        stp3[r["token"]] = np.ascontiguousarray(occ3_now[:, ::-1, :])[None]  # stored row-flipped (see metrics.io)
+        stp3[r["token"]] = np.ascontiguousarray(occ3_now[:, ::-1, :])[None]  # stored row-flipped (see evaluation.reference_files)
     folder.mkdir(parents=True, exist_ok=True)
     for name, obj in (("gt_traj.pkl", traj), ("gt_traj_mask.pkl", mask), ("uniad_gt_seg.pkl", uniad),
                       ("stp3_gt_seg.pkl", stp3)):

@@ -1,10 +1,10 @@
 """Unconstrained dynamic time warping with a Euclidean local cost, as the NaviTrace score defines it.
 
-Definition (``navitrace-scoring.md`` §3.3): ``D(0,0) = 0``, ``D(i,0) = D(0,j) = inf`` for ``i, j >= 1``,
+Definition (``docs/metrics.md``, "DTW"): ``D(0,0) = 0``, ``D(i,0) = D(0,j) = inf`` for ``i, j >= 1``,
 ``D(i,j) = ||a_i - b_j||_2 + min(D(i-1,j), D(i,j-1), D(i-1,j-1))`` and ``DTW = D(n,m)``. No window, no
 normalisation by length or image size: the value is a plain sum of pixel distances along the warping path.
 
-The implementation is the numpy row recurrence of §6: one vectorised pass per row of ``a``, where the
+The implementation is a numpy row recurrence: one vectorised pass per row of ``a``, where the
 horizontal predecessor is folded in with a running minimum,
 ``D(i,j) = cs_j + min_{k<=j} (tmp_k - cs_k)`` with ``tmp = c + min(prev[:-1], prev[1:])`` and ``cs = cumsum(c)``.
 It agrees with the plain O(n*m) Python DP to floating-point round-off (~1e-12 on pixel-scale inputs).

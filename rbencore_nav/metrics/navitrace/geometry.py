@@ -1,6 +1,6 @@
 """Pixel geometry of the NaviTrace score: rasterising, the semantic penalty band and resampling.
 
-Split out of :mod:`rbencore_nav.metrics.navitrace.scoring`, which re-exports every public name here.
+Conventions: ``docs/metrics.md`` (NaviTrace score).
 """
 
 from __future__ import annotations

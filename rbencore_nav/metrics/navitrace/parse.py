@@ -1,6 +1,6 @@
 """Parsing NaviTrace model answers into normalised points, and their conversion to pixels.
 
-Split out of :mod:`rbencore_nav.metrics.navitrace.scoring`, which re-exports every public name here.
+Conventions: ``docs/metrics.md`` (NaviTrace score).
 """
 
 from __future__ import annotations

@@ -1,7 +1,8 @@
 """NaviTrace presets and the per-embodiment penalty table (class values).
 
-Split out of :mod:`rbencore_nav.metrics.navitrace.scoring`, which re-exports every name here and registers the two
-presets in :data:`rbencore_nav.metrics.registry.METRICS`.
+:mod:`rbencore_nav.metrics.navitrace.scoring` registers the two presets in
+:data:`rbencore_nav.metrics.registry.METRICS`. What each preset reproduces or fixes, and the penalty table:
+``docs/metrics.md``.
 """
 
 from __future__ import annotations

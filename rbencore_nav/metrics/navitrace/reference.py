@@ -1,7 +1,7 @@
 """A straightforward re-implementation of the official NaviTrace scorer (EVAL ``2a7bfcb``), for tests only.
 
-Written from ``navitrace-scoring.md`` §3 and §5, step for step as the reference does it: a full-image penalty
-mask per GT (KD-tree over the GT raster, queried at every labelled pixel), a plain O(n*m) Python DTW, a Python
+Written from ``docs/metrics.md`` (the NaviTrace score and its quirks), step for step as the reference does it:
+a full-image penalty mask per GT (KD-tree over the GT raster, queried at every labelled pixel), a plain O(n*m) Python DTW, a Python
 loop over the GT traces with the prediction variable overwritten in place (Q3), ``resample_to_match_length``
 with its Q1/Q2 behaviour, ``np.mean`` over the gathered pixel values and Python ``min`` over the GT costs.
 

@@ -1,6 +1,6 @@
 """The NaviTrace score, exact to the official scorer, with two named presets.
 
-Spec: ``/work/shared/reference/navitrace-scoring.md`` (EVAL = ``leggedrobotics/navitrace_evaluation``
+Conventions: ``docs/metrics.md`` (EVAL = ``leggedrobotics/navitrace_evaluation``
 ``src/run_evaluation.ipynb`` at commit ``2a7bfcb``). Everything is in **image pixels at native resolution**:
 x = column, y = row, origin top-left; the segmentation mask is indexed ``[row, col]``.
 
@@ -13,7 +13,7 @@ Presets (registered in :data:`rbencore_nav.metrics.registry.METRICS`):
 * ``navitrace`` reproduces EVAL ``2a7bfcb`` bit for bit, quirks Q1-Q3 included (each is commented where it is
   reproduced). Where the reference crashes (a GT entirely off-image, a non-finite prediction coordinate) it
   returns an invalid row with a reason instead.
-* ``navitrace-strict`` is the same metric with the bugs fixed (spec table "Recommendation: two presets").
+* ``navitrace-strict`` is the same metric with the bugs fixed (the preset table in ``docs/metrics.md``).
 
 The penalty is computed exactly as the reference's full-image mask would give, but only at the predicted
 line's pixels: a KD-tree over the GT raster pixels is queried at those pixels (and only where the class value

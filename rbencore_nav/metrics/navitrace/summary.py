@@ -1,6 +1,6 @@
 """NaviTrace result records (:class:`TraceScore`, :class:`NaviTraceRow`) and their aggregation.
 
-Split out of :mod:`rbencore_nav.metrics.navitrace.scoring`, which re-exports every public name here.
+Conventions: ``docs/metrics.md`` (NaviTrace score).
 """
 
 from __future__ import annotations

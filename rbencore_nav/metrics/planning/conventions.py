@@ -3,7 +3,7 @@
 Each convention is a frozen :class:`PlanningPreset` registered in :data:`rbencore_nav.metrics.registry.METRICS`
 at import time. The per-step quantities (L2 at step t, GT-masked box collision at step t) are identical for all
 presets; the presets differ in how the six 0.5 s steps are reduced to the reported 1 s / 2 s / 3 s columns and in
-which object classes the GT occupancy should contain (see ``/work/shared/reference/planning-metrics.md`` §5).
+which object classes the GT occupancy should contain (``docs/metrics.md``, "UniAD vs ST-P3").
 
 Examples:
     >>> from rbencore_nav.metrics.planning.conventions import get_planning_preset

@@ -1,6 +1,6 @@
 """A deliberately plain, per-sample re-derivation of the UniAD ``PlanningMetric`` (parity oracle and baseline).
 
-Written from ``/work/shared/reference/planning-metrics.md`` (§3, §4, §5b), not copied: one sample at a time,
+Written from the definitions in ``docs/metrics.md``, not copied from the reference: one sample at a time,
 one step at a time, the ego footprint re-filled with ``skimage.draw.polygon`` on every call, float32 running
 state updated in place like the reference's ``torch.zeros(6)`` states. It is slow on purpose; use
 :func:`rbencore_nav.metrics.planning.scoring.evaluate_planning` for real work. Same frame and grid layout as

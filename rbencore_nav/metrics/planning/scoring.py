@@ -11,7 +11,7 @@ Frame and layout (one convention everywhere, inputs are never modified):
   the layout of Agent-Driver's ``uniad_gt_seg.pkl`` as its evaluator feeds it to the UniAD metric (net effect
   of the reference's two x negations: raw x against the unflipped grid).
 
-Rules (``/work/shared/reference/planning-metrics.md`` §3-§5b):
+Rules (``docs/metrics.md``, "Open-loop planning"):
 
 * L2 at step t: ``sqrt(sum_xy (pred - gt)^2 * mask)``; a masked step adds 0 but its sample stays counted.
 * Ego footprint: the 1.85 m x 4.084 m box, centre 0.5 m ahead of the waypoint, never rotated, filled once with
