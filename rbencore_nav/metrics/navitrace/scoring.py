@@ -50,8 +50,6 @@ from rbencore_nav.metrics.navitrace.parse import parse_trace, parse_trace_strict
 from rbencore_nav.metrics.navitrace.presets import (
     NAVITRACE,
     NAVITRACE_STRICT,
-    NUM_LABELS,  # noqa: F401
-    PENALTY_SCALE,  # noqa: F401
     REFERENCE_COMMIT,
     NaviTracePreset,
     check_embodiment,

@@ -10,8 +10,12 @@ import warnings
 import numpy as np
 import pytest
 
+from rbencore_nav.metrics.navitrace import geometry as ntg
+from rbencore_nav.metrics.navitrace import parse as ntparse
+from rbencore_nav.metrics.navitrace import presets as ntp
 from rbencore_nav.metrics.navitrace import reference as ref
 from rbencore_nav.metrics.navitrace import scoring as nt
+from rbencore_nav.metrics.navitrace import summary as nts
 from rbencore_nav.metrics.registry import get_metric
 
 ROAD = 13  # Human/Legged/Wheeled raw 400 -> 320; Bicycle 0
@@ -72,13 +76,13 @@ def test_ignore_label_and_unknown_ids_cost_nothing() -> None:
 
 
 def test_class_values_table() -> None:
-    human = nt.class_values("Human")
+    human = ntp.class_values("Human")
     assert human.shape == (65,) and human[ROAD] == 320.0 and human[28] == 150 * 0.8 and human[SIDEWALK] == 0.0
-    assert nt.class_values("Bicycle")[SIDEWALK] == 320.0 and nt.class_values("Wheeled Robot")[28] == 640.0
-    assert np.array_equal(nt.class_values("Human"), nt.class_values("Legged Robot"))
-    assert nt.EMBODIMENTS == ("Human", "Legged Robot", "Wheeled Robot", "Bicycle")
+    assert ntp.class_values("Bicycle")[SIDEWALK] == 320.0 and ntp.class_values("Wheeled Robot")[28] == 640.0
+    assert np.array_equal(ntp.class_values("Human"), ntp.class_values("Legged Robot"))
+    assert ntp.EMBODIMENTS == ("Human", "Legged Robot", "Wheeled Robot", "Bicycle")
     with pytest.raises(ValueError, match="unknown embodiment 'human'"):
-        nt.class_values("human")
+        ntp.class_values("human")
 
 
 # The published NaviTrace penalty table, typed here value by value: leggedrobotics/navitrace_evaluation
@@ -161,26 +165,26 @@ def test_penalty_table_equals_the_published_table_value_by_value() -> None:
     from importlib import resources
 
     assert [row[0] for row in PUBLISHED_PENALTIES] == list(range(65))
-    data = json.loads(resources.files("rbencore_nav.metrics").joinpath("data", "navitrace_penalties.json")
+    data = json.loads(resources.files("rbencore_nav.metrics.navitrace").joinpath("penalties.json")
                       .read_text(encoding="utf-8"))
-    assert data["embodiments"] == list(nt.EMBODIMENTS) and data["ignore_value"] == 65
-    assert [(c["id"], c["name"], *(c["raw"][e] for e in nt.EMBODIMENTS)) for c in data["classes"]] == [
+    assert data["embodiments"] == list(ntp.EMBODIMENTS) and data["ignore_value"] == 65
+    assert [(c["id"], c["name"], *(c["raw"][e] for e in ntp.EMBODIMENTS)) for c in data["classes"]] == [
         tuple(row) for row in PUBLISHED_PENALTIES]
-    for k, emb in enumerate(nt.EMBODIMENTS):
+    for k, emb in enumerate(ntp.EMBODIMENTS):
         published = [0.8 * row[2 + k] for row in PUBLISHED_PENALTIES]
-        assert nt.class_values(emb).tolist() == published, emb
+        assert ntp.class_values(emb).tolist() == published, emb
         assert ref.penalty_lookup(emb) == dict(enumerate(published)), emb
     # effective values named in the spec: 1000 -> 800, 400 -> 320, 150 -> 120
-    assert (nt.class_values("Human")[6], nt.class_values("Human")[13], nt.class_values("Human")[28]) == (
+    assert (ntp.class_values("Human")[6], ntp.class_values("Human")[13], ntp.class_values("Human")[28]) == (
         800.0, 320.0, 120.0)
 
 
 def test_to_pixels_truncates_and_never_clips() -> None:
-    px = nt.to_pixels(np.array([[0.5, 0.95], [0.9999, 0.0], [-0.0005, 1.2], [-0.3, 0.5]]), 1441, 1081)
+    px = ntparse.to_pixels(np.array([[0.5, 0.95], [0.9999, 0.0], [-0.0005, 1.2], [-0.3, 0.5]]), 1441, 1081)
     assert px.dtype == np.int64
     assert px.tolist() == [[720, 1026], [1440, 0], [0, 1297], [-432, 540]]
     with pytest.raises(ValueError, match="non-finite"):
-        nt.to_pixels([[np.nan, 0.5]], 10, 10)
+        ntparse.to_pixels([[np.nan, 0.5]], 10, 10)
 
 
 # ---------------------------------------------------------------------------------------------- parsing
@@ -197,7 +201,7 @@ def test_to_pixels_truncates_and_never_clips() -> None:
     ("[[0.5], [0.5, 0.5]]", None),  # pair check fails, fallback has 3 numbers
 ])
 def test_parse_trace_reference_rules(text: str | None, expected: list | None) -> None:
-    got = nt.parse_trace(text)
+    got = ntparse.parse_trace(text)
     if expected is None:
         assert got is None
     else:
@@ -205,10 +209,10 @@ def test_parse_trace_reference_rules(text: str | None, expected: list | None) ->
 
 
 def test_parse_trace_strict_has_no_fallback() -> None:
-    assert nt.parse_trace_strict("[[0.5, 0.95], [0.5, 0.6]]").tolist() == [[0.5, 0.95], [0.5, 0.6]]
-    assert nt.parse_trace_strict("((0.1, 0.2))").tolist() == [[0.1, 0.2]]
+    assert ntparse.parse_trace_strict("[[0.5, 0.95], [0.5, 0.6]]").tolist() == [[0.5, 0.95], [0.5, 0.6]]
+    assert ntparse.parse_trace_strict("((0.1, 0.2))").tolist() == [[0.1, 0.2]]
     for text in ("0.5 0.9 0.4 0.3", "[[0.1, 0.2, 0.3, 0.4]]", "[[1., 2.]]", "[]", None):
-        assert nt.parse_trace_strict(text) is None
+        assert ntparse.parse_trace_strict(text) is None
 
 
 def test_score_response_uses_the_preset_parser() -> None:
@@ -362,7 +366,7 @@ def _random_case(rng: np.random.Generator) -> tuple:
     if rng.random() < 0.2:  # a GT-like prediction (small perturbation, half-pixel coordinates)
         g = gts[int(rng.integers(len(gts)))]
         pred = np.round(g + rng.normal(0, 3, g.shape) * 2) / 2
-    return pred, gts, _blob_mask(rng, h, w), nt.EMBODIMENTS[int(rng.integers(4))]
+    return pred, gts, _blob_mask(rng, h, w), ntp.EMBODIMENTS[int(rng.integers(4))]
 
 
 def test_randomized_parity_with_reference() -> None:
@@ -402,29 +406,29 @@ def test_penalty_mask_equals_reference_full_image_mask() -> None:
     for _ in range(15):
         pred, gts, seg, emb = _random_case(rng)
         for gt in gts:
-            if len(nt.rasterize_gt(gt, *seg.shape)):
-                assert np.array_equal(nt.penalty_mask(seg, gt, emb), ref.create_penalty_mask(seg, gt, emb))
+            if len(ntg.rasterize_gt(gt, *seg.shape)):
+                assert np.array_equal(ntg.penalty_mask(seg, gt, emb), ref.create_penalty_mask(seg, gt, emb))
 
 
 # ------------------------------------------------------------------------------------ presets & records
 
 
 def test_presets_registered_and_round_trip() -> None:
-    assert get_metric("navitrace").preset is nt.NAVITRACE
-    assert get_metric("navitrace-strict").preset is nt.NAVITRACE_STRICT
+    assert get_metric("navitrace").preset is ntp.NAVITRACE
+    assert get_metric("navitrace-strict").preset is ntp.NAVITRACE_STRICT
     d = get_metric("navitrace-strict").to_dict()
     assert d["parameters"]["reference_commit"] == "2a7bfcb" and d["kind"] == "navitrace"
-    for p in (nt.NAVITRACE, nt.NAVITRACE_STRICT):
-        assert nt.NaviTracePreset.from_dict(json.loads(json.dumps(p.to_dict()))) == p
+    for p in (ntp.NAVITRACE, ntp.NAVITRACE_STRICT):
+        assert ntp.NaviTracePreset.from_dict(json.loads(json.dumps(p.to_dict()))) == p
     with pytest.raises(ValueError, match="invalid_score"):
-        nt.NaviTracePreset("x", reproduce_quirks=True, strict_parse=False, invalid_score=0.0)
+        ntp.NaviTracePreset("x", reproduce_quirks=True, strict_parse=False, invalid_score=0.0)
 
 
 def test_trace_score_round_trip_through_json() -> None:
     ok = nt.score_trace([[85, 10], [85, 90]], [VERTICAL_GT], _road(), "Human")
     bad = nt.score_trace([[50, 50]], [VERTICAL_GT], _road(), "Human")
     for r in (ok, bad):
-        back = nt.TraceScore.from_dict(json.loads(json.dumps(r.to_dict())))
+        back = nts.TraceScore.from_dict(json.loads(json.dumps(r.to_dict())))
         assert back.valid == r.valid and back.reason == r.reason and back.best_gt == r.best_gt
         assert (math.isnan(back.score) and math.isnan(r.score)) or back.score == r.score
 
@@ -432,9 +436,9 @@ def test_trace_score_round_trip_through_json() -> None:
 # ----------------------------------------------------------------------------------------- aggregation
 
 
-def _ts(score: float) -> nt.TraceScore:
+def _ts(score: float) -> nts.TraceScore:
     ok = math.isfinite(score)
-    return nt.TraceScore(score, 0.0 if ok else math.nan, 0.0, 0.0, 0.0, ok, "" if ok else "single_point", 0)
+    return nts.TraceScore(score, 0.0 if ok else math.nan, 0.0, 0.0, 0.0, ok, "" if ok else "single_point", 0)
 
 
 ROWS = [("s1", "Human", ["A", "B"], _ts(80.0)), ("s1", "Bicycle", ["A", "B"], _ts(math.nan)),
@@ -442,36 +446,36 @@ ROWS = [("s1", "Human", ["A", "B"], _ts(80.0)), ("s1", "Bicycle", ["A", "B"], _t
 
 
 def test_aggregate_drops_nan_and_explodes_categories() -> None:
-    s = nt.aggregate(ROWS)
+    s = nts.aggregate(ROWS)
     assert s.overall.mean == pytest.approx(130 / 3) and (s.overall.n_rows, s.overall.n_valid) == (4, 3)
     assert s.overall.n_invalid == 1 and s.overall.penalized_mean is None
     assert list(s.per_embodiment) == ["Bicycle", "Human", "Wheeled Robot"]
     assert s.per_embodiment["Human"].mean == 60.0 and math.isnan(s.per_embodiment["Bicycle"].mean)
     assert (s.per_category["A"].mean, s.per_category["A"].n_rows, s.per_category["A"].n_invalid) == (80.0, 2, 1)
     assert (s.per_category["B"].mean, s.per_category["B"].n_rows) == (60.0, 3)
-    back = nt.NaviTraceSummary.from_dict(json.loads(json.dumps(s.to_dict())))
+    back = nts.NaviTraceSummary.from_dict(json.loads(json.dumps(s.to_dict())))
     assert back.per_category == s.per_category and back.overall == s.overall
 
 
 def test_aggregate_invalid_score_strict_only() -> None:
-    s = nt.aggregate(ROWS, preset="navitrace-strict", invalid_score=0.0)
+    s = nts.aggregate(ROWS, preset="navitrace-strict", invalid_score=0.0)
     assert s.overall.penalized_mean == pytest.approx(32.5) and s.overall.mean == pytest.approx(130 / 3)
     assert s.per_category["A"].penalized_mean == 40.0 and s.invalid_score == 0.0
     with pytest.raises(ValueError, match="drops invalid rows"):
-        nt.aggregate(ROWS, preset="navitrace", invalid_score=0.0)
+        nts.aggregate(ROWS, preset="navitrace", invalid_score=0.0)
     with pytest.raises(ValueError, match="row 0"):
-        nt.aggregate([("s1", "human", ["A"], _ts(1.0))])
+        nts.aggregate([("s1", "human", ["A"], _ts(1.0))])
 
 
 def test_aggregate_matches_pandas_reference_summary() -> None:
     pd = pytest.importorskip("pandas")
     rng = np.random.default_rng(3)
     cats = ["Accessibility", "Visibility", "Social Norms"]
-    rows = [(f"s{i}", nt.EMBODIMENTS[int(rng.integers(4))], list(rng.choice(cats, int(rng.integers(1, 3)), False)),
+    rows = [(f"s{i}", ntp.EMBODIMENTS[int(rng.integers(4))], list(rng.choice(cats, int(rng.integers(1, 3)), False)),
              _ts(math.nan if rng.random() < 0.2 else float(rng.uniform(-50, 100)))) for i in range(60)]
     df = pd.DataFrame({"embodiment": [r[1] for r in rows], "category": [r[2] for r in rows],
                        "score": [r[3].score for r in rows]})
-    s = nt.aggregate(rows)
+    s = nts.aggregate(rows)
     assert s.overall.mean == pytest.approx(df["score"].mean(), abs=1e-9)
     assert s.overall.n_invalid == int(df["score"].isna().sum())
     for emb, mean in df.groupby("embodiment")["score"].mean().items():
