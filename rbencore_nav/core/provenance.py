@@ -1,4 +1,4 @@
-"""Provenance for every artifact: package versions, git SHA, config hash, atomic writes."""
+"""Provenance for every artifact (package versions, git SHA, config hash) and the atomic file writes."""
 
 from __future__ import annotations
 
@@ -8,6 +8,7 @@ import json
 import os
 import subprocess
 import tempfile
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -56,29 +57,53 @@ def env_block(config: Any = None) -> dict[str, Any]:
 def umask_mode(base: int = 0o666) -> int:
     """``base`` with the process umask applied: the mode ``open()`` would give a new file.
 
-    ``tempfile.mkstemp`` always creates 0600 files, so every atomic writer chmods its temp file to this.
+    ``tempfile.mkstemp`` always creates 0600 files, so :func:`atomic_write` chmods its temp file to this.
     """
     mask = os.umask(0)
     os.umask(mask)
     return base & ~mask
 
 
-def atomic_write_text(path: str | Path, text: str) -> Path:
-    """Write ``text`` to ``path`` atomically (temp file in the same folder, then rename), mode from the umask."""
+def write_text_synced(path: str | Path, text: str) -> None:
+    """Write ``text`` to ``path`` as UTF-8 (no newline translation) and ``fsync`` it before returning."""
+    with open(path, "w", encoding="utf-8", newline="") as fh:
+        fh.write(text)
+        fh.flush()
+        os.fsync(fh.fileno())
+
+
+def atomic_write(path: str | Path, write: Callable[[Path], Any], *, suffix: str = ".tmp") -> Path:
+    """Create or replace ``path`` atomically: the one atomic-write helper of the package.
+
+    ``write(tmp)`` fills a hidden temporary file in the same folder (``.<name>.XXXX<suffix>``); it then gets the
+    mode ``open()`` would give (:func:`umask_mode`) and is renamed over ``path``. On any error the temporary file
+    is removed and ``path`` is left as it was.
+
+    Args:
+        path: Destination file (its folder is created).
+        write: Called once with the temporary path; writes the whole content there.
+        suffix: Ending of the temporary name (some writers, e.g. ``np.savez``, add an extension otherwise).
+
+    Returns:
+        ``path``.
+    """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=suffix)
+    os.close(fd)
     try:
-        with os.fdopen(fd, "w", encoding="utf-8") as fh:
-            fh.write(text)
-            fh.flush()
-            os.fsync(fh.fileno())
+        write(Path(tmp))
         os.chmod(tmp, umask_mode())
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
     return path
+
+
+def atomic_write_text(path: str | Path, text: str) -> Path:
+    """Write ``text`` to ``path`` atomically (:func:`atomic_write`), synced to disk, mode from the umask."""
+    return atomic_write(path, lambda tmp: write_text_synced(tmp, text))
 
 
 def atomic_write_json(path: str | Path, obj: Any, *, allow_nan: bool = True) -> Path:

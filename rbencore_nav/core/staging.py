@@ -18,6 +18,8 @@ import tempfile
 from pathlib import Path
 from types import TracebackType
 
+from rbencore_nav.core.provenance import write_text_synced
+
 logger = logging.getLogger(__name__)
 
 _PREFIX = ".rbencore-staging-"
@@ -89,10 +91,7 @@ class StagedOutputs:
         if Path(name).name != name or name in self.names:
             raise ValueError(f"staged file name {name!r} is not a plain, new file name")
         try:
-            with open(self._tmp / name, "w", encoding="utf-8", newline="") as fh:
-                fh.write(text)
-                fh.flush()
-                os.fsync(fh.fileno())
+            write_text_synced(self._tmp / name, text)
         except OSError as exc:  # e.g. ENOSPC: name the destination, not the hidden staging file
             raise OSError(exc.errno, f"could not write {self.dest / name}: {exc.strerror or exc}") from None
         self.names.append(name)

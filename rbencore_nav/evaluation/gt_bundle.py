@@ -8,8 +8,6 @@ Frame (:data:`FRAME`): the current keyframe's LIDAR_TOP frame in metres, x right
 
 from __future__ import annotations
 
-import os
-import tempfile
 import zipfile
 import zlib
 from collections.abc import Mapping, Sequence
@@ -20,7 +18,7 @@ from typing import Any
 import numpy as np
 
 from rbencore_nav.core.numbers import PLANNING_LIMIT_M, out_of_range
-from rbencore_nav.core.provenance import atomic_write_json, umask_mode
+from rbencore_nav.core.provenance import atomic_write, atomic_write_json
 from rbencore_nav.core.strict_json import load_json
 
 BUNDLE_FORMAT = "rbencore-planning-gt"
@@ -159,7 +157,7 @@ def save_planning_bundle(path: str | Path, tokens: Sequence[str], traj: np.ndarr
     if occ_stp3 is not None:
         arrays["occ_stp3"] = occ_stp3
     folder.mkdir(parents=True, exist_ok=True)
-    _atomic_savez(folder / BUNDLE_NPZ, arrays)
+    atomic_write(folder / BUNDLE_NPZ, lambda tmp: np.savez_compressed(tmp, **arrays), suffix=".tmp.npz")
     meta = dict(meta or {})
     atomic_write_json(folder / BUNDLE_JSON, {
         "format": BUNDLE_FORMAT, "version": BUNDLE_VERSION, "frame": FRAME, "source": meta.get("source", "unknown"),
@@ -177,18 +175,6 @@ def _as_uint8_grid(value: Any, where: str) -> np.ndarray:
     if arr.dtype.kind not in "biu" or (arr.size and (arr.min() < 0 or arr.max() > 255)):
         raise ValueError(f"{where}: occupancy must be bool/integer in 0..255, got dtype {arr.dtype}")
     return arr.astype(np.uint8)
-
-
-def _atomic_savez(path: Path, arrays: Mapping[str, np.ndarray]) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp.npz")
-    os.close(fd)
-    try:
-        np.savez_compressed(tmp, **arrays)
-        os.chmod(tmp, umask_mode())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def _bundle_info(info_path: Path) -> None:

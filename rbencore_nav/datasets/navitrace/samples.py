@@ -24,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from rbencore_nav.core.provenance import atomic_write_text
+from rbencore_nav.core.provenance import atomic_write, atomic_write_text
 from rbencore_nav.metrics.navitrace.presets import EMBODIMENTS
 
 H, W = 96, 128
@@ -183,10 +183,7 @@ def write_parquet(rows: list[dict[str, Any]], path: Path) -> None:
     schema = _schema()
     cols = {name: [r[name] for r in rows] for name in schema.names}
     table = pa.Table.from_pydict(cols, schema=schema)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".parquet.tmp")
-    pq.write_table(table, tmp, row_group_size=4)
-    tmp.replace(path)
+    atomic_write(path, lambda tmp: pq.write_table(table, tmp, row_group_size=4), suffix=".parquet.tmp")
 
 
 def _fmt_trace(trace: np.ndarray) -> list[list[float]]:

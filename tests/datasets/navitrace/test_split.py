@@ -151,7 +151,7 @@ def test_recipe_and_eval_use_the_split(shared, converted: Path, tmp_path: Path) 
     split = read_split(converted / "split.json")
     sets = [f"data.train={converted / 'demos.jsonl'}", f"data.split={converted / 'split.json'}",
             f"data.eval_gt={shared[0].root}"]
-    cfg = load_config(Path(__file__).resolve().parents[2] / "configs" / "navitrace.yaml", sets)
+    cfg = load_config(Path(__file__).resolve().parents[3] / "configs" / "navitrace.yaml", sets)
     data = prepare_data(cfg, converted)
     assert data.eval_samples == split.test_samples
     assert {d.meta["sample_id"] for d in data.val} == set(split.test_samples)

@@ -22,7 +22,7 @@ from rbencore_nav.datasets.nuscenes.samples import PAPER_EXAMPLE_TOKEN, make_nus
 from rbencore_nav.encore.sequences import render
 from rbencore_nav.evaluation.reference_files import load_planning_gt
 
-SHIPPED = Path(__file__).resolve().parents[2] / "rbencore_nav" / "data" / "samples" / "nuscenes"
+SHIPPED = Path(__file__).resolve().parents[3] / "rbencore_nav" / "data" / "samples" / "nuscenes"
 
 PLAN = "Planned Trajectory:\n[(0.05,4.55), (0.09,9.14), (0.12,12.84), (0.19,17.51), (0.22,22.14), (0.25,26.60)]"
 EGO = ("*****Ego-States:*****\nCurrent State:\n - Velocity (vx,vy): (-0.01,0.92)\n"
