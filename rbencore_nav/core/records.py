@@ -25,6 +25,11 @@ from typing import Any
 import numpy as np
 
 DOMAINS = ("driving", "navigation")
+#: Driving actions: future waypoints per demonstration and the seconds between them. The planning presets
+#: (:mod:`rbencore_nav.metrics.planning.conventions`) take their default horizon and dt from here; code above
+#: ``metrics`` reads them from the preset.
+DRIVING_HORIZON = 6
+DRIVING_DT = 0.5
 
 
 @dataclass(frozen=True)
@@ -184,8 +189,9 @@ class Demonstration:
         action = np.array(self.action, dtype=np.float64)
         if action.ndim != 2 or action.shape[1] != 2 or len(action) == 0:
             raise ValueError(f"demonstration {self.id!r}: action must have shape (n, 2), got {action.shape}")
-        if self.domain == "driving" and action.shape[0] != 6:
-            raise ValueError(f"demonstration {self.id!r}: driving action must be (6, 2), got {action.shape}")
+        if self.domain == "driving" and action.shape[0] != DRIVING_HORIZON:
+            raise ValueError(f"demonstration {self.id!r}: driving action must be ({DRIVING_HORIZON}, 2), got "
+                             f"{action.shape}")
         if not np.all(np.isfinite(action)):
             raise ValueError(f"demonstration {self.id!r}: action contains non-finite values")
         action.setflags(write=False)

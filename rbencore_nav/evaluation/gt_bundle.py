@@ -20,14 +20,15 @@ import numpy as np
 from rbencore_nav.core.numbers import PLANNING_LIMIT_M, out_of_range
 from rbencore_nav.core.provenance import atomic_write, atomic_write_json
 from rbencore_nav.core.strict_json import load_json
+from rbencore_nav.metrics.planning.conventions import UNIAD
 
 BUNDLE_FORMAT = "rbencore-planning-gt"
 BUNDLE_VERSION = 1
 BUNDLE_NPZ = "planning_gt.npz"
 BUNDLE_JSON = "bundle.json"
 FRAME = "LIDAR_TOP of the current keyframe; metres; x right, y forward; occ[step, row=y, col=x], 0.5 m cells"
-HORIZON = 6
-GRID = 200
+HORIZON = UNIAD.horizon  # the bundle holds the planning presets' steps and grid
+GRID = UNIAD.grid_size
 
 
 @dataclass(frozen=True)

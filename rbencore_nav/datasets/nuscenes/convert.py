@@ -49,10 +49,12 @@ from rbencore_nav.core.provenance import atomic_write_json, env_block
 from rbencore_nav.core.records import Context, Demonstration, write_jsonl
 from rbencore_nav.core.strict_json import DECODER, DuplicateKeyError, line_of_duplicate, load_json, read_text
 from rbencore_nav.encore.parsing import bracketed_list, points_from_literal
+from rbencore_nav.metrics.planning.conventions import UNIAD
 
 logger = logging.getLogger(__name__)
 
 EGO_HEADER = "*****Ego States:*****"
+HORIZON = UNIAD.horizon  # future waypoints / keyframes per record: the planning presets' horizon
 PRIMITIVE_SOURCES: dict[str, str] = {
     "Mission Goal": "ego", "Perception": "perception", "Notable Objects": "reasoning",
     "Collidable Objects": "chain_of_thoughts", "Driving Plan": "chain_of_thoughts", "Experience": "experiences",
@@ -180,7 +182,7 @@ def record_action(record: Mapping[str, Any], token: str) -> np.ndarray:
         if not isinstance(text, str):
             raise ValueError(f"record {token!r}: field 'planning_target' is not text")
         try:
-            from_text = points_from_literal(bracketed_list(text, "Planned Trajectory:"), 6)
+            from_text = points_from_literal(bracketed_list(text, "Planned Trajectory:"), HORIZON)
         except ValueError as exc:
             raise ValueError(f"record {token!r}: field 'planning_target': {exc}") from None
     if record.get("ego_fut_traj") is None:
@@ -191,10 +193,10 @@ def record_action(record: Mapping[str, Any], token: str) -> np.ndarray:
         arr = real_array(record["ego_fut_traj"])
     except ValueError as exc:
         raise ValueError(f"record {token!r}: field 'ego_fut_traj': {exc}") from None
-    if arr.shape == (7, 2):
+    if arr.shape == (HORIZON + 1, 2):
         arr = arr[1:]
-    if arr.shape != (6, 2) or not np.isfinite(arr).all():
-        raise ValueError(f"record {token!r}: field 'ego_fut_traj' must be finite (7, 2) or (6, 2), "
+    if arr.shape != (HORIZON, 2) or not np.isfinite(arr).all():
+        raise ValueError(f"record {token!r}: field 'ego_fut_traj' must be finite ({HORIZON + 1}, 2) or ({HORIZON}, 2), "
                          f"got {np.shape(record['ego_fut_traj'])}")
     if from_text is not None and np.abs(arr - from_text).max() > ROUND_TOL:
         raise ValueError(f"record {token!r}: field 'ego_fut_traj' disagrees with 'planning_target' by "
@@ -217,15 +219,15 @@ def record_ego(record: Mapping[str, Any], token: str) -> str:
 def record_mask(record: Mapping[str, Any], token: str) -> np.ndarray:
     """The ``(6, 2)`` uint8 GT mask (extension ``ego_fut_mask``; all ones when absent)."""
     if record.get("ego_fut_mask") is None:
-        return np.ones((6, 2), dtype=np.uint8)
+        return np.ones((HORIZON, 2), dtype=np.uint8)
     try:
         m = real_array(record["ego_fut_mask"], allow_bool=True)
     except ValueError as exc:
         raise ValueError(f"record {token!r}: field 'ego_fut_mask': {exc}") from None
-    if m.shape == (6,):
+    if m.shape == (HORIZON,):
         m = np.repeat(m[:, None], 2, axis=1)
-    if m.shape != (6, 2) or not np.isin(m, (0.0, 1.0)).all():
-        raise ValueError(f"record {token!r}: field 'ego_fut_mask' must be 0/1 of shape (6,) or (6, 2)")
+    if m.shape != (HORIZON, 2) or not np.isin(m, (0.0, 1.0)).all():
+        raise ValueError(f"record {token!r}: field 'ego_fut_mask' must be 0/1 of shape ({HORIZON},) or ({HORIZON}, 2)")
     return m.astype(np.uint8)
 
 
@@ -379,7 +381,7 @@ def devkit_front_image(nusc: Any, token: str) -> str:
     return str(Path(nusc.get_sample_data_path(sample["data"]["CAM_FRONT"])).resolve())
 
 
-def devkit_boxes(nusc: Any, token: str, n_future: int = 6) -> list[list[dict[str, Any]] | None]:
+def devkit_boxes(nusc: Any, token: str, n_future: int = HORIZON) -> list[list[dict[str, Any]] | None]:
     """The ``gt_boxes`` extension (module docstring) built from the devkit tables.
 
     Tested on a synthetic dataroot against boxes transformed independently (tests/datasets/nuscenes/test_devkit.py);
@@ -444,7 +446,7 @@ def boxes_occupancy(frames: Sequence[Sequence[Mapping[str, Any]] | None], token:
             future = occupancy_from_boxes(tuples[1:], valid_frames=[f is not None for f in tuples[1:]],
                                           convention=convention)
             if include_current:
-                now = occupancy_from_boxes(tuples[:6], valid_frames=[f is not None for f in tuples[:6]],
+                now = occupancy_from_boxes(tuples[:HORIZON], valid_frames=[f is not None for f in tuples[:HORIZON]],
                                            convention=convention)
                 future = np.concatenate([now[:1], future])
         except (TypeError, ValueError) as exc:
@@ -455,8 +457,8 @@ def boxes_occupancy(frames: Sequence[Sequence[Mapping[str, Any]] | None], token:
 
 def check_boxes(frames: Any, token: str) -> list[list[tuple[float, float, float, float, float, str]] | None]:
     """The ``gt_boxes`` extension as box tuples per frame (None past the scene end); malformed is a ``ValueError``."""
-    if isinstance(frames, (str, bytes)) or not isinstance(frames, Sequence) or len(frames) != 7:
-        raise ValueError(f"record {token!r}: field 'gt_boxes' must hold 7 frames (current + 6 future)")
+    if isinstance(frames, (str, bytes)) or not isinstance(frames, Sequence) or len(frames) != HORIZON + 1:
+        raise ValueError(f"record {token!r}: field 'gt_boxes' must hold {HORIZON + 1} frames (current + {HORIZON} future)")
     return [None if f is None else _box_tuples(f, token, i) for i, f in enumerate(frames)]
 
 

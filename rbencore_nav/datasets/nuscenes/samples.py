@@ -41,8 +41,9 @@ import numpy as np
 
 from rbencore_nav.core.provenance import atomic_write_text
 from rbencore_nav.datasets.nuscenes.convert import boxes_occupancy
+from rbencore_nav.metrics.planning.conventions import UNIAD
 
-DT = 0.5
+HORIZON, DT = UNIAD.horizon, UNIAD.dt  # future keyframes and the seconds between them
 TRAFFIC_RULES = ("Avoid collision with other objects.", "Always drive on drivable regions.",
                  "Avoid driving on occupied regions.",
                  "Pay attention to your ego-states and historical trajectory when planning.",
@@ -84,11 +85,11 @@ class Scene:
         """The ``gt_boxes`` extension: 7 frames (t = 0 .. 3 s) of boxes moved along their velocities."""
         return [[{"name": o["name"], "x": round(o["x"] + o["vx"] * k * DT, 4),
                   "y": round(o["y"] + o["vy"] * k * DT, 4), "w": o["w"], "l": o["l"], "yaw": o["yaw"]}
-                 for o in self.objects] for k in range(7)]
+                 for o in self.objects] for k in range(HORIZON + 1)]
 
     def object_future(self, o: dict[str, Any]) -> np.ndarray:
         """(6, 2) future centres of object ``o`` at 0.5 .. 3.0 s."""
-        k = np.arange(1, 7)[:, None] * DT
+        k = np.arange(1, HORIZON + 1)[:, None] * DT
         return np.array([o["x"], o["y"]]) + k * np.array([o["vx"], o["vy"]])
 
 
@@ -110,7 +111,7 @@ def _integrate(speed: float, accel: float, yaw_rate: float, t_end: float, latera
 
 def _clear_of_ego(o: dict[str, Any], fut: np.ndarray) -> bool:
     path = np.vstack([np.zeros((1, 2)), fut])
-    k = np.arange(7)[:, None] * DT
+    k = np.arange(HORIZON + 1)[:, None] * DT
     obj = np.array([o["x"], o["y"]]) + k * np.array([o["vx"], o["vy"]])
     return not np.any((np.abs(obj[:, 0] - path[:, 0]) < 3.2) & (np.abs(obj[:, 1] - path[:, 1]) < 7.0))
 
@@ -172,7 +173,7 @@ def ego_text(scene: Scene, rng: np.random.Generator, header: str = "Ego States")
     lines = [f"*****{header}:*****", "Current State:", f" - Velocity (vx,vy): ({vx:.2f},{vy:.2f})",
              f" - Heading Angular Velocity (v_yaw): ({scene.yaw_rate:.2f})",
              f" - Acceleration (ax,ay): ({ax:.2f},{ay:.2f})", f" - Can Bus: ({can[0]:.2f},{can[1]:.2f})",
-             f" - Heading Speed: ({scene.speed * 0.5 + rng.normal(0, 0.02):.2f})",
+             f" - Heading Speed: ({scene.speed * DT + rng.normal(0, 0.02):.2f})",
              f" - Steering: ({-scene.yaw_rate * 4.0 + rng.normal(0, 0.02):.2f})",
              f"Historical Trajectory (last 2 seconds): {_pts(scene.hist)}", f"Mission Goal: {mission_goal(scene.fut)}"]
     return "\n".join(lines) + "\n"
@@ -252,7 +253,7 @@ def collidable_entries(scene: Scene, detected: list[int]) -> str:
     """Agent-Driver's rule-based notable objects (see module docstring); the ``None`` layout when empty."""
     his, _ = _diffs(scene)
     (vx, vy), (ax, ay) = his[-1], his[-1] - his[-2]
-    velos = [[0.0, 0.0]] + [[vx + k * ax, max(vy + k * ay, 0.0)] for k in range(6)]
+    velos = [[0.0, 0.0]] + [[vx + k * ax, max(vy + k * ay, 0.0)] for k in range(HORIZON)]
     ego = np.cumsum(velos, axis=0)
     out = ""
     for i in detected:
@@ -260,10 +261,10 @@ def collidable_entries(scene: Scene, detected: list[int]) -> str:
         traj = np.vstack([[o["x"], o["y"]], scene.object_future(o)])
         if (traj[:, 1] <= 0).all():
             continue
-        for t in range(7):
+        for t in range(HORIZON + 1):
             dx, dy = abs(ego[t, 0] - traj[t, 0]), traj[t, 1] - ego[t, 1]
             if dx < 0.925 + o["w"] / 2 + 2.0 and 0 < dy < 2.04 + o["l"] / 2 + 6.0:
-                out += _entry(o, traj[t], t * 0.5)
+                out += _entry(o, traj[t], t * DT)
                 break
     return out or _NONE_ENTRY
 
@@ -276,7 +277,7 @@ def notable_entries(scene: Scene, detected: list[int]) -> str:
         o = scene.objects[i]
         traj = np.vstack([[o["x"], o["y"]], scene.object_future(o)])
         t = int(np.argmin(np.abs(traj[:, 1] - np.vstack([np.zeros((1, 2)), scene.fut])[:, 1])))
-        out += _entry(o, traj[t], t * 0.5)
+        out += _entry(o, traj[t], t * DT)
     return out or _NONE_ENTRY
 
 

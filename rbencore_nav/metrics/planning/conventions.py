@@ -16,6 +16,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, fields
 from typing import Any
 
+from rbencore_nav.core.records import DRIVING_DT, DRIVING_HORIZON
 from rbencore_nav.metrics.registry import MetricSpec, get_metric, register_metric
 
 #: nuScenes detection classes counted as vehicles by UniAD's ``GenerateOccFlowLabels(only_vehicle=True)``.
@@ -64,8 +65,8 @@ class PlanningPreset:
 
     name: str
     description: str
-    horizon: int = 6
-    dt: float = 0.5
+    horizon: int = DRIVING_HORIZON
+    dt: float = DRIVING_DT
     reported_steps: tuple[int, ...] = (1, 3, 5)
     averaging: str = "at"
     ego_width: float = 1.85
