@@ -60,11 +60,13 @@ class PrimitiveType:
             raise ValueError(f"primitive {self.name!r}: xml tag must be an element name, got {self.tag!r}")
 
     def to_dict(self) -> dict[str, str]:
+        """JSON-serialisable fields."""
         return {"name": self.name, "tag": self.tag, "domain": self.domain, "style": self.style,
                 "description": self.description}
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> PrimitiveType:
+        """Inverse of :meth:`to_dict` (``style`` and ``description`` optional)."""
         return cls(name=str(d["name"]), tag=str(d["tag"]), domain=str(d["domain"]),
                    style=str(d.get("style", "question")), description=str(d.get("description", "")))
 
@@ -155,10 +157,12 @@ class Context:
     embodiment: str = ""
 
     def to_dict(self) -> dict[str, Any]:
+        """JSON-serialisable fields (image paths as a list)."""
         return {"images": list(self.images), "text": self.text, "task": self.task, "embodiment": self.embodiment}
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> Context:
+        """Inverse of :meth:`to_dict`; absent fields are empty."""
         return cls(images=tuple(d.get("images", ())), text=str(d.get("text", "")), task=str(d.get("task", "")),
                    embodiment=str(d.get("embodiment", "")))
 
@@ -209,11 +213,13 @@ class Demonstration:
     __hash__ = None  # type: ignore[assignment]
 
     def to_dict(self) -> dict[str, Any]:
+        """One ``demos.jsonl`` line: the fields with the action as nested lists."""
         return {"id": self.id, "domain": self.domain, "context": self.context.to_dict(),
                 "action": self.action.tolist(), "primitives": dict(self.primitives), "meta": dict(self.meta)}
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> Demonstration:
+        """Inverse of :meth:`to_dict`; a missing required field is a ``ValueError`` naming it."""
         for key in ("id", "domain", "context", "action"):
             if key not in d:
                 raise ValueError(f"demonstration record {d.get('id', '?')!r}: missing field {key!r}")
@@ -246,9 +252,11 @@ class ReasoningTrace:
 
     @property
     def names(self) -> tuple[str, ...]:
+        """Primitive names of the steps, in order."""
         return tuple(n for n, _ in self.steps)
 
     def text_of(self, name: str) -> str | None:
+        """Text of the step named ``name``, or None when the trace has no such step."""
         return dict(self.steps).get(name)
 
     @classmethod
@@ -279,10 +287,12 @@ class ReasoningTrace:
         return cls(tuple(parse_blocks(text, types)))
 
     def to_dict(self) -> dict[str, Any]:
+        """``{"steps": [[name, text], ...]}``."""
         return {"steps": [[n, t] for n, t in self.steps]}
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> ReasoningTrace:
+        """Inverse of :meth:`to_dict`."""
         return cls(tuple((str(n), str(t)) for n, t in d.get("steps", ())))
 
 

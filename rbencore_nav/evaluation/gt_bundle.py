@@ -202,6 +202,7 @@ def _read_npz(npz_path: Path) -> dict[str, np.ndarray]:
 
 
 def load_bundle(npz_path: Path) -> PlanningGT:
+    """Read and check a bundle's ``planning_gt.npz`` (and its ``bundle.json`` when present)."""
     folder = npz_path.parent
     _bundle_info(folder / BUNDLE_JSON)
     arrays = _read_npz(npz_path)

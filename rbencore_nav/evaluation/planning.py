@@ -71,6 +71,7 @@ def evaluate_planning_files(spec: str | MetricSpec, pred_path: str | Path, gt_pa
 
 
 def planning_occupancy(spec: MetricSpec, gt: PlanningGT) -> tuple[np.ndarray, str | None]:
+    """The GT occupancy for the preset's class set, and a note when the vehicle-only grid stands in."""
     classes = getattr(spec.preset, "occupancy_classes", ())
     return gt.occupancy("vehicle+pedestrian" if "pedestrian" in classes else "vehicle")
 

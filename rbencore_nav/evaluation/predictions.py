@@ -52,6 +52,7 @@ class PlanningPredictions:
 
     @property
     def tokens(self) -> set[str]:
+        """Every token with a row in the file (scorable or not)."""
         return set(self.trajectories) | set(self.invalid)
 
 

@@ -147,6 +147,7 @@ def _ref_traj(value: Any, where: str) -> tuple[np.ndarray, int]:
 
 
 def reference_mask(value: Any, where: str) -> tuple[np.ndarray, int]:
+    """A reference mask entry as ``(6, 2)`` uint8, and 1 when a leading current step was dropped."""
     try:
         arr = real_array(value, allow_bool=True).reshape(-1)
     except ValueError as exc:

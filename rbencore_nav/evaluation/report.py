@@ -60,6 +60,7 @@ class EvalReport:
 
 
 def resolve_metric(spec: str | MetricSpec, kind: str) -> MetricSpec:
+    """The registered spec for ``spec``; ``ValueError`` when it is not a metric of ``kind``."""
     spec = get_metric(spec) if isinstance(spec, str) else spec
     if spec.kind != kind:
         raise ValueError(f"metric {spec.name!r} is a {spec.kind!r} metric, not {kind!r}")

@@ -36,6 +36,7 @@ class MetricSpec:
     version: str = "1"
 
     def to_dict(self) -> dict[str, Any]:
+        """Name, kind, version, description and the preset's parameters (echoed by every result)."""
         return {"name": self.name, "kind": self.kind, "version": self.version, "description": self.description,
                 "parameters": self.preset.to_dict()}
 

@@ -120,9 +120,11 @@ class PrecomputedBackend(VQABackend):
 
     @property
     def fingerprint(self) -> str:
+        """``precomputed:<digest of the responses file>``."""
         return f"precomputed:{self._digest}"
 
     def generate(self, requests: list[VQARequest]) -> list[str]:
+        """The stored response of each request; absent keys raise :class:`VQABatchError`."""
         results, errors = {}, {}
         for i, r in enumerate(requests):
             if r.key in self._texts:
@@ -182,6 +184,7 @@ class OpenAIBackend(VQABackend):
 
     @property
     def fingerprint(self) -> str:
+        """Endpoint, model and sampling settings."""
         return f"openai:{self.url}:{self.model}:t={self.temperature}:max={self.max_tokens}:seed={self.seed}"
 
     def _payload(self, req: VQARequest) -> bytes:
@@ -227,6 +230,7 @@ class OpenAIBackend(VQABackend):
         return content
 
     def generate(self, requests: list[VQARequest]) -> list[str]:
+        """Query the endpoint concurrently; failed requests raise :class:`VQABatchError` after the rest finish."""
         results, errors = {}, {}
         with concurrent.futures.ThreadPoolExecutor(max_workers=self.concurrency) as pool:
             futures = {pool.submit(self._one, r): i for i, r in enumerate(requests)}
@@ -278,6 +282,7 @@ class TransformersBackend(VQABackend):
 
     @property
     def fingerprint(self) -> str:
+        """Model folder and generation settings."""
         return (f"transformers:{self.path.resolve()}:t={self.temperature}:max={self.max_new_tokens}:"
                 f"seed={self.seed}:px={self.max_pixels}")
 
@@ -300,6 +305,7 @@ class TransformersBackend(VQABackend):
         logger.info("transformers VQA backend: %s (%s) from %s", type(self._model).__name__, model_type, self.path)
 
     def generate(self, requests: list[VQARequest]) -> list[str]:
+        """Answer the whole batch with the local model (left-padded; greedy at temperature 0, seeded)."""
         import torch
         from transformers import set_seed
 

@@ -44,11 +44,13 @@ class VQAParse:
         return not (self.missing or self.repeated or self.unclosed)
 
     def to_dict(self) -> dict[str, Any]:
+        """JSON-serialisable texts and problem lists."""
         return {"texts": dict(self.texts), "missing": list(self.missing), "repeated": list(self.repeated),
                 "unclosed": list(self.unclosed), "extra_tags": list(self.extra_tags), "empty": list(self.empty)}
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> VQAParse:
+        """Inverse of :meth:`to_dict`."""
         return cls(texts=dict(d.get("texts", {})), missing=tuple(d.get("missing", ())),
                    repeated=tuple(d.get("repeated", ())), unclosed=tuple(d.get("unclosed", ())),
                    extra_tags=tuple(d.get("extra_tags", ())), empty=tuple(d.get("empty", ())))

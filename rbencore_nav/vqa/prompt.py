@@ -61,6 +61,7 @@ _EMBODIMENT_NOTES = (
 
 
 def xml_types(primitive_types: Sequence[PrimitiveType]) -> tuple[PrimitiveType, ...]:
+    """``primitive_types`` as a tuple, checked: non-empty, all ``xml`` style, tags unique ignoring case."""
     types = tuple(primitive_types)
     if not types:
         raise ValueError("VQA needs at least one primitive type")

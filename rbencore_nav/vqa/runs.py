@@ -60,6 +60,7 @@ class VQAResult:
     cached: bool
 
     def to_dict(self) -> dict[str, Any]:
+        """JSON-serialisable result (response text, parse, cache flag)."""
         return {"sample_id": self.sample_id, "embodiment": self.embodiment, "text": self.text,
                 "parse": self.parse.to_dict(), "cached": self.cached}
 
@@ -99,6 +100,7 @@ class VQAReport:
         return out
 
     def to_dict(self) -> dict[str, Any]:
+        """JSON-serialisable report; only results with parse problems are listed individually."""
         issues = [{"sample_id": r.sample_id, "embodiment": r.embodiment,
                    **{k: v for k, v in r.parse.to_dict().items() if k != "texts" and v}}
                   for r in self.results if not r.parse.ok or r.parse.extra_tags]

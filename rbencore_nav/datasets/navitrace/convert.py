@@ -97,6 +97,7 @@ class ConvertResult:
     report: Mapping[str, Any]
 
     def to_dict(self) -> dict[str, Any]:
+        """JSON-serialisable counts and the output folder."""
         return {"out_dir": str(self.out_dir), "n_samples": self.n_samples, "n_demos": self.n_demos,
                 "n_failed": self.n_failed}
 

@@ -49,6 +49,7 @@ class SampleFiles:
     n_samples: int
 
     def to_dict(self) -> dict[str, Any]:
+        """JSON-serialisable paths and counts."""
         return {"root": str(self.root), "parquet": str(self.parquet),
                 "preds": {k: str(v) for k, v in self.preds.items()}, "responses": str(self.responses),
                 "n_samples": self.n_samples}
@@ -177,6 +178,7 @@ def _hf_features(meta_keys: tuple[str, ...]) -> dict[str, Any]:
 
 
 def write_parquet(rows: list[dict[str, Any]], path: Path) -> None:
+    """Write ``rows`` as a NaviTrace-schema parquet file at ``path``, atomically."""
     import pyarrow as pa
     import pyarrow.parquet as pq
 

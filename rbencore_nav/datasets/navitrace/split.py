@@ -85,13 +85,16 @@ class SceneSplit:
 
     @property
     def train_samples(self) -> tuple[str, ...]:
+        """Sample ids of the train side."""
         return self.samples("train")
 
     @property
     def test_samples(self) -> tuple[str, ...]:
+        """Sample ids of the held-out (test) side."""
         return self.samples("test")
 
     def to_dict(self) -> dict[str, Any]:
+        """The ``split.json`` content (format, version, parameters, ids per side)."""
         return {"format": SPLIT_FORMAT, "version": SPLIT_VERSION, "holdout": self.holdout, "seed": self.seed,
                 "scene_key": self.scene_key,
                 **{p: {"sample_ids": list(self.samples(p)), "scene_ids": list(self.scenes(p))} for p in PARTS},

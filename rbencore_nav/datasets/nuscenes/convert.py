@@ -323,9 +323,11 @@ class ConversionReport:
 
     @property
     def n_skipped(self) -> int:
+        """Number of records that could not be converted."""
         return len(self.skipped)
 
     def to_dict(self) -> dict[str, Any]:
+        """The ``report.json`` content."""
         return {"n_records": self.n_records, "n_selected": self.n_selected, "n_converted": self.n_converted,
                 "n_skipped": self.n_skipped, "skipped": [dict(s) for s in self.skipped],
                 "primitives": {k: dict(v) for k, v in self.primitives.items()},
@@ -335,6 +337,7 @@ class ConversionReport:
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> ConversionReport:
+        """Inverse of :meth:`to_dict`."""
         return cls(n_records=int(d["n_records"]), n_selected=int(d["n_selected"]),
                    n_converted=int(d["n_converted"]), skipped=tuple(dict(s) for s in d["skipped"]),
                    primitives={k: dict(v) for k, v in d["primitives"].items()},

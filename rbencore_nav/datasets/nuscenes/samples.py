@@ -403,6 +403,7 @@ class NuscenesSamples:
     val_tokens: tuple[str, ...]
 
     def to_dict(self) -> dict[str, Any]:
+        """JSON-serialisable paths and token lists."""
         return {k: (str(v) if isinstance(v, Path) else list(v)) for k, v in self.__dict__.items()}
 
 

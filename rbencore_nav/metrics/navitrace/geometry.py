@@ -94,6 +94,7 @@ def penalty_at(rr: np.ndarray, cc: np.ndarray, seg: np.ndarray, band: PenaltyBan
 
 
 def check_segmentation(segmentation: np.ndarray) -> np.ndarray:
+    """``segmentation`` as a non-empty ``(H, W)`` integer array, else ``ValueError``."""
     seg = np.asarray(segmentation)
     if seg.ndim != 2 or seg.size == 0:
         raise ValueError(f"segmentation_mask must be a non-empty (H, W) array, got shape {seg.shape}")
@@ -103,6 +104,7 @@ def check_segmentation(segmentation: np.ndarray) -> np.ndarray:
 
 
 def check_gt(trace: Any, j: int) -> np.ndarray:
+    """GT trace ``j`` as a non-empty, finite ``(n, 2)`` float64 array, else ``ValueError``."""
     gt = np.asarray(trace, dtype=np.float64)
     if gt.ndim != 2 or gt.shape[1] != 2 or len(gt) == 0:
         raise ValueError(f"ground truth trace {j} must be a non-empty (n, 2) pixel array, got shape {gt.shape}")

@@ -58,10 +58,12 @@ class NaviTracePreset:
                              "drops invalid rows)")
 
     def to_dict(self) -> dict[str, Any]:
+        """Every parameter, JSON-serialisable."""
         return asdict(self)
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> NaviTracePreset:
+        """Inverse of :meth:`to_dict`."""
         return cls(**d)
 
 

@@ -42,6 +42,7 @@ class TraceScore:
     best_gt: int = -1
 
     def to_dict(self) -> dict[str, Any]:
+        """JSON-serialisable fields; NaN values become null."""
         d = asdict(self)
         for k in ("score", "cost", "dtw", "fde", "penalty"):
             d[k] = None if not math.isfinite(d[k]) else float(d[k])
@@ -49,6 +50,7 @@ class TraceScore:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> TraceScore:
+        """Inverse of :meth:`to_dict` (null back to NaN)."""
         num = {k: math.nan if d.get(k) is None else float(d[k]) for k in ("score", "cost", "dtw", "fde", "penalty")}
         return cls(**num, valid=bool(d["valid"]), reason=str(d.get("reason", "")), best_gt=int(d.get("best_gt", -1)))
 
@@ -73,11 +75,13 @@ class NaviTraceRow:
     result: TraceScore
 
     def to_dict(self) -> dict[str, Any]:
+        """The row's keys and categories with the flattened :class:`TraceScore`."""
         return {"sample_id": self.sample_id, "embodiment": self.embodiment, "categories": list(self.categories),
                 **self.result.to_dict()}
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> NaviTraceRow:
+        """Inverse of :meth:`to_dict`."""
         return cls(str(d["sample_id"]), str(d["embodiment"]), tuple(d.get("categories", ())), TraceScore.from_dict(d))
 
 
@@ -100,11 +104,13 @@ class GroupStats:
     penalized_mean: float | None = None
 
     def to_dict(self) -> dict[str, Any]:
+        """JSON-serialisable stats; an undefined mean becomes null."""
         return {"mean": self.mean if math.isfinite(self.mean) else None, "n_rows": self.n_rows,
                 "n_valid": self.n_valid, "n_invalid": self.n_invalid, "penalized_mean": self.penalized_mean}
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> GroupStats:
+        """Inverse of :meth:`to_dict`."""
         mean = math.nan if d.get("mean") is None else float(d["mean"])
         pm = d.get("penalized_mean")
         return cls(mean, int(d["n_rows"]), int(d["n_valid"]), int(d["n_invalid"]), None if pm is None else float(pm))
@@ -131,6 +137,7 @@ class NaviTraceSummary:
     invalid_score: float | None = None
 
     def to_dict(self) -> dict[str, Any]:
+        """JSON-serialisable summary, groups nested."""
         return {"preset": self.preset, "reference_commit": self.reference_commit, "invalid_score": self.invalid_score,
                 "overall": self.overall.to_dict(),
                 "per_embodiment": {k: v.to_dict() for k, v in self.per_embodiment.items()},
@@ -138,6 +145,7 @@ class NaviTraceSummary:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> NaviTraceSummary:
+        """Inverse of :meth:`to_dict`."""
         return cls(str(d["preset"]), str(d["reference_commit"]), GroupStats.from_dict(d["overall"]),
                    {k: GroupStats.from_dict(v) for k, v in d["per_embodiment"].items()},
                    {k: GroupStats.from_dict(v) for k, v in d["per_category"].items()},

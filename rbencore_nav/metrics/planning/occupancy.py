@@ -78,10 +78,12 @@ class BoxBEV:
     category: str
 
     def to_dict(self) -> dict[str, Any]:
+        """JSON-serialisable fields."""
         return asdict(self)
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> BoxBEV:
+        """Inverse of :meth:`to_dict` (extra keys are ignored)."""
         return cls(**{k: data[k] for k in ("x", "y", "width", "length", "yaw", "category")})
 
     def corners(self) -> np.ndarray:
