@@ -284,7 +284,7 @@ def _vertex(c: float) -> int:
 def _hand_vehicle_cells(boxes: list[dict]) -> set[tuple[int, int]]:
     """Cells of the vehicle boxes of one frame by hand, for boxes driving along +-y (yaw = +-pi/2).
 
-    Grid (UniAD occflow, ``planning-metrics`` §1-2): x, y in [-50, 50) m, 0.5 m cells, ``[row = y, col = x]``.
+    Grid (UniAD occflow, ``docs/metrics.md`` §1.1 and §1.5): x, y in [-50, 50) m, 0.5 m cells, ``[row = y, col = x]``.
     Heading +-y puts the width across (x) and the length along (y); corner c -> vertex round((c + 50) / 0.5);
     the polygon on integer vertices of an axis-aligned box is the inclusive vertex range, clipped to 0..199.
     """
