@@ -1,9 +1,10 @@
-"""Table rendering: the UniAD / ST-P3 planning table and the NaviTrace table, as rich text or markdown.
+"""Table rendering, the one renderer of the package: the UniAD / ST-P3 planning table and the NaviTrace table.
 
-Each table is first built
-as a :class:`TableData` (title, headers, cells, notes), then rendered by :func:`render_tables` (rich, for the
-console: cells and headers never wrap or truncate, the table is as wide as its content) or
-:func:`render_markdown` (``summary.md``).
+Each table is first built as a :class:`TableData` (title, headers, cells, notes), then rendered by
+:func:`render_rich` (console: cells and headers never wrap or truncate, the table is as wide as its content) or
+:func:`render_markdown_table` (GitHub markdown); :func:`render_tables` and :func:`render_markdown` do that for
+every metric of a list of reports (the console output of ``eval`` and ``summary.md``). Any other results table
+(demo, ablation, closed loop) can be a :class:`TableData` too.
 """
 
 from __future__ import annotations
@@ -137,16 +138,6 @@ def render_markdown_table(data: TableData) -> str:
     if data.notes:
         lines += [""] + [f"- {_md_cell(n)}" for n in data.notes]
     return "\n".join(lines) + "\n"
-
-
-def render_planning_table(reports: Sequence[EvalReport]) -> str:
-    """Rich text of :func:`planning_table`."""
-    return render_rich(planning_table(reports))
-
-
-def render_navitrace_table(reports: Sequence[EvalReport]) -> str:
-    """Rich text of :func:`navitrace_table`."""
-    return render_rich(navitrace_table(reports))
 
 
 def render_tables(reports: Sequence[EvalReport]) -> str:
