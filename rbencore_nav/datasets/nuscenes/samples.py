@@ -436,7 +436,7 @@ def _write_bundle(folder: Path, records: list[dict[str, Any]], seed: int) -> Non
                          np.stack([np.asarray(r["ego_fut_traj"], dtype=np.float64)[1:] for r in records]),
                          np.stack([np.repeat(np.asarray(r["ego_fut_mask"])[:, None], 2, axis=1) for r in records]),
                          np.stack([o[0] for o in occs]), occ_stp3=np.stack([o[1] for o in occs]),
-                         meta={"source": "samples_nuscenes (synthetic)", "seed": seed})
+                         meta={"source": "rbencore_nav.datasets.nuscenes.samples (synthetic)", "seed": seed})
 
 
 def make_nuscenes_samples(out_dir: str | Path, n_train: int = 24, n_val: int = 12, seed: int = 0) -> NuscenesSamples:
