@@ -2,6 +2,8 @@
 
 Public means: the name and every enclosing class name do not start with ``_``. Covered are the packages that
 pass today; ``models``, ``encore``, ``sim``, ``recipe`` and ``cli`` join the list once theirs are written.
+Across the whole package, docstrings and comments name only the project's own ``docs/`` pages (no notes outside
+the repository).
 """
 
 from __future__ import annotations
@@ -37,3 +39,18 @@ def test_public_api_has_docstrings(package: str) -> None:
     assert files, f"no modules under {package}"
     missing = [m for f in files for m in _undocumented(f)]
     assert not missing, "public names without a docstring:\n" + "\n".join(missing)
+
+
+# Markdown files the package may name: its own docs, and the result files it writes.
+KNOWN_MD = {"docs/metrics.md", "docs/architecture.md", "docs/testing.md", "summary.md", "FILE.md", "{stem}.md"}
+
+
+def test_no_pointer_to_notes_outside_the_repository() -> None:
+    """Docstrings and comments point to ``docs/`` (which must exist), never to notes a user does not have."""
+    import re
+
+    found = {m for f in PACKAGE.rglob("*.py") for m in re.findall(r"[\w./{}-]+\.md\b", f.read_text(encoding="utf-8"))}
+    assert found <= KNOWN_MD, f"unknown markdown references: {sorted(found - KNOWN_MD)}"
+    for doc in sorted(m for m in found if m.startswith("docs/")):
+        assert (PACKAGE.parent / doc).is_file(), doc
+    assert not [f for f in PACKAGE.rglob("*.py") if "/work/" in f.read_text(encoding="utf-8")]
