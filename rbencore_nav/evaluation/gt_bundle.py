@@ -1,13 +1,13 @@
 """Planning ground truth: the :class:`PlanningGT` record and our GT bundle folder (write and read).
 
-Split out of :mod:`rbencore_nav.metrics.io`, which re-exports every name; the frame and the bundle layout are
-described in that module's docstring.
+A bundle folder holds ``planning_gt.npz`` (arrays ``tokens``, ``traj``, ``mask``, ``occ`` and optionally
+``occ_stp3``, shapes in :class:`PlanningGT`) and ``bundle.json`` (format, version, frame, counts, free-form meta).
+Frame (:data:`FRAME`): the current keyframe's LIDAR_TOP frame in metres, x right, y forward; occupancy
+``[step, row = y index, col = x index]`` on the preset grid. Conventions: ``docs/metrics.md``.
 """
 
 from __future__ import annotations
 
-import os
-import tempfile
 import zipfile
 import zlib
 from collections.abc import Mapping, Sequence
@@ -18,16 +18,17 @@ from typing import Any
 import numpy as np
 
 from rbencore_nav.core.numbers import PLANNING_LIMIT_M, out_of_range
-from rbencore_nav.core.provenance import atomic_write_json, umask_mode
+from rbencore_nav.core.provenance import atomic_write, atomic_write_json
 from rbencore_nav.core.strict_json import load_json
+from rbencore_nav.metrics.planning.conventions import UNIAD
 
 BUNDLE_FORMAT = "rbencore-planning-gt"
 BUNDLE_VERSION = 1
 BUNDLE_NPZ = "planning_gt.npz"
 BUNDLE_JSON = "bundle.json"
 FRAME = "LIDAR_TOP of the current keyframe; metres; x right, y forward; occ[step, row=y, col=x], 0.5 m cells"
-HORIZON = 6
-GRID = 200
+HORIZON = UNIAD.horizon  # the bundle holds the planning presets' steps and grid
+GRID = UNIAD.grid_size
 
 
 @dataclass(frozen=True)
@@ -157,7 +158,7 @@ def save_planning_bundle(path: str | Path, tokens: Sequence[str], traj: np.ndarr
     if occ_stp3 is not None:
         arrays["occ_stp3"] = occ_stp3
     folder.mkdir(parents=True, exist_ok=True)
-    _atomic_savez(folder / BUNDLE_NPZ, arrays)
+    atomic_write(folder / BUNDLE_NPZ, lambda tmp: np.savez_compressed(tmp, **arrays), suffix=".tmp.npz")
     meta = dict(meta or {})
     atomic_write_json(folder / BUNDLE_JSON, {
         "format": BUNDLE_FORMAT, "version": BUNDLE_VERSION, "frame": FRAME, "source": meta.get("source", "unknown"),
@@ -175,18 +176,6 @@ def _as_uint8_grid(value: Any, where: str) -> np.ndarray:
     if arr.dtype.kind not in "biu" or (arr.size and (arr.min() < 0 or arr.max() > 255)):
         raise ValueError(f"{where}: occupancy must be bool/integer in 0..255, got dtype {arr.dtype}")
     return arr.astype(np.uint8)
-
-
-def _atomic_savez(path: Path, arrays: Mapping[str, np.ndarray]) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp.npz")
-    os.close(fd)
-    try:
-        np.savez_compressed(tmp, **arrays)
-        os.chmod(tmp, umask_mode())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def _bundle_info(info_path: Path) -> None:
@@ -213,6 +202,7 @@ def _read_npz(npz_path: Path) -> dict[str, np.ndarray]:
 
 
 def load_bundle(npz_path: Path) -> PlanningGT:
+    """Read and check a bundle's ``planning_gt.npz`` (and its ``bundle.json`` when present)."""
     folder = npz_path.parent
     _bundle_info(folder / BUNDLE_JSON)
     arrays = _read_npz(npz_path)

@@ -1,4 +1,4 @@
-"""VQA prompt building and path overlay (paper App. D legged prompt), split out of :mod:`rbencore_nav.vqa.runs`.
+"""VQA prompt building and path overlay (paper App. D legged prompt).
 
 :func:`build_vqa_prompt` generates the user-turn text from the primitive list; :func:`draw_path_overlay` draws
 the ground-truth path on the scene image. :data:`OVERLAY_VERSION` is part of the VQA cache key.
@@ -61,6 +61,7 @@ _EMBODIMENT_NOTES = (
 
 
 def xml_types(primitive_types: Sequence[PrimitiveType]) -> tuple[PrimitiveType, ...]:
+    """``primitive_types`` as a tuple, checked: non-empty, all ``xml`` style, tags unique ignoring case."""
     types = tuple(primitive_types)
     if not types:
         raise ValueError("VQA needs at least one primitive type")

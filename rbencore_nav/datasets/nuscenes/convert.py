@@ -1,7 +1,7 @@
 """Adapter for the Mao-style nuScenes language annotations (Agent-Driver ``data_samples_{train,val}.json``).
 
 Each record (keyed by a nuScenes keyframe ``sample`` token) becomes one driving :class:`Demonstration`
-(spec: ``mao-annotations.md`` §6 and §9; paper App. D "Autonomous Driving"):
+(the record layout of the Agent-Driver release; paper App. D "Autonomous Driving"):
 
 * **context**: the ``ego`` block **without** its ``Mission Goal:`` line (current state, CAN bus, 2 s history),
   under the normalised header ``*****Ego States:*****``, plus the front camera image: ``<images_dir>/<token>.jpg``
@@ -18,7 +18,7 @@ Each record (keyed by a nuScenes keyframe ``sample`` token) becomes one driving 
   leniently (``Ego States`` / ``Ego-States``, any number of ``*``); source text bugs ("CHANE LANE", "in 6s")
   are kept verbatim. A primitive whose source is missing or empty is absent and counted in the report.
 
-**Our extension fields** (not in the released files; written by :mod:`.samples_nuscenes`):
+**Our extension fields** (not in the released files; written by :mod:`rbencore_nav.datasets.nuscenes.samples`):
 
 * ``ego_fut_traj``: ``(7, 2)`` future ego positions, index 0 = current (0, 0); metres, current LiDAR frame.
 * ``ego_fut_mask``: ``(6,)`` or ``(6, 2)`` 0/1 validity of the future steps (default all 1).
@@ -28,7 +28,7 @@ Each record (keyed by a nuScenes keyframe ``sample`` token) becomes one driving 
   and length (m), yaw (rad, counter-clockwise from +x, the devkit's ``quaternion_yaw`` convention).
 
 When every converted record has ``gt_boxes`` (or ``dataroot`` is given), ``eval_bundle/`` holds the planning GT
-(:func:`rbencore_nav.metrics.io.save_planning_bundle`): trajectories, masks, vehicle-only occupancy and the
+(:func:`rbencore_nav.evaluation.gt_bundle.save_planning_bundle`): trajectories, masks, vehicle-only occupancy and the
 vehicle + pedestrian (``stp3``) occupancy of future frames 1..6.
 """
 
@@ -49,10 +49,12 @@ from rbencore_nav.core.provenance import atomic_write_json, env_block
 from rbencore_nav.core.records import Context, Demonstration, write_jsonl
 from rbencore_nav.core.strict_json import DECODER, DuplicateKeyError, line_of_duplicate, load_json, read_text
 from rbencore_nav.encore.parsing import bracketed_list, points_from_literal
+from rbencore_nav.metrics.planning.conventions import UNIAD
 
 logger = logging.getLogger(__name__)
 
 EGO_HEADER = "*****Ego States:*****"
+HORIZON = UNIAD.horizon  # future waypoints / keyframes per record: the planning presets' horizon
 PRIMITIVE_SOURCES: dict[str, str] = {
     "Mission Goal": "ego", "Perception": "perception", "Notable Objects": "reasoning",
     "Collidable Objects": "chain_of_thoughts", "Driving Plan": "chain_of_thoughts", "Experience": "experiences",
@@ -180,7 +182,7 @@ def record_action(record: Mapping[str, Any], token: str) -> np.ndarray:
         if not isinstance(text, str):
             raise ValueError(f"record {token!r}: field 'planning_target' is not text")
         try:
-            from_text = points_from_literal(bracketed_list(text, "Planned Trajectory:"), 6)
+            from_text = points_from_literal(bracketed_list(text, "Planned Trajectory:"), HORIZON)
         except ValueError as exc:
             raise ValueError(f"record {token!r}: field 'planning_target': {exc}") from None
     if record.get("ego_fut_traj") is None:
@@ -191,10 +193,10 @@ def record_action(record: Mapping[str, Any], token: str) -> np.ndarray:
         arr = real_array(record["ego_fut_traj"])
     except ValueError as exc:
         raise ValueError(f"record {token!r}: field 'ego_fut_traj': {exc}") from None
-    if arr.shape == (7, 2):
+    if arr.shape == (HORIZON + 1, 2):
         arr = arr[1:]
-    if arr.shape != (6, 2) or not np.isfinite(arr).all():
-        raise ValueError(f"record {token!r}: field 'ego_fut_traj' must be finite (7, 2) or (6, 2), "
+    if arr.shape != (HORIZON, 2) or not np.isfinite(arr).all():
+        raise ValueError(f"record {token!r}: field 'ego_fut_traj' must be finite ({HORIZON + 1}, 2) or ({HORIZON}, 2), "
                          f"got {np.shape(record['ego_fut_traj'])}")
     if from_text is not None and np.abs(arr - from_text).max() > ROUND_TOL:
         raise ValueError(f"record {token!r}: field 'ego_fut_traj' disagrees with 'planning_target' by "
@@ -217,15 +219,15 @@ def record_ego(record: Mapping[str, Any], token: str) -> str:
 def record_mask(record: Mapping[str, Any], token: str) -> np.ndarray:
     """The ``(6, 2)`` uint8 GT mask (extension ``ego_fut_mask``; all ones when absent)."""
     if record.get("ego_fut_mask") is None:
-        return np.ones((6, 2), dtype=np.uint8)
+        return np.ones((HORIZON, 2), dtype=np.uint8)
     try:
         m = real_array(record["ego_fut_mask"], allow_bool=True)
     except ValueError as exc:
         raise ValueError(f"record {token!r}: field 'ego_fut_mask': {exc}") from None
-    if m.shape == (6,):
+    if m.shape == (HORIZON,):
         m = np.repeat(m[:, None], 2, axis=1)
-    if m.shape != (6, 2) or not np.isin(m, (0.0, 1.0)).all():
-        raise ValueError(f"record {token!r}: field 'ego_fut_mask' must be 0/1 of shape (6,) or (6, 2)")
+    if m.shape != (HORIZON, 2) or not np.isin(m, (0.0, 1.0)).all():
+        raise ValueError(f"record {token!r}: field 'ego_fut_mask' must be 0/1 of shape ({HORIZON},) or ({HORIZON}, 2)")
     return m.astype(np.uint8)
 
 
@@ -321,9 +323,11 @@ class ConversionReport:
 
     @property
     def n_skipped(self) -> int:
+        """Number of records that could not be converted."""
         return len(self.skipped)
 
     def to_dict(self) -> dict[str, Any]:
+        """The ``report.json`` content."""
         return {"n_records": self.n_records, "n_selected": self.n_selected, "n_converted": self.n_converted,
                 "n_skipped": self.n_skipped, "skipped": [dict(s) for s in self.skipped],
                 "primitives": {k: dict(v) for k, v in self.primitives.items()},
@@ -333,6 +337,7 @@ class ConversionReport:
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> ConversionReport:
+        """Inverse of :meth:`to_dict`."""
         return cls(n_records=int(d["n_records"]), n_selected=int(d["n_selected"]),
                    n_converted=int(d["n_converted"]), skipped=tuple(dict(s) for s in d["skipped"]),
                    primitives={k: dict(v) for k, v in d["primitives"].items()},
@@ -379,7 +384,7 @@ def devkit_front_image(nusc: Any, token: str) -> str:
     return str(Path(nusc.get_sample_data_path(sample["data"]["CAM_FRONT"])).resolve())
 
 
-def devkit_boxes(nusc: Any, token: str, n_future: int = 6) -> list[list[dict[str, Any]] | None]:
+def devkit_boxes(nusc: Any, token: str, n_future: int = HORIZON) -> list[list[dict[str, Any]] | None]:
     """The ``gt_boxes`` extension (module docstring) built from the devkit tables.
 
     Tested on a synthetic dataroot against boxes transformed independently (tests/datasets/nuscenes/test_devkit.py);
@@ -423,7 +428,7 @@ def devkit_boxes(nusc: Any, token: str, n_future: int = 6) -> list[list[dict[str
 
 def boxes_occupancy(frames: Sequence[Sequence[Mapping[str, Any]] | None], token: str, *,
                     include_current: bool = False) -> tuple[np.ndarray, np.ndarray]:
-    """``(occ, occ_stp3)`` from the ``gt_boxes`` extension, via :func:`metrics.occupancy.occupancy_from_boxes`.
+    """``(occ, occ_stp3)`` from the ``gt_boxes`` extension, via :func:`rbencore_nav.metrics.planning.occupancy.occupancy_from_boxes`.
 
     Args:
         frames: The 7 frames (current + 6 future); a None frame (past the scene end) becomes all 255.
@@ -444,7 +449,7 @@ def boxes_occupancy(frames: Sequence[Sequence[Mapping[str, Any]] | None], token:
             future = occupancy_from_boxes(tuples[1:], valid_frames=[f is not None for f in tuples[1:]],
                                           convention=convention)
             if include_current:
-                now = occupancy_from_boxes(tuples[:6], valid_frames=[f is not None for f in tuples[:6]],
+                now = occupancy_from_boxes(tuples[:HORIZON], valid_frames=[f is not None for f in tuples[:HORIZON]],
                                            convention=convention)
                 future = np.concatenate([now[:1], future])
         except (TypeError, ValueError) as exc:
@@ -455,8 +460,8 @@ def boxes_occupancy(frames: Sequence[Sequence[Mapping[str, Any]] | None], token:
 
 def check_boxes(frames: Any, token: str) -> list[list[tuple[float, float, float, float, float, str]] | None]:
     """The ``gt_boxes`` extension as box tuples per frame (None past the scene end); malformed is a ``ValueError``."""
-    if isinstance(frames, (str, bytes)) or not isinstance(frames, Sequence) or len(frames) != 7:
-        raise ValueError(f"record {token!r}: field 'gt_boxes' must hold 7 frames (current + 6 future)")
+    if isinstance(frames, (str, bytes)) or not isinstance(frames, Sequence) or len(frames) != HORIZON + 1:
+        raise ValueError(f"record {token!r}: field 'gt_boxes' must hold {HORIZON + 1} frames (current + {HORIZON} future)")
     return [None if f is None else _box_tuples(f, token, i) for i, f in enumerate(frames)]
 
 

@@ -1,9 +1,9 @@
 """Deterministic generator of Agent-Driver-style nuScenes language samples (synthetic, CI-sized).
 
-Every record has the real layout and text formats of ``mao-annotations.md`` §6 (``token, ego, perception,
+Every record has the real layout and text formats of the Agent-Driver release (``token, ego, perception,
 commonsense, experiences`` (None for ~20 %), ``reasoning`` and/or ``chain_of_thoughts``, ``planning_target``)
 plus our extension fields ``ego_fut_traj``, ``ego_fut_mask`` and ``gt_boxes`` (documented in
-:mod:`.nuscenes_lang`). The numbers come from a simple kinematic scene: a unicycle ego (speed, acceleration,
+:mod:`rbencore_nav.datasets.nuscenes.convert`). The numbers come from a simple kinematic scene: a unicycle ego (speed, acceleration,
 yaw rate, optional lane change) integrated at 20 Hz, and 0-4 constant-velocity objects whose boxes never
 overlap the ego's future path (so GT replay never collides).
 
@@ -41,8 +41,9 @@ import numpy as np
 
 from rbencore_nav.core.provenance import atomic_write_text
 from rbencore_nav.datasets.nuscenes.convert import boxes_occupancy
+from rbencore_nav.metrics.planning.conventions import UNIAD
 
-DT = 0.5
+HORIZON, DT = UNIAD.horizon, UNIAD.dt  # future keyframes and the seconds between them
 TRAFFIC_RULES = ("Avoid collision with other objects.", "Always drive on drivable regions.",
                  "Avoid driving on occupied regions.",
                  "Pay attention to your ego-states and historical trajectory when planning.",
@@ -84,11 +85,11 @@ class Scene:
         """The ``gt_boxes`` extension: 7 frames (t = 0 .. 3 s) of boxes moved along their velocities."""
         return [[{"name": o["name"], "x": round(o["x"] + o["vx"] * k * DT, 4),
                   "y": round(o["y"] + o["vy"] * k * DT, 4), "w": o["w"], "l": o["l"], "yaw": o["yaw"]}
-                 for o in self.objects] for k in range(7)]
+                 for o in self.objects] for k in range(HORIZON + 1)]
 
     def object_future(self, o: dict[str, Any]) -> np.ndarray:
         """(6, 2) future centres of object ``o`` at 0.5 .. 3.0 s."""
-        k = np.arange(1, 7)[:, None] * DT
+        k = np.arange(1, HORIZON + 1)[:, None] * DT
         return np.array([o["x"], o["y"]]) + k * np.array([o["vx"], o["vy"]])
 
 
@@ -110,7 +111,7 @@ def _integrate(speed: float, accel: float, yaw_rate: float, t_end: float, latera
 
 def _clear_of_ego(o: dict[str, Any], fut: np.ndarray) -> bool:
     path = np.vstack([np.zeros((1, 2)), fut])
-    k = np.arange(7)[:, None] * DT
+    k = np.arange(HORIZON + 1)[:, None] * DT
     obj = np.array([o["x"], o["y"]]) + k * np.array([o["vx"], o["vy"]])
     return not np.any((np.abs(obj[:, 0] - path[:, 0]) < 3.2) & (np.abs(obj[:, 1] - path[:, 1]) < 7.0))
 
@@ -172,7 +173,7 @@ def ego_text(scene: Scene, rng: np.random.Generator, header: str = "Ego States")
     lines = [f"*****{header}:*****", "Current State:", f" - Velocity (vx,vy): ({vx:.2f},{vy:.2f})",
              f" - Heading Angular Velocity (v_yaw): ({scene.yaw_rate:.2f})",
              f" - Acceleration (ax,ay): ({ax:.2f},{ay:.2f})", f" - Can Bus: ({can[0]:.2f},{can[1]:.2f})",
-             f" - Heading Speed: ({scene.speed * 0.5 + rng.normal(0, 0.02):.2f})",
+             f" - Heading Speed: ({scene.speed * DT + rng.normal(0, 0.02):.2f})",
              f" - Steering: ({-scene.yaw_rate * 4.0 + rng.normal(0, 0.02):.2f})",
              f"Historical Trajectory (last 2 seconds): {_pts(scene.hist)}", f"Mission Goal: {mission_goal(scene.fut)}"]
     return "\n".join(lines) + "\n"
@@ -252,7 +253,7 @@ def collidable_entries(scene: Scene, detected: list[int]) -> str:
     """Agent-Driver's rule-based notable objects (see module docstring); the ``None`` layout when empty."""
     his, _ = _diffs(scene)
     (vx, vy), (ax, ay) = his[-1], his[-1] - his[-2]
-    velos = [[0.0, 0.0]] + [[vx + k * ax, max(vy + k * ay, 0.0)] for k in range(6)]
+    velos = [[0.0, 0.0]] + [[vx + k * ax, max(vy + k * ay, 0.0)] for k in range(HORIZON)]
     ego = np.cumsum(velos, axis=0)
     out = ""
     for i in detected:
@@ -260,10 +261,10 @@ def collidable_entries(scene: Scene, detected: list[int]) -> str:
         traj = np.vstack([[o["x"], o["y"]], scene.object_future(o)])
         if (traj[:, 1] <= 0).all():
             continue
-        for t in range(7):
+        for t in range(HORIZON + 1):
             dx, dy = abs(ego[t, 0] - traj[t, 0]), traj[t, 1] - ego[t, 1]
             if dx < 0.925 + o["w"] / 2 + 2.0 and 0 < dy < 2.04 + o["l"] / 2 + 6.0:
-                out += _entry(o, traj[t], t * 0.5)
+                out += _entry(o, traj[t], t * DT)
                 break
     return out or _NONE_ENTRY
 
@@ -276,7 +277,7 @@ def notable_entries(scene: Scene, detected: list[int]) -> str:
         o = scene.objects[i]
         traj = np.vstack([[o["x"], o["y"]], scene.object_future(o)])
         t = int(np.argmin(np.abs(traj[:, 1] - np.vstack([np.zeros((1, 2)), scene.fut])[:, 1])))
-        out += _entry(o, traj[t], t * 0.5)
+        out += _entry(o, traj[t], t * DT)
     return out or _NONE_ENTRY
 
 
@@ -402,6 +403,7 @@ class NuscenesSamples:
     val_tokens: tuple[str, ...]
 
     def to_dict(self) -> dict[str, Any]:
+        """JSON-serialisable paths and token lists."""
         return {k: (str(v) if isinstance(v, Path) else list(v)) for k, v in self.__dict__.items()}
 
 
@@ -410,7 +412,7 @@ def _token(seed: int, split: str, i: int) -> str:
 
 
 def write_reference_metrics(folder: Path, records: list[dict[str, Any]]) -> None:
-    """Reference-layout GT pickles (``mao-annotations.md`` §4, ``planning-metrics.md`` §1) for ``records``."""
+    """Reference-layout GT pickles (Agent-Driver ``data/metrics/``; ``docs/metrics.md``) for ``records``."""
     traj, mask, uniad, stp3 = {}, {}, {}, {}
     for r in records:
         fut = np.asarray(r["ego_fut_traj"], dtype=np.float64)[1:]
@@ -418,7 +420,7 @@ def write_reference_metrics(folder: Path, records: list[dict[str, Any]]) -> None
         mask[r["token"]] = np.repeat(np.asarray(r["ego_fut_mask"], dtype=np.float64)[:, None], 2, axis=1)[None]
         occ_now, occ3_now = boxes_occupancy(r["gt_boxes"], r["token"], include_current=True)
         uniad[r["token"]] = occ_now[None]
-        stp3[r["token"]] = np.ascontiguousarray(occ3_now[:, ::-1, :])[None]  # stored row-flipped (see metrics.io)
+        stp3[r["token"]] = np.ascontiguousarray(occ3_now[:, ::-1, :])[None]  # stored row-flipped (see evaluation.reference_files)
     folder.mkdir(parents=True, exist_ok=True)
     for name, obj in (("gt_traj.pkl", traj), ("gt_traj_mask.pkl", mask), ("uniad_gt_seg.pkl", uniad),
                       ("stp3_gt_seg.pkl", stp3)):
@@ -434,7 +436,7 @@ def _write_bundle(folder: Path, records: list[dict[str, Any]], seed: int) -> Non
                          np.stack([np.asarray(r["ego_fut_traj"], dtype=np.float64)[1:] for r in records]),
                          np.stack([np.repeat(np.asarray(r["ego_fut_mask"])[:, None], 2, axis=1) for r in records]),
                          np.stack([o[0] for o in occs]), occ_stp3=np.stack([o[1] for o in occs]),
-                         meta={"source": "samples_nuscenes (synthetic)", "seed": seed})
+                         meta={"source": "rbencore_nav.datasets.nuscenes.samples (synthetic)", "seed": seed})
 
 
 def make_nuscenes_samples(out_dir: str | Path, n_train: int = 24, n_val: int = 12, seed: int = 0) -> NuscenesSamples:

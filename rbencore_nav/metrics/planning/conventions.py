@@ -3,7 +3,7 @@
 Each convention is a frozen :class:`PlanningPreset` registered in :data:`rbencore_nav.metrics.registry.METRICS`
 at import time. The per-step quantities (L2 at step t, GT-masked box collision at step t) are identical for all
 presets; the presets differ in how the six 0.5 s steps are reduced to the reported 1 s / 2 s / 3 s columns and in
-which object classes the GT occupancy should contain (see ``/work/shared/reference/planning-metrics.md`` §5).
+which object classes the GT occupancy should contain (``docs/metrics.md``, "UniAD vs ST-P3").
 
 Examples:
     >>> from rbencore_nav.metrics.planning.conventions import get_planning_preset
@@ -16,6 +16,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, fields
 from typing import Any
 
+from rbencore_nav.core.records import DRIVING_DT, DRIVING_HORIZON
 from rbencore_nav.metrics.registry import MetricSpec, get_metric, register_metric
 
 #: nuScenes detection classes counted as vehicles by UniAD's ``GenerateOccFlowLabels(only_vehicle=True)``.
@@ -64,8 +65,8 @@ class PlanningPreset:
 
     name: str
     description: str
-    horizon: int = 6
-    dt: float = 0.5
+    horizon: int = DRIVING_HORIZON
+    dt: float = DRIVING_DT
     reported_steps: tuple[int, ...] = (1, 3, 5)
     averaging: str = "at"
     ego_width: float = 1.85
