@@ -1,7 +1,14 @@
-"""Recipe configuration: documented dataclasses composed from YAML, with dotted overrides.
+"""Recipe configuration: documented dataclasses composed from YAML, with dotted overrides, validated strictly.
 
-A config file is a YAML mapping with the sections below; every field has a ``help`` text
-(``rbencore-nav train --show-config`` prints them). Unknown keys are errors, never ignored.
+A config file is a YAML mapping with the sections below; every field has a ``help`` text, a type and, where it
+matters, a range or a set of choices (``rbencore-nav train --show-config`` prints them with the resolved values).
+Validation never coerces: ``action_forcing: ture`` is an error (not False), ``refine.k: 2.7`` is an error (not 2),
+a string where a list belongs is an error, and a boolean is not an integer. An integer is accepted where a number
+(float) belongs. Unknown keys and duplicate keys are errors. Every error is a :class:`ConfigError` naming the YAML
+file and line (or the ``--set`` argument) and the dotted key.
+
+YAML scalars follow YAML 1.1 (``yes`` / ``no`` are booleans) except that exponent numbers without a dot (``1e-4``)
+are numbers, as in YAML 1.2.
 
 Example:
     cfg = load_config("configs/tiny_highway.yaml", overrides=["refine.k=8", "train.epochs=2"])
@@ -10,6 +17,11 @@ Example:
 from __future__ import annotations
 
 import dataclasses
+import difflib
+import json
+import math
+import re
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -17,119 +29,132 @@ from typing import Any
 import yaml
 
 
-def _f(default: Any, help: str) -> Any:  # noqa: A002 - mirrors dataclasses.field(metadata={"help": ...})
+def _f(default: Any, help: str, **check: Any) -> Any:  # noqa: A002 - mirrors dataclasses.field(metadata={"help": ...})
+    """A field with its help text and its checks: ``ge`` / ``gt`` / ``le`` (range), ``choices``, ``items``
+    (element kind of a list: ``"str"`` or ``"primitive"``), ``nonempty`` (a list), ``or_values`` (values allowed
+    besides the range, e.g. ``-1``)."""
+    meta = {"help": help, **check}
     if isinstance(default, (list, dict)):
-        return field(default_factory=lambda: type(default)(default), metadata={"help": help})
-    return field(default=default, metadata={"help": help})
+        return field(default_factory=lambda: type(default)(default), metadata=meta)
+    return field(default=default, metadata=meta)
+
+
+PRIMITIVE_KEYS = ("name", "tag", "style", "description")
 
 
 @dataclass(frozen=True)
 class DataConfig:
-    domain: str = _f("driving", "'driving' or 'navigation'")
+    domain: str = _f("driving", "'driving' or 'navigation'", choices=("driving", "navigation"))
     source: str = _f("highway", "where demonstrations come from: 'highway' (generated), 'nuscenes-sample' "
                      "(bundled Agent-Driver-format sample), 'navitrace-sample' (bundled NaviTrace parquet + "
-                     "precomputed VQA), or 'jsonl' (train/val paths below)")
+                     "precomputed VQA), or 'jsonl' (train/val paths below)",
+                     choices=("highway", "nuscenes-sample", "navitrace-sample", "jsonl"))
     train: str = _f("", "train demonstrations JSONL (source 'jsonl')")
     val: str = _f("", "evaluation demonstrations JSONL (source 'jsonl')")
     split: str = _f("", "NaviTrace scene split (split.json of `convert navitrace --holdout`; source 'jsonl'): "
                     "data.train holds every demonstration, the split's train side trains and its test side is "
                     "evaluated (data.val stays empty)")
     eval_gt: str = _f("", "planning eval bundle / reference GT folder, or NaviTrace parquet folder")
-    primitives: list = _f([], "restrict to these primitive names (empty = all of the domain)")
-    extra_primitives: list = _f([], "user primitives: list of {name, tag, style, description}")
-    highway_episodes: int = _f(24, "highway: number of episodes to simulate")
-    highway_steps: int = _f(40, "highway: 2 Hz steps recorded per episode")
-    highway_val_fraction: float = _f(0.25, "highway: fraction of episodes held out for evaluation")
-    max_train: int = _f(0, "cap on training demonstrations (0 = all)")
-    max_val: int = _f(0, "cap on evaluation demonstrations (0 = all)")
+    primitives: list = _f([], "restrict to these primitive names (empty = all of the domain)", items="str")
+    extra_primitives: list = _f([], "user primitives: list of {name, tag, style, description}", items="primitive")
+    highway_episodes: int = _f(24, "highway: number of episodes to simulate", ge=1)
+    highway_steps: int = _f(40, "highway: 2 Hz steps recorded per episode", ge=1)
+    highway_val_fraction: float = _f(0.25, "highway: fraction of episodes held out for evaluation", ge=0.0, le=1.0)
+    max_train: int = _f(0, "cap on training demonstrations (0 = all)", ge=0)
+    max_val: int = _f(0, "cap on evaluation demonstrations (0 = all)", ge=0)
 
 
 @dataclass(frozen=True)
 class ModelConfig:
     base_path: str = _f("", "local checkpoint folder (Qwen3-VL 2B/4B/8B/30B-A3B); empty = build the tiny model")
-    tiny_hidden: int = _f(64, "tiny model: text hidden size")
-    tiny_layers: int = _f(2, "tiny model: text layers")
-    tiny_vocab: int = _f(512, "tiny model: BPE vocabulary size")
-    tiny_heads: int = _f(4, "tiny model: attention heads (hidden / heads dims each; 2 is faster on CPU)")
+    tiny_hidden: int = _f(64, "tiny model: text hidden size", ge=1)
+    tiny_layers: int = _f(2, "tiny model: text layers", ge=1)
+    tiny_vocab: int = _f(512, "tiny model: BPE vocabulary size", ge=1)
+    tiny_heads: int = _f(4, "tiny model: attention heads (hidden / heads dims each; 2 is faster on CPU)", ge=1)
     tiny_tag_tokens: bool = _f(False, "tiny model: each primitive tag is one token (a trace's structure is then one "
                                "decision per primitive)")
-    lora_r: int = _f(8, "LoRA rank")
-    lora_alpha: int = _f(16, "LoRA alpha")
+    lora_r: int = _f(8, "LoRA rank", ge=1)
+    lora_alpha: int = _f(16, "LoRA alpha", ge=1)
     train_embeddings: bool = _f(False, "also train the text embeddings and LM head in full (peft modules_to_save); "
                                 "needed for a tiny random-init base, leave off for real checkpoints")
-    min_pixels: int = _f(32 * 32, "image processor lower pixel bound")
-    max_pixels: int = _f(64 * 64, "image processor upper pixel bound (explicit budget)")
+    min_pixels: int = _f(32 * 32, "image processor lower pixel bound", ge=1)
+    max_pixels: int = _f(64 * 64, "image processor upper pixel bound (explicit budget)", ge=1)
 
 
 @dataclass(frozen=True)
 class PretrainConfig:
     steps: int = _f(0, "tiny base only: causal-LM steps on the domain's plain texts before the recipe (0 = off; "
-                    "never for real checkpoints)")
-    batch_size: int = _f(16, "tiny base pretraining: blocks per step")
-    lr: float = _f(3e-3, "tiny base pretraining: peak learning rate")
-    block_size: int = _f(256, "tiny base pretraining: tokens per block")
+                    "never for real checkpoints)", ge=0)
+    batch_size: int = _f(16, "tiny base pretraining: blocks per step", ge=1)
+    lr: float = _f(3e-3, "tiny base pretraining: peak learning rate", gt=0.0)
+    block_size: int = _f(256, "tiny base pretraining: tokens per block", ge=2)
     paired_primitives: list = _f([], "tiny base pretraining: primitives that describe the motion (e.g. Driving Plan), "
-                                 "each also shown followed by its demonstration's action list")
+                                 "each also shown followed by its demonstration's action list", items="str")
 
 
 @dataclass(frozen=True)
 class WarmstartConfig:
-    d: float = _f(0.5, "reasoning dropout rate (each primitive dropped with probability d)")
-    m: int = _f(4, "warmstart traces per demonstration (paper: AV 32, navigation 8)")
+    d: float = _f(0.5, "reasoning dropout rate (each primitive dropped with probability d)", ge=0.0, le=1.0)
+    m: int = _f(4, "warmstart traces per demonstration (paper: AV 32, navigation 8)", ge=1)
     shuffle: bool = _f(False, "shuffle primitive order per trace (canonical order otherwise)")
     steps: int = _f(0, "optimizer steps of the warm start (0 = train.max_steps); it trains prior AND posterior on M "
                     "traces per demonstration, so it usually gets more steps than the single-format stages, which "
-                    "all share train.max_steps")
+                    "all share train.max_steps", ge=0)
 
 
 @dataclass(frozen=True)
 class TrainConfig:
-    epochs: float = _f(1.0, "training epochs")
-    lr: float = _f(2e-4, "learning rate (tiny random models need ~1e-2)")
-    batch_size: int = _f(8, "per-device batch size")
-    grad_accum: int = _f(1, "gradient accumulation steps")
-    max_steps: int = _f(-1, "stop after this many optimizer steps (-1 = epochs decide)")
-    time_budget_s: float = _f(0.0, "stop training after this many seconds (0 = no limit); baselines share it")
+    epochs: float = _f(1.0, "training epochs", gt=0.0)
+    lr: float = _f(2e-4, "learning rate (tiny random models need ~1e-2)", gt=0.0)
+    batch_size: int = _f(8, "per-device batch size", ge=1)
+    grad_accum: int = _f(1, "gradient accumulation steps", ge=1)
+    max_steps: int = _f(-1, "stop after this many optimizer steps (-1 = epochs decide)", ge=1, or_values=(-1,))
+    time_budget_s: float = _f(0.0, "stop training after this many seconds (0 = no limit); baselines share it",
+                              ge=0.0)
     group_by_length: bool = _f(True, "batch rows of similar token length (less padding)")
-    warmup_steps: float = _f(0.0, "learning-rate warmup steps (< 1: fraction of training)")
+    warmup_steps: float = _f(0.0, "learning-rate warmup steps (< 1: fraction of training)", ge=0.0)
 
 
 @dataclass(frozen=True)
 class RefineConfig:
-    k: int = _f(16, "posterior samples per demonstration (paper: AV 16, navigation 4)")
-    temperature: float = _f(1.0, "posterior sampling temperature (paper: 1.0, navigation 0.7)")
-    max_new_tokens: int = _f(256, "cap on generated reasoning tokens per candidate")
+    k: int = _f(16, "posterior samples per demonstration (paper: AV 16, navigation 4)", ge=1)
+    temperature: float = _f(1.0, "posterior sampling temperature (paper: 1.0, navigation 0.7)", gt=0.0)
+    max_new_tokens: int = _f(256, "cap on generated reasoning tokens per candidate", ge=1)
     batch_size: int = _f(16, "demonstrations per batched posterior-sampling call (fixes the batch composition, "
-                         "so it is part of the run's identity)")
+                         "so it is part of the run's identity)", ge=1)
     weighting: str = _f("joint", "importance weights: 'joint' (exact, p(Z,A|C)/q(Z|C,A)) or 'action' (ablation: "
-                        "log p(A|C,Z) only)")
+                        "log p(A|C,Z) only)", choices=("joint", "action"))
     malformed: str = _f("keep", "malformed candidates: 'keep' (exact SIR, weighed as sampled) or 'reject' "
                         "(zero weight; a demo without any well-formed candidate falls back to exact weights, "
-                        "counted)")
+                        "counted)", choices=("keep", "reject"))
 
 
 @dataclass(frozen=True)
 class PredictConfig:
-    max_new_tokens: int = _f(384, "cap on generated tokens (reasoning + action)")
-    batch_size: int = _f(16, "generation batch size")
+    max_new_tokens: int = _f(384, "cap on generated tokens (reasoning + action)", ge=1)
+    batch_size: int = _f(16, "generation batch size", ge=1)
     action_forcing: bool = _f(False, "also predict with action forcing (answer the action directly)")
 
 
 @dataclass(frozen=True)
 class EvalConfig:
-    metrics: list = _f(["uniad", "stp3"], "planning presets the demo and studies report (the first is the headline)")
+    metrics: list = _f(["uniad", "stp3"], "planning presets the demo and studies report (the first is the headline)",
+                       items="str", nonempty=True)
 
 
 @dataclass(frozen=True)
 class ClosedLoopConfig:
-    episodes: int = _f(4, "closed-loop episodes per planner")
-    duration_s: float = _f(10.0, "closed-loop episode length (s)")
+    episodes: int = _f(4, "closed-loop episodes per planner", ge=1)
+    duration_s: float = _f(10.0, "closed-loop episode length (s)", gt=0.0)
+
+
+BASELINES = ("noreason", "all", "random")
 
 
 @dataclass(frozen=True)
 class RecipeConfig:
     name: str = _f("recipe", "run name")
-    seed: int = _f(0, "global seed (data, dropout, training, sampling, resampling)")
+    seed: int = _f(0, "global seed (data, dropout, training, sampling, resampling)", ge=0)
     data: DataConfig = field(default_factory=DataConfig)
     model: ModelConfig = field(default_factory=ModelConfig)
     pretrain: PretrainConfig = field(default_factory=PretrainConfig)
@@ -139,84 +164,386 @@ class RecipeConfig:
     predict: PredictConfig = field(default_factory=PredictConfig)
     eval: EvalConfig = field(default_factory=EvalConfig)
     closed_loop: ClosedLoopConfig = field(default_factory=ClosedLoopConfig)
-    baselines: list = _f(["noreason", "all", "random"], "baselines trained on the same data and budget")
+    baselines: list = _f(list(BASELINES), "baselines trained on the same data and budget", items="str",
+                         choices=BASELINES)
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
 
 
-def _build(cls: type, data: dict[str, Any], where: str) -> Any:
-    if not isinstance(data, dict):
-        raise ValueError(f"config section {where or '<root>'!r} must be a mapping, got {type(data).__name__}")
-    fields = {f.name: f for f in dataclasses.fields(cls)}
-    unknown = sorted(set(data) - set(fields))
-    if unknown:
-        raise ValueError(f"unknown config keys in {where or '<root>'!r}: {unknown}; valid: {sorted(fields)}")
-    kwargs = {}
-    for name, value in data.items():
-        ftype = fields[name].type
-        sub = _SECTIONS.get(name) if cls is RecipeConfig else None
-        kwargs[name] = _build(sub, value, f"{where}.{name}".strip(".")) if sub else _coerce(value, ftype, name)
-    return cls(**kwargs)
+_SECTIONS = {"data": DataConfig, "model": ModelConfig, "pretrain": PretrainConfig, "warmstart": WarmstartConfig,
+             "train": TrainConfig, "refine": RefineConfig, "predict": PredictConfig, "eval": EvalConfig,
+             "closed_loop": ClosedLoopConfig}
 
 
-def _coerce(value: Any, ftype: Any, name: str) -> Any:
-    t = ftype if isinstance(ftype, str) else getattr(ftype, "__name__", str(ftype))
+class ConfigError(ValueError):
+    """A recipe config that cannot be used; the message names the YAML file and line (or the ``--set``
+    argument) and the dotted key."""
+
+
+# ------------------------------------------------------------------------------------------------ YAML reading
+
+class _Loader(yaml.SafeLoader):
+    """``yaml.SafeLoader`` that also reads ``1e-4`` (an exponent without a dot) as a number."""
+
+
+_Loader.add_implicit_resolver(
+    "tag:yaml.org,2002:float",
+    re.compile(r"^[-+]?(?:[0-9][0-9_]*)(?:\.[0-9_]*)?[eE][-+]?[0-9]+$"),
+    list("-+0123456789"))
+
+
+def _yaml_error(where: str, exc: yaml.YAMLError) -> ConfigError:
+    mark = getattr(exc, "problem_mark", None) or getattr(exc, "context_mark", None)
+    problem = getattr(exc, "problem", None) or str(exc)
+    context = getattr(exc, "context", None)
+    loc = f"{where}:{mark.line + 1}:{mark.column + 1}" if mark is not None else where
+    return ConfigError(f"{loc}: YAML syntax error: {one_line(problem)}" + (f" ({context})" if context else ""))
+
+
+def one_line(text: str) -> str:
+    """``text`` with its lines joined by spaces."""
+    return " ".join(part.strip() for part in str(text).splitlines() if part.strip())
+
+
+def _key_lines(node: yaml.Node, path: str, where: str, lines: dict[str, int]) -> None:
+    """Record the 1-based line of every dotted key under a mapping node; refuse duplicate and non-string keys."""
+    if not isinstance(node, yaml.MappingNode):
+        return
+    seen: set[str] = set()
+    for key_node, value_node in node.value:
+        line = key_node.start_mark.line + 1
+        if not (isinstance(key_node, yaml.ScalarNode) and key_node.tag == "tag:yaml.org,2002:str"):
+            raise ConfigError(f"{where}:{line}: {path or '<root>'}: keys must be names (text), got "
+                              f"{key_node.value!r}")
+        dotted = f"{path}.{key_node.value}" if path else key_node.value
+        if key_node.value in seen:
+            raise ConfigError(f"{where}:{line}: {dotted}: duplicate key (first at line {lines[dotted]})")
+        seen.add(key_node.value)
+        lines[dotted] = line
+        _key_lines(value_node, dotted, where, lines)
+
+
+def read_config_file(path: str | Path) -> tuple[dict[str, Any], dict[str, int]]:
+    """The raw mapping of a recipe YAML and the line of every dotted key.
+
+    Raises:
+        ConfigError: The file cannot be read, is not UTF-8, has a YAML syntax error, a duplicate key or a
+            non-text key, or is not a mapping.
+    """
+    where = str(path)
     try:
-        if t == "int" and not isinstance(value, bool):
-            return int(value)
-        if t == "float":
-            return float(value)
-        if t == "bool":
-            return value if isinstance(value, bool) else str(value).lower() in ("1", "true", "yes")
-    except (TypeError, ValueError):
-        raise ValueError(f"config key {name!r}: expected {t}, got {value!r}") from None
+        text = Path(path).read_text(encoding="utf-8")
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"{where}: not UTF-8 text (byte {exc.start}); a recipe config is a YAML file") from None
+    except OSError as exc:
+        raise ConfigError(f"{where}: cannot read the config: {exc.strerror or exc}") from None
+    try:
+        node = yaml.compose(text, Loader=_Loader)
+        data = yaml.load(text, Loader=_Loader)  # noqa: S506 - _Loader is a SafeLoader
+    except yaml.YAMLError as exc:
+        raise _yaml_error(where, exc) from None
+    if node is None or data is None:
+        return {}, {}
+    if not isinstance(data, dict):
+        raise ConfigError(f"{where}: a recipe config must be a YAML mapping of sections, got {_what(data)}")
+    lines: dict[str, int] = {}
+    _key_lines(node, "", where, lines)
+    return data, lines
+
+
+# ------------------------------------------------------------------------------------------------- validation
+
+_KIND = {"int": "an integer", "float": "a number", "bool": "true or false", "str": "a string (text)",
+         "list": "a list"}
+
+
+def _what(value: Any) -> str:
+    """How a YAML value reads in a message: ``the string 'ture'``, ``the number 2.7``, ``null``."""
+    if value is None:
+        return "null"
+    if isinstance(value, bool):
+        return f"the boolean {str(value).lower()}"
+    if isinstance(value, str):
+        return f"the string {value!r}"
+    if isinstance(value, int):
+        return f"the integer {value}"
+    if isinstance(value, float):
+        return f"the number {value!r}"
+    if isinstance(value, list):
+        return f"a list ({json.dumps(value, default=str)[:60]})"
+    if isinstance(value, dict):
+        return "a mapping"
+    return f"{type(value).__name__} {value!r}"
+
+
+def _check_type(kind: str, value: Any) -> Any:
+    """``value`` (an int widened to float for a number field) or a problem string."""
+    ok = {"int": isinstance(value, int) and not isinstance(value, bool),
+          "float": isinstance(value, (int, float)) and not isinstance(value, bool),
+          "bool": isinstance(value, bool), "str": isinstance(value, str), "list": isinstance(value, list)}[kind]
+    if not ok:
+        hint = ""
+        if kind == "str" and value is None:
+            hint = ' (write "" for empty)'
+        elif kind in ("int", "float") and isinstance(value, str):
+            hint = " (numbers are written without quotes)"
+        raise _Problem(f"expected {_KIND[kind]}, got {_what(value)}{hint}")
+    if kind == "float":
+        if not math.isfinite(value):
+            raise _Problem(f"expected a finite number, got {value!r}")
+        return float(value)
     return value
 
 
-_SECTIONS = {"data": DataConfig, "model": ModelConfig, "pretrain": PretrainConfig, "warmstart": WarmstartConfig, "train": TrainConfig,
-             "refine": RefineConfig, "predict": PredictConfig, "eval": EvalConfig, "closed_loop": ClosedLoopConfig}
+class _Problem(Exception):
+    """A problem with one value (turned into a :class:`ConfigError` with its location)."""
+
+
+def _check_range(meta: dict[str, Any], value: Any) -> None:
+    if value in meta.get("or_values", ()):
+        return
+    ge, gt, le = meta.get("ge"), meta.get("gt"), meta.get("le")
+    bad = (ge is not None and value < ge) or (gt is not None and value <= gt) or (le is not None and value > le)
+    if bad:
+        lo = f">= {ge}" if ge is not None else (f"> {gt}" if gt is not None else "")
+        rng = f"in [{ge}, {le}]" if ge is not None and le is not None else (lo or f"<= {le}")
+        extra = "".join(f" or {v}" for v in meta.get("or_values", ()))
+        raise _Problem(f"must be {rng}{extra}, got {value!r}")
+
+
+def _check_items(meta: dict[str, Any], value: list) -> list:
+    kind = meta.get("items")
+    for i, item in enumerate(value):
+        if kind == "str" and not isinstance(item, str):
+            raise _Problem(f"item {i}: expected a string (text), got {_what(item)}")
+        if kind == "primitive":
+            _check_primitive(i, item)
+    choices = meta.get("choices")
+    if choices is not None:
+        unknown = [v for v in value if v not in choices]
+        if unknown:
+            raise _Problem(f"unknown {unknown}; valid: {', '.join(choices)}")
+    if meta.get("nonempty") and not value:
+        raise _Problem("must not be empty")
+    if kind == "str" and len(set(value)) != len(value):
+        raise _Problem(f"repeated names in {value}")
+    return list(value)
+
+
+def _check_primitive(i: int, item: Any) -> None:
+    if not isinstance(item, dict):
+        raise _Problem(f"item {i}: expected a mapping {{name, tag, style, description}}, got {_what(item)}")
+    unknown = sorted(set(item) - set(PRIMITIVE_KEYS))
+    if unknown:
+        raise _Problem(f"item {i}: unknown keys {unknown}; valid: {', '.join(PRIMITIVE_KEYS)}")
+    for key in ("name", "tag"):
+        if not isinstance(item.get(key), str) or not item[key]:
+            raise _Problem(f"item {i}: {key!r} must be a non-empty string, got {_what(item.get(key))}")
+    for key in ("style", "description"):
+        if key in item and not isinstance(item[key], str):
+            raise _Problem(f"item {i}: {key!r} must be a string, got {_what(item[key])}")
+
+
+def check_value(f: dataclasses.Field, value: Any) -> Any:
+    """The validated value of field ``f`` (type without coercion, then range / choices / items).
+
+    Raises:
+        _Problem: What is wrong with ``value`` (the caller adds the location).
+    """
+    kind = f.type if isinstance(f.type, str) else f.type.__name__
+    value = _check_type(kind, value)
+    meta = dict(f.metadata)
+    if kind == "list":
+        return _check_items(meta, value)
+    if "choices" in meta and value not in meta["choices"]:
+        raise _Problem(f"must be one of {', '.join(repr(c) for c in meta['choices'])}, got {_what(value)}")
+    if kind in ("int", "float"):
+        _check_range(meta, value)
+    return value
+
+
+# ------------------------------------------------------------------------------------------ sources and build
+
+DEFAULT = "default"
+
+
+@dataclass(frozen=True)
+class ResolvedConfig:
+    """A validated config and where each dotted key's value came from (``default``, ``FILE:LINE`` or
+    ``--set KEY=VALUE``)."""
+
+    config: RecipeConfig
+    sources: dict[str, str]
+
+
+def field_keys() -> dict[str, dataclasses.Field]:
+    """Every dotted config key and its field, in documentation order."""
+    out: dict[str, dataclasses.Field] = {}
+    for f in dataclasses.fields(RecipeConfig):
+        if f.name in _SECTIONS:
+            out.update({f"{f.name}.{g.name}": g for g in dataclasses.fields(_SECTIONS[f.name])})
+        else:
+            out[f.name] = f
+    return out
+
+
+def _suggest(key: str, valid: Sequence[str]) -> str:
+    close = difflib.get_close_matches(key, list(valid), n=1, cutoff=0.6)
+    return f" (did you mean {close[0]!r}?)" if close else ""
+
+
+def _flatten(data: dict[str, Any], where: str, lines: dict[str, int]) -> dict[str, tuple[Any, str]]:
+    """``{dotted key: (value, source)}`` of a raw file mapping; unknown keys and non-mapping sections refused."""
+    keys = field_keys()
+    out: dict[str, tuple[Any, str]] = {}
+
+    def loc(dotted: str) -> str:
+        return f"{where}:{lines[dotted]}" if dotted in lines else where
+
+    for name, value in data.items():
+        if name in _SECTIONS:
+            if not isinstance(value, dict):
+                raise ConfigError(f"{loc(name)}: {name}: expected a mapping of keys (a section), got {_what(value)}")
+            for sub, v in value.items():
+                dotted = f"{name}.{sub}"
+                if dotted not in keys:
+                    valid = [k.split(".", 1)[1] for k in keys if k.startswith(name + ".")]
+                    raise ConfigError(f"{loc(dotted)}: {dotted}: unknown key{_suggest(str(sub), valid)}; valid keys "
+                                      f"in {name!r}: {', '.join(valid)}")
+                out[dotted] = (v, loc(dotted))
+        elif name in keys:
+            out[name] = (value, loc(name))
+        else:
+            valid = [k for k in keys if "." not in k] + list(_SECTIONS)
+            raise ConfigError(f"{loc(name)}: {name}: unknown key{_suggest(str(name), valid)}; valid top-level "
+                              f"keys: {', '.join(valid)}")
+    return out
+
+
+def parse_override(text: str) -> tuple[str, Any]:
+    """``(dotted key, value)`` of one ``--set KEY=VALUE`` (the value read as a YAML scalar or flow value).
+
+    Raises:
+        ConfigError: No ``=``, an unknown key, a section instead of a key, or a value that is not YAML.
+    """
+    where = f"--set {text}"
+    if "=" not in text:
+        raise ConfigError(f"{where}: must look like section.key=value (e.g. refine.k=8)")
+    key, raw = (part.strip() for part in text.split("=", 1))
+    keys = field_keys()
+    if key in _SECTIONS:
+        raise ConfigError(f"{where}: {key} is a section; set one of its keys ({key}.KEY=VALUE)")
+    if key not in keys:
+        raise ConfigError(f"{where}: {key}: unknown key{_suggest(key, list(keys))}")
+    try:
+        value = yaml.load(raw, Loader=_Loader)  # noqa: S506 - _Loader is a SafeLoader
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"{where}: {key}: the value is not valid YAML: "
+                          f"{one_line(getattr(exc, 'problem', None) or exc)}") from None
+    return key, value
+
+
+def _build(values: dict[str, tuple[Any, str]]) -> RecipeConfig:
+    keys = field_keys()
+    sections: dict[str, dict[str, Any]] = {name: {} for name in _SECTIONS}
+    root: dict[str, Any] = {}
+    for dotted, (value, where) in values.items():
+        try:
+            checked = check_value(keys[dotted], value)
+        except _Problem as exc:
+            raise ConfigError(f"{where}: {dotted}: {exc}") from None
+        section, _, name = dotted.rpartition(".")
+        (sections[section] if section else root)[name] = checked
+    cfg = RecipeConfig(**root, **{n: _SECTIONS[n](**kw) for n, kw in sections.items()})
+    _check_across(cfg, values)
+    return cfg
+
+
+def _check_across(cfg: RecipeConfig, values: dict[str, tuple[Any, str]]) -> None:
+    """Checks that involve two keys (the message names the place of the second one)."""
+
+    def where(*dotted: str) -> str:
+        for k in reversed(dotted):
+            if k in values:
+                return values[k][1]
+        return DEFAULT
+
+    m = cfg.model
+    if m.min_pixels > m.max_pixels:
+        raise ConfigError(f"{where('model.min_pixels', 'model.max_pixels')}: model.min_pixels ({m.min_pixels}) "
+                          f"must be <= model.max_pixels ({m.max_pixels})")
+    if m.tiny_hidden % m.tiny_heads:
+        raise ConfigError(f"{where('model.tiny_hidden', 'model.tiny_heads')}: model.tiny_hidden ({m.tiny_hidden}) "
+                          f"must be a multiple of model.tiny_heads ({m.tiny_heads})")
+
+
+def resolve_config(path: str | Path | None = None, overrides: Sequence[str] | None = None) -> ResolvedConfig:
+    """Load a recipe YAML (or the defaults when ``path`` is None), apply ``--set`` overrides and validate.
+
+    Raises:
+        ConfigError: Naming the file and line (or the ``--set`` argument) and the dotted key.
+    """
+    values: dict[str, tuple[Any, str]] = {}
+    if path is not None:
+        data, lines = read_config_file(path)
+        values.update(_flatten(data, str(path), lines))
+    for ov in overrides or []:
+        key, value = parse_override(ov)
+        values[key] = (value, f"--set {ov}")
+    cfg = _build(values)
+    sources = {k: values[k][1] if k in values else DEFAULT for k in field_keys()}
+    return ResolvedConfig(cfg, sources)
+
+
+def load_config(path: str | Path | None = None, overrides: Sequence[str] | None = None) -> RecipeConfig:
+    """Load a recipe YAML (or the defaults when ``path`` is None) and apply dotted overrides (validated)."""
+    return resolve_config(path, overrides).config
 
 
 def apply_overrides(data: dict[str, Any], overrides: list[str]) -> dict[str, Any]:
-    """Apply ``section.key=value`` overrides (values parsed as YAML scalars) to a raw config mapping."""
+    """Apply ``section.key=value`` overrides (values parsed as YAML scalars) to a raw mapping (not validated)."""
     out = {k: (dict(v) if isinstance(v, dict) else v) for k, v in data.items()}
     for ov in overrides:
         if "=" not in ov:
-            raise ValueError(f"override {ov!r} must look like section.key=value")
+            raise ConfigError(f"--set {ov}: must look like section.key=value")
         key, raw = ov.split("=", 1)
         parts = key.strip().split(".")
         node = out
         for p in parts[:-1]:
             node = node.setdefault(p, {})
             if not isinstance(node, dict):
-                raise ValueError(f"override {ov!r}: {p!r} is not a section")
-        node[parts[-1]] = yaml.safe_load(raw)
+                raise ConfigError(f"--set {ov}: {p!r} is not a section")
+        node[parts[-1]] = yaml.load(raw, Loader=_Loader)  # noqa: S506 - _Loader is a SafeLoader
     return out
 
 
-def load_config(path: str | Path | None = None, overrides: list[str] | None = None) -> RecipeConfig:
-    """Load a recipe YAML (or the defaults when ``path`` is None) and apply dotted overrides."""
-    data: dict[str, Any] = {}
-    if path is not None:
-        text = Path(path).read_text(encoding="utf-8")
-        data = yaml.safe_load(text) or {}
-        if not isinstance(data, dict):
-            raise ValueError(f"{path}: a recipe config must be a YAML mapping")
-    data = apply_overrides(data, overrides or [])
-    try:
-        return _build(RecipeConfig, data, "")
-    except ValueError as exc:
-        raise ValueError(f"{path or '<defaults>'}: {exc}") from None
+def _constraint(f: dataclasses.Field) -> str:
+    meta, kind = f.metadata, f.type if isinstance(f.type, str) else f.type.__name__
+    if "choices" in meta:
+        return ("any of " if kind == "list" else "one of ") + "|".join(meta["choices"])
+    parts = []
+    if "ge" in meta:
+        parts.append(f">= {meta['ge']}")
+    if "gt" in meta:
+        parts.append(f"> {meta['gt']}")
+    if "le" in meta:
+        parts.append(f"<= {meta['le']}")
+    rng = " and ".join(parts) + "".join(f" or {v}" for v in meta.get("or_values", ()))
+    return f"{kind}{', ' + rng if rng else ''}"
 
 
-def describe_config() -> str:
-    """Every config field with its default and help text (for ``--show-config``)."""
+def describe_config(resolved: ResolvedConfig | None = None) -> str:
+    """Every config key with its value, where the value came from, its type / range and help text.
+
+    Without ``resolved`` the defaults are shown (for ``--show-config`` without a config).
+    """
+    resolved = resolved or resolve_config()
+    flat = resolved.config.to_dict()
     lines = []
-    for name, cls in [("", RecipeConfig), *_SECTIONS.items()]:
-        for f in dataclasses.fields(cls):
-            if cls is RecipeConfig and f.name in _SECTIONS:
-                continue
-            default = f.default if f.default is not dataclasses.MISSING else f.default_factory()  # type: ignore[misc]
-            lines.append(f"{(name + '.' if name else '')}{f.name} = {default!r}  # {f.metadata.get('help', '')}")
+    for key, f in field_keys().items():
+        section, _, name = key.rpartition(".")
+        value = flat[section][name] if section else flat[name]
+        lines.append(f"{key} = {json.dumps(value)}  # [{resolved.sources[key]}] ({_constraint(f)}) "
+                     f"{f.metadata.get('help', '')}")
     return "\n".join(lines)

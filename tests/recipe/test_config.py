@@ -39,9 +39,9 @@ def test_overrides_are_typed_and_nested() -> None:
 
 
 def test_unknown_keys_and_bad_values_are_errors(tmp_path: Path) -> None:
-    with pytest.raises(ValueError, match="unknown config keys in 'refine'"):
+    with pytest.raises(ValueError, match=r"--set refine.kk=3: refine.kk: unknown key \(did you mean 'refine.k'\?\)"):
         load_config(None, ["refine.kk=3"])
-    with pytest.raises(ValueError, match="expected int"):
+    with pytest.raises(ValueError, match="refine.k: expected an integer, got the string 'many'"):
         load_config(None, ["refine.k=many"])
     bad = tmp_path / "bad.yaml"
     bad.write_text("- a list\n")
