@@ -54,6 +54,33 @@ def unit_fraction(text: str) -> float:
     return value
 
 
+def bounded_int(minimum: int) -> Callable[[str], int]:
+    """argparse ``type`` for an integer >= ``minimum`` (a float, a boolean word or a smaller value is refused)."""
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected an integer >= {minimum}, got {text!r}") from None
+        if value < minimum:
+            raise argparse.ArgumentTypeError(f"must be >= {minimum}, got {text}")
+        return value
+
+    parse.__name__ = f"int>={minimum}"
+    return parse
+
+
+def positive_float(text: str) -> float:
+    """argparse ``type`` for a finite number > 0."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number > 0, got {text!r}") from None
+    if not (value > 0 and value != float("inf")):
+        raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {text}")
+    return value
+
+
 def missing_extra(exc: ImportError) -> str | None:
     """``pip install`` hint for an import error of an optional dependency (None for anything else)."""
     name = (exc.name or "").split(".")[0]

@@ -8,7 +8,7 @@ Examples:
         --sample-ids runs/navitrace/split.json --out runs/nt/pred     # NaviTrace: the held-out scenes only
 
 Writes ``predictions.jsonl`` (driving: token, trajectory, parse_failed; NaviTrace: sample_id, embodiment, trace), ``per_sample.jsonl``
-(text, generated tokens, latency, parse failure) and ``predict.json``.
+(text, generated tokens, latency, parse failure) and ``predict.json`` (its ``run_dir`` relative to ``--out``).
 """
 
 from __future__ import annotations
@@ -16,6 +16,9 @@ from __future__ import annotations
 import argparse
 import json
 from pathlib import Path
+from typing import Any
+
+from rbencore_nav.cli.contract import bounded_int
 
 HELP = "predict actions (with or without action forcing) for evaluation demonstrations"
 
@@ -26,18 +29,23 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", type=Path, required=True, help="output folder")
     p.add_argument("--mode", choices=["reason", "forced", "noreason"], default="reason",
                    help="reason: reasoning then action; forced: action forcing (default: %(default)s)")
-    p.add_argument("--max-new-tokens", type=int, default=None)
-    p.add_argument("--batch-size", type=int, default=16)
-    p.add_argument("--limit", type=int, default=0, help="predict only the first N demonstrations")
+    p.add_argument("--max-new-tokens", type=bounded_int(1), default=None,
+                   help="generation cap (default: the run's predict.max_new_tokens)")
+    p.add_argument("--batch-size", type=bounded_int(1), default=16, help="demos per generate call (default: 16)")
+    p.add_argument("--limit", type=bounded_int(0), default=0, help="predict only the first N demonstrations")
     p.add_argument("--sample-ids", default=None, metavar="IDS_OR_FILE",
                    help="navigation: predict only demonstrations of these samples (meta.sample_id): a split.json "
                         "(its test side; SPLIT.json:train for the other), a file with one id per line, or a,b,c")
 
 
 def run(args: argparse.Namespace) -> int:
+    from rbencore_nav.cli.outputs import check_inputs, check_run_dir
     from rbencore_nav.recipe.data import load_demos_jsonl
-    from rbencore_nav.recipe.predict import predict_run
 
+    check_inputs(demos=args.demos)
+    check_run_dir(args.out, "--out")
+    if not Path(args.run_dir).is_dir():
+        raise FileNotFoundError(f"--run-dir {args.run_dir}: no such run folder")
     demos = load_demos_jsonl(args.demos)
     if args.sample_ids:
         from rbencore_nav.datasets.navitrace.split import parse_id_list
@@ -48,7 +56,32 @@ def run(args: argparse.Namespace) -> int:
             raise ValueError(f"--sample-ids {args.sample_ids}: no demonstration of {args.demos} belongs to them")
     if args.limit:
         demos = demos[: args.limit]
-    summary = predict_run(args.run_dir, demos, args.out, mode=args.mode, max_new_tokens=args.max_new_tokens,
-                          batch_size=args.batch_size)
+    if not demos:
+        raise ValueError(f"--demos {args.demos}: no demonstrations to predict")
+    summary = _predict(args, demos)
     print(json.dumps(summary, indent=1, default=str))
     return 0
+
+
+def _predict(args: argparse.Namespace, demos: list) -> dict[str, Any]:
+    """``predict_run`` with a progress bar over the demonstrations: the same batches (greedy decoding, so the
+    outputs do not depend on how the calls are split), one bar update per generate call."""
+    from rbencore_nav.core.progress import progress_bar
+    from rbencore_nav.models.reasoner import Qwen3VLReasoner
+    from rbencore_nav.recipe.predict import predict_demos, write_predictions
+
+    reasoner = Qwen3VLReasoner.load(args.run_dir, trainable=False)
+    preds: list = []
+    with progress_bar(len(demos), desc=f"predict ({args.mode})", unit="demo") as bar:
+        for s in range(0, len(demos), args.batch_size):
+            chunk = demos[s:s + args.batch_size]
+            preds += predict_demos(reasoner, chunk, mode=args.mode, max_new_tokens=args.max_new_tokens,
+                                   batch_size=args.batch_size)
+            bar.update(len(chunk))
+    import os
+
+    # the run folder relative to the output folder (metadata that moves with the two)
+    run_dir = os.path.relpath(Path(args.run_dir).resolve(), Path(args.out).resolve())
+    meta = {"run_dir": run_dir, "mode": args.mode, "max_new_tokens": args.max_new_tokens,
+            "device": str(reasoner.device), "dtype": str(reasoner.dtype)}
+    return write_predictions(preds, demos, args.out, meta)

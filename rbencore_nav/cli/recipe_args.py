@@ -11,10 +11,12 @@ def add_recipe_arguments(p: argparse.ArgumentParser) -> None:
     """``--config``, ``--set``, ``--data-root`` and ``--show-config``."""
     p.add_argument("--config", type=Path, help="recipe YAML (configs/*.yaml); defaults apply when omitted")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.KEY=VALUE",
-                   help="override a config value, e.g. --set refine.k=8 (repeatable)")
+                   help="override a config value, e.g. --set refine.k=8 (repeatable; the value is read as YAML)")
     p.add_argument("--data-root", type=Path, default=Path("runs/data_cache"),
                    help="where generated/converted data and the tiny base model are cached (default: %(default)s)")
-    p.add_argument("--show-config", action="store_true", help="print every config field with its help and exit")
+    p.add_argument("--show-config", action="store_true",
+                   help="print every config value as resolved from the defaults, --config and --set, with its "
+                        "source, type / range and help, and exit")
 
 
 def load_recipe(args: argparse.Namespace, *, need_base: bool = True) -> tuple[Any, Any, Path | None]:
@@ -33,8 +35,9 @@ def load_recipe(args: argparse.Namespace, *, need_base: bool = True) -> tuple[An
     return cfg, data, base
 
 
-def show_config() -> int:
-    from rbencore_nav.recipe.config import describe_config
+def show_config(args: argparse.Namespace) -> int:
+    """Print the resolved config (``--config`` and ``--set`` applied) with each value's source."""
+    from rbencore_nav.recipe.config import describe_config, resolve_config
 
-    print(describe_config())
+    print(describe_config(resolve_config(args.config, args.overrides)))
     return 0

@@ -32,10 +32,18 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     if args.show_config:
-        return show_config()
+        return show_config(args)
     if args.warm_run is None or args.run_dir is None:
-        raise SystemExit("refine: --warm-run and --run-dir are required")
-    from rbencore_nav.recipe.stages import run_refine
+        raise SystemExit("--warm-run and --run-dir are required")
+    from rbencore_nav.cli.outputs import check_run_dir
+    from rbencore_nav.recipe.config import load_config
+    from rbencore_nav.recipe.stages import adapter_digest, run_refine
+
+    load_config(args.config, args.overrides)  # fail on a bad config before any data or model work
+    check_run_dir(args.run_dir)
+    if not Path(args.warm_run).is_dir():
+        raise FileNotFoundError(f"--warm-run {args.warm_run}: no such run folder (train --stage warmstart first)")
+    adapter_digest(args.warm_run)  # names the folder when it holds no trained adapter
 
     cfg, data, _ = load_recipe(args, need_base=False)
     out = run_refine(cfg, args.warm_run, args.run_dir, data, overwrite=args.overwrite)

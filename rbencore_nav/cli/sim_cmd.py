@@ -6,11 +6,18 @@ Examples:
 
 ContinuousAction at 10 Hz, pure-pursuit tracking, replanning every 0.5 s, all live episodes batched per tick.
 Writes ``closed_loop.json`` (one report per planner, with params, counts and the env block) and prints a table.
+Plans replaced by the constant-velocity fallback (unparseable or non-finite model output) are counted per planner
+(``counts.n_fallback``, the table's "fallback (CV)" column) and warned about on the console.
 """
 
 from __future__ import annotations
 
 import argparse
+import logging
+
+from rbencore_nav.cli.contract import bounded_int, positive_float
+
+log = logging.getLogger(__name__)
 
 HELP = "closed-loop evaluation in highway-env"
 
@@ -23,11 +30,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                    help="registered planner: expert | constant-velocity (repeatable; default expert)")
     p.add_argument("--run-dir", default=None, help="trained run folder: adds a model planner")
     p.add_argument("--action-forcing", action="store_true", help="model answers the action directly (no reasoning)")
-    p.add_argument("--episodes", type=int, default=20, help="episodes per planner (default 20)")
-    p.add_argument("--duration", type=float, default=30.0, help="episode length in seconds (default 30)")
-    p.add_argument("--seed", type=int, default=0, help="seed (default 0)")
+    p.add_argument("--episodes", type=bounded_int(1), default=20, help="episodes per planner (default 20)")
+    p.add_argument("--duration", type=positive_float, default=30.0, help="episode length in seconds (default 30)")
+    p.add_argument("--seed", type=bounded_int(0), default=0, help="seed (default 0)")
     p.add_argument("--env-id", default="highway-fast-v0", help="highway-env id")
-    p.add_argument("--strips", type=int, default=0, help="save frame strips of the first N episodes")
+    p.add_argument("--strips", type=bounded_int(0), default=0, help="save frame strips of the first N episodes")
     p.add_argument("--out", required=True, help="output folder")
 
 
@@ -50,7 +57,7 @@ def run(args: argparse.Namespace) -> int:
 
     from rbencore_nav.core.provenance import atomic_write_json, env_block
     from rbencore_nav.core.staging import check_output_dir
-    from rbencore_nav.sim.closed_loop import format_table, run_closed_loop
+    from rbencore_nav.sim.closed_loop import fallback_warnings, format_table, run_closed_loop
     from rbencore_nav.sim.planners import get_planner
 
     check_output_dir(args.out)
@@ -68,5 +75,7 @@ def run(args: argparse.Namespace) -> int:
     atomic_write_json(out / "closed_loop.json", {"config": config, "reports": [r.to_dict() for r in reports],
                                                  "env": env_block(config)})
     print(format_table(reports))
+    for line in fallback_warnings(reports):
+        log.warning("%s", line)
     print(f"results: {out / 'closed_loop.json'}")
     return 0

@@ -20,12 +20,14 @@ from pathlib import Path
 
 from rbencore_nav.cli.recipe_args import add_recipe_arguments, load_recipe, show_config
 
+STAGES = ("warmstart", "bootstrap", "all", "noreason")
 HELP = "train a stage: warmstart | bootstrap | all | noreason"
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     add_recipe_arguments(p)
-    p.add_argument("--stage", choices=["warmstart", "bootstrap", "all", "noreason"], default="warmstart")
+    p.add_argument("--stage", choices=STAGES, default=None,
+                   help=f"the stage to train (required): {' | '.join(STAGES)}")
     p.add_argument("--run-dir", type=Path, help="output run directory (adapter, stage.json, logs)")
     p.add_argument("--refined", type=Path, help="refined.jsonl from `rbencore-nav refine` (stage bootstrap)")
     p.add_argument("--overwrite", action="store_true",
@@ -35,9 +37,19 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     if args.show_config:
-        return show_config()
+        return show_config(args)
+    if args.stage is None:
+        raise SystemExit(f"--stage is required: one of {', '.join(STAGES)}")
     if args.run_dir is None:
-        raise SystemExit("train: --run-dir is required")
+        raise SystemExit("--run-dir is required")
+    if args.stage == "bootstrap" and args.refined is None:
+        raise SystemExit("--stage bootstrap needs --refined runs/<refine>/refined.jsonl")
+    from rbencore_nav.cli.outputs import check_inputs, check_run_dir
+    from rbencore_nav.recipe.config import load_config
+
+    load_config(args.config, args.overrides)  # fail on a bad config before any data or model work
+    check_run_dir(args.run_dir)
+    check_inputs(refined=args.refined)
     from rbencore_nav.recipe.stages import run_train_stage
 
     cfg, data, base = load_recipe(args)

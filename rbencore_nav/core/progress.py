@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 import os
 import sys
 from collections.abc import Iterable, Iterator
@@ -52,3 +53,65 @@ def progress(items: Iterable[T], *, total: int | None = None, desc: str = "") ->
     from tqdm.auto import tqdm
 
     yield from tqdm(items, total=total, desc=desc, leave=False, dynamic_ncols=True)
+
+
+class ConsoleHandler(logging.Handler):
+    """A logging handler for the console: writes to the current ``sys.stderr`` (so captured streams work) and,
+    while progress bars may be drawn, through ``tqdm.write`` so a log line never breaks a bar."""
+
+    def emit(self, record: logging.LogRecord) -> None:  # noqa: D102
+        try:
+            msg = self.format(record)
+            if progress_enabled():
+                from tqdm.auto import tqdm
+
+                tqdm.write(msg, file=sys.stderr)
+            else:
+                sys.stderr.write(msg + "\n")
+                sys.stderr.flush()
+        except Exception:  # noqa: BLE001 - logging must never raise
+            self.handleError(record)
+
+
+def quiet_transformers() -> None:
+    """Silence transformers' advisory warnings and "Loading weights" bars when it is already imported (the
+    environment variables of the CLI cover a later import)."""
+    mod = sys.modules.get("transformers")
+    if mod is None:
+        return
+    tl = mod.utils.logging
+    tl.set_verbosity_error()
+    tl.disable_progress_bar()
+
+
+def train_progress_callback(desc: str = "train") -> Any:
+    """A ``transformers.TrainerCallback`` drawing one bar over the optimizer steps (with ETA and the last loss) on
+    rank 0 when :func:`progress_enabled`; it does nothing otherwise. Use it instead of the Trainer's own
+    ``ProgressCallback`` (``disable_tqdm=True``), which also prints every log dict."""
+    from transformers import TrainerCallback
+
+    class _TrainProgress(TrainerCallback):
+        def __init__(self) -> None:
+            self.bar: Any = None
+            self.done = 0
+
+        def on_train_begin(self, args: Any, state: Any, control: Any, **kwargs: Any) -> None:
+            if state.is_world_process_zero:
+                self.bar = progress_bar(state.max_steps or None, desc=desc, unit="step")
+            self.done = 0
+
+        def on_step_end(self, args: Any, state: Any, control: Any, **kwargs: Any) -> None:
+            if self.bar is not None:
+                self.bar.update(state.global_step - self.done)
+                self.done = state.global_step
+
+        def on_log(self, args: Any, state: Any, control: Any, logs: Any = None, **kwargs: Any) -> None:
+            if self.bar is not None and logs and "loss" in logs:
+                self.bar.set_postfix_str(f"loss {float(logs['loss']):.4g}")
+
+        def on_train_end(self, args: Any, state: Any, control: Any, **kwargs: Any) -> None:
+            if self.bar is not None:
+                self.bar.close()
+                self.bar = None
+
+    return _TrainProgress()

@@ -25,7 +25,6 @@ forward does the slicing, so no submodule is called outside the wrapped model.
 from __future__ import annotations
 
 import logging
-import sys
 import time
 from collections.abc import Sequence as Seq
 from dataclasses import replace
@@ -35,6 +34,7 @@ from typing import Any
 import torch
 from transformers import PrinterCallback, Trainer, TrainerCallback
 
+from rbencore_nav.core.progress import train_progress_callback
 from rbencore_nav.core.provenance import atomic_write_json, env_block
 from rbencore_nav.encore.sequences import Sequence
 from rbencore_nav.models.records import TrainReport
@@ -218,10 +218,10 @@ class TrainingMixin:
             data_seed=seed, logging_strategy="steps", logging_steps=logging_steps, save_strategy="no",
             report_to="none", remove_unused_columns=False, dataloader_num_workers=0, label_names=["labels"],
             use_cpu=not on_cuda, bf16=on_cuda and self.dtype == torch.bfloat16,
-            disable_tqdm=not sys.stderr.isatty(), ddp_find_unused_parameters=False,
+            disable_tqdm=True, ddp_find_unused_parameters=False,  # the bar: train_progress_callback
             include_num_input_tokens_seen="non_padding")
         dataset = CompletionDataset(sequences, self.encode, self.row_length)
-        callbacks = [LogCallback(), *([budget] if budget else []), *callbacks]
+        callbacks = [LogCallback(), train_progress_callback(), *([budget] if budget else []), *callbacks]
         trainer = _CompletionTrainer(model=self.model, args=args, train_dataset=dataset, data_collator=self.collate,
                                      callbacks=callbacks, compute_loss_func=completion_loss,
                                      lengths=dataset.lengths() if group_by_length else None)

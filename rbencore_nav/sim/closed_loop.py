@@ -43,8 +43,8 @@ class EpisodeOutcome:
         episode: Index. crashed / offroad: outcome flags. survival_s: time until crash / off-road (or the
         duration). progress_m: distance travelled along the road. mean_speed: [m/s]. mean_abs_jerk: mean
         |d accel / dt| of the longitudinal speed [m/s^3]. n_plans, n_parse_failures: planner calls and
-        unparseable outputs (replaced by a constant-velocity plan). latency_s: mean planning latency per
-        plan. n_tokens: mean generated tokens per plan.
+        unparseable outputs. latency_s: mean planning latency per plan. n_tokens: mean generated tokens per
+        plan. n_fallback: plans replaced by a constant-velocity plan (unparseable or non-finite outputs).
     """
 
     episode: int
@@ -58,6 +58,7 @@ class EpisodeOutcome:
     n_parse_failures: int
     latency_s: float
     n_tokens: float
+    n_fallback: int = 0
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -95,7 +96,7 @@ class _Episode:
         self.time = 0.0
         self.done = False
         self.crashed = self.offroad = False
-        self.n_plans = self.n_fail = 0
+        self.n_plans = self.n_fail = self.n_fallback = 0
         self.latency: list[float] = []
         self.tokens: list[int] = []
         self.strip: list[np.ndarray] = []
@@ -125,7 +126,8 @@ class _Episode:
         self.tokens.append(int(out.n_tokens))
         traj = out.traj
         if out.parse_failed or not np.isfinite(traj).all():
-            self.n_fail += 1
+            self.n_fail += bool(out.parse_failed)
+            self.n_fallback += 1
             traj = constant_velocity_plan(obs.state.speed, obs.state.yaw)
         self.plan = np.vstack([obs.position, ego_to_world(traj, obs.position, obs.road_heading)])
         self.plan_speed0, self.plan_time = obs.state.speed, self.time
@@ -151,7 +153,7 @@ class _Episode:
         return EpisodeOutcome(self.index, self.crashed, self.offroad, self.time, self._s() - self.start_s,
                               float(np.mean(self.speeds)), float(np.mean(jerk)), self.n_plans, self.n_fail,
                               float(np.mean(self.latency)) if self.latency else 0.0,
-                              float(np.mean(self.tokens)) if self.tokens else 0.0)
+                              float(np.mean(self.tokens)) if self.tokens else 0.0, self.n_fallback)
 
 
 def _start_episodes(n_episodes: int, seed: int, env_id: str, cfg: Mapping[str, Any], render: bool,
@@ -234,6 +236,7 @@ def summarize(name: str, params: Mapping[str, Any], outcomes: Sequence[EpisodeOu
     n = len(outcomes)
     plans = sum(o.n_plans for o in outcomes)
     fails = sum(o.n_parse_failures for o in outcomes)
+    fallback = sum(o.n_fallback for o in outcomes)
 
     def mean(attr: str) -> float:
         return float(np.mean([getattr(o, attr) for o in outcomes])) if n else float("nan")
@@ -241,9 +244,11 @@ def summarize(name: str, params: Mapping[str, Any], outcomes: Sequence[EpisodeOu
     summary = {"crash_rate": mean("crashed"), "offroad_rate": mean("offroad"), "survival_s": mean("survival_s"),
                "progress_m": mean("progress_m"), "mean_speed": mean("mean_speed"),
                "mean_abs_jerk": mean("mean_abs_jerk"), "parse_failure_rate": fails / plans if plans else 0.0,
+               "fallback_rate": fallback / plans if plans else 0.0,
                "latency_s": mean("latency_s"), "n_tokens": mean("n_tokens"), "wall_s": wall_s}
     counts = {"n_episodes": n, "n_crashed": sum(o.crashed for o in outcomes),
-              "n_offroad": sum(o.offroad for o in outcomes), "n_plans": plans, "n_parse_failures": fails}
+              "n_offroad": sum(o.offroad for o in outcomes), "n_plans": plans, "n_parse_failures": fails,
+              "n_fallback": fallback}
     return ClosedLoopReport(name, dict(params), tuple(outcomes), summary, counts, env_block(dict(params)))
 
 
@@ -256,14 +261,27 @@ def format_table(reports: Sequence[ClosedLoopReport]) -> str:
 
     table = Table(title="closed loop (highway-env)")
     for col in ("planner", "episodes", "crash %", "off-road %", "survival s", "progress m", "speed m/s",
-                "|jerk| m/s3", "parse fail", "latency ms", "tokens"):
+                "|jerk| m/s3", "parse fail", "fallback (CV)", "latency ms", "tokens"):
         table.add_column(col, justify="right", no_wrap=True)
     for r in reports:
         s, c = r.summary, r.counts
         table.add_row(r.planner, str(c["n_episodes"]), f"{100 * s['crash_rate']:.1f}", f"{100 * s['offroad_rate']:.1f}",
                       f"{s['survival_s']:.1f}", f"{s['progress_m']:.1f}", f"{s['mean_speed']:.1f}",
                       f"{s['mean_abs_jerk']:.2f}", f"{c['n_parse_failures']}/{c['n_plans']}",
+                      f"{c.get('n_fallback', 0)}/{c['n_plans']}",
                       f"{1000 * s['latency_s']:.1f}", f"{s['n_tokens']:.0f}")
     buf = StringIO()
-    Console(file=buf, width=140, force_terminal=False).print(table)
+    Console(file=buf, width=180, force_terminal=False).print(table)
     return buf.getvalue()
+
+
+def fallback_warnings(reports: Sequence[ClosedLoopReport]) -> list[str]:
+    """One line per planner that had plans replaced by the constant-velocity fallback (empty when none had)."""
+    out = []
+    for r in reports:
+        c = r.counts
+        if c.get("n_fallback", 0):
+            out.append(f"planner {r.planner!r}: {c['n_fallback']} of {c['n_plans']} plans were replaced by the "
+                       f"constant-velocity fallback ({c['n_parse_failures']} unparseable, "
+                       f"{c['n_fallback'] - c['n_parse_failures']} non-finite); its row is partly constant velocity")
+    return out

@@ -80,8 +80,36 @@ def resolve_config(base: Mapping[str, Any], override: Mapping[str, Any] | None) 
     return cfg
 
 
+def _usable_runtime_dir(path: str | None) -> bool:
+    """True for a folder owned by this user with mode 0700 (what SDL requires of ``XDG_RUNTIME_DIR``)."""
+    if not path:
+        return False
+    try:
+        st = os.stat(path)
+    except OSError:
+        return False
+    return os.path.isdir(path) and st.st_uid == os.getuid() and (st.st_mode & 0o777) == 0o700
+
+
+def quiet_sdl() -> None:
+    """Keep pygame / SDL quiet before highway-env imports them: no audio device, no support prompt, and a private
+    ``XDG_RUNTIME_DIR`` (mode 0700) when the inherited one is missing or unusable (SDL otherwise prints
+    ``error: XDG_RUNTIME_DIR is invalid`` per window). The video driver is left alone (module docstring)."""
+    os.environ.setdefault("SDL_AUDIODRIVER", "dummy")
+    os.environ.setdefault("PYGAME_HIDE_SUPPORT_PROMPT", "1")
+    if not _usable_runtime_dir(os.environ.get("XDG_RUNTIME_DIR")):
+        import atexit
+        import shutil
+        import tempfile
+
+        private = tempfile.mkdtemp(prefix="rbencore-xdg-")  # mkdtemp makes it 0700
+        atexit.register(shutil.rmtree, private, True)
+        os.environ["XDG_RUNTIME_DIR"] = private
+
+
 def make_env(env_id: str, config: Mapping[str, Any], render: bool = True) -> Any:
     """A highway-env environment (unwrapped) with ``config`` applied."""
+    quiet_sdl()
     import gymnasium as gym
     import highway_env  # noqa: F401  (registers the environments)
 
