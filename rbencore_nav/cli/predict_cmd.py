@@ -84,4 +84,27 @@ def _predict(args: argparse.Namespace, demos: list) -> dict[str, Any]:
     run_dir = os.path.relpath(Path(args.run_dir).resolve(), Path(args.out).resolve())
     meta = {"run_dir": run_dir, "mode": args.mode, "max_new_tokens": args.max_new_tokens,
             "device": str(reasoner.device), "dtype": str(reasoner.dtype)}
-    return write_predictions(preds, demos, args.out, meta)
+    return _write_all_or_nothing(args.out, lambda folder: write_predictions(preds, demos, folder, meta))
+
+
+def _write_all_or_nothing(out: Path, write: Any) -> dict[str, Any]:
+    """Run ``write(folder)`` into a hidden temporary folder, then move its files into ``out`` together: a failed
+    write (e.g. a full disk) leaves no partial set of result files behind."""
+    import shutil
+    import tempfile
+
+    from rbencore_nav.core.staging import StagedOutputs
+
+    anc = Path(out)
+    while not anc.exists() and anc != anc.parent:
+        anc = anc.parent
+    tmp = Path(tempfile.mkdtemp(prefix=".rbencore-predict-", dir=anc))
+    try:
+        summary = write(tmp)
+        with StagedOutputs(out) as stage:
+            for f in sorted(tmp.iterdir()):
+                stage.write_text(f.name, f.read_text(encoding="utf-8"))
+            stage.commit()
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    return summary

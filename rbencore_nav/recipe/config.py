@@ -148,7 +148,7 @@ class ClosedLoopConfig:
     duration_s: float = _f(10.0, "closed-loop episode length (s)", gt=0.0)
 
 
-BASELINES = ("noreason", "all", "random")
+BASELINES = ("noreason", "all", "random", "all_noreason", "zeroshot")
 
 
 @dataclass(frozen=True)
@@ -164,7 +164,7 @@ class RecipeConfig:
     predict: PredictConfig = field(default_factory=PredictConfig)
     eval: EvalConfig = field(default_factory=EvalConfig)
     closed_loop: ClosedLoopConfig = field(default_factory=ClosedLoopConfig)
-    baselines: list = _f(list(BASELINES), "baselines trained on the same data and budget", items="str",
+    baselines: list = _f(["noreason", "all", "random"], "baselines trained on the same data and budget", items="str",
                          choices=BASELINES)
 
     def to_dict(self) -> dict[str, Any]:
