@@ -182,7 +182,7 @@ def run(args: argparse.Namespace) -> int:
     if args.out:
         _check_csv_names(inputs)
     config = _config(args, inputs)
-    logger.info("eval config: %s", json.dumps(config, sort_keys=True))
+    logger.debug("eval config: %s", json.dumps(config, sort_keys=True))
     reports = run_eval(**inputs, allow_pickle=args.allow_pickle, allow_missing=args.allow_missing,
                        split=args.split, sample_ids=parse_sample_ids(args.sample_ids))
     print(render_tables(reports))

@@ -1,0 +1,118 @@
+"""Fault tests of the recipe commands: ``kill -9`` of ``refine`` (the CLI, a real process) and resume, a full disk
+while ``predict`` writes its results."""
+
+from __future__ import annotations
+
+import dataclasses
+import errno
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from rbencore_nav.cli.main import main
+from rbencore_nav.recipe.stages import run_refine
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+def _env() -> dict[str, str]:
+    return {**os.environ, "OMP_NUM_THREADS": "1", "HF_HUB_OFFLINE": "1", "TQDM_DISABLE": "1",
+            "PYTHONPATH": os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")])}
+
+
+def _complete_lines(path: Path) -> int:
+    return path.read_bytes().count(b"\n") if path.is_file() else 0
+
+
+def test_refine_cli_killed_with_sigkill_resumes_to_the_same_bytes(tiny_recipe: dict, tiny_cfg, recipe_cli_args,
+                                                                   tmp_path: Path) -> None:
+    d = tiny_recipe
+    one_per_call = dataclasses.replace(tiny_cfg, refine=dataclasses.replace(tiny_cfg.refine, batch_size=1))
+    run_refine(one_per_call, d["warm_dir"], tmp_path / "full", d["data"])  # the uninterrupted reference
+    reference = (tmp_path / "full" / "refined.jsonl").read_bytes()
+    n_demos = len(d["data"].train)
+    assert reference.count(b"\n") == n_demos >= 3
+
+    run_dir = tmp_path / "killed"
+    cmd = [sys.executable, "-m", "rbencore_nav.cli.main", "refine", *recipe_cli_args(run_dir),
+           "--set", "refine.batch_size=1"]
+    shard = run_dir / "refined.rank0-of-1.jsonl"
+    proc = subprocess.Popen(cmd, env=_env(), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    deadline = time.monotonic() + 240
+    while _complete_lines(shard) < 1 and proc.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.005)
+    proc.send_signal(signal.SIGKILL)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == -signal.SIGKILL, err.decode()[-2000:]  # killed, not finished on its own
+    done = _complete_lines(shard)
+    assert 1 <= done < n_demos and not (run_dir / "refined.jsonl").exists()
+
+    res = subprocess.run(cmd, env=_env(), capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr[-3000:]
+    assert (run_dir / "refined.jsonl").read_bytes() == reference
+    assert json.loads(res.stdout)["n_demos"] == n_demos
+
+
+def _demos_file(data, path: Path) -> Path:
+    path.write_text("".join(json.dumps(demo.to_dict()) + "\n" for demo in data.val))
+    return path
+
+
+def test_predict_on_a_full_disk_leaves_no_partial_results(tiny_recipe: dict, tmp_path: Path, monkeypatch,
+                                                          capsys) -> None:
+    from rbencore_nav.recipe import predict as predict_mod
+
+    demos = _demos_file(tiny_recipe["data"], tmp_path / "val.jsonl")
+    out = tmp_path / "pred"
+    real_write = predict_mod.atomic_write_text
+    calls: list[str] = []
+
+    def write_then_full(path, text):  # the first file is written, the second finds the disk full
+        calls.append(Path(path).name)
+        if len(calls) == 2:
+            raise OSError(errno.ENOSPC, "No space left on device", str(path))
+        return real_write(path, text)
+
+    monkeypatch.setattr(predict_mod, "atomic_write_text", write_then_full)
+    capsys.readouterr()
+    rc = main(["predict", "--run-dir", str(tiny_recipe["warm_dir"]), "--demos", str(demos), "--out", str(out),
+               "--max-new-tokens", "8"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "No space left on device" in err and err.count("\n") == 1 and "Traceback" not in err
+    assert calls[:2] == ["predictions.jsonl", "per_sample.jsonl"]
+    assert not out.exists()  # neither the first file nor any staging folder is left
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["val.jsonl"]
+
+    monkeypatch.setattr(predict_mod, "atomic_write_text", real_write)
+    assert main(["predict", "--run-dir", str(tiny_recipe["warm_dir"]), "--demos", str(demos), "--out", str(out),
+                 "--max-new-tokens", "8"]) == 0
+    assert sorted(p.name for p in out.iterdir()) == ["per_sample.jsonl", "predict.json", "predictions.jsonl"]
+    meta = json.loads((out / "predict.json").read_text())
+    assert meta["run_dir"] == os.path.relpath(tiny_recipe["warm_dir"], out)  # relative to the output folder
+    assert (out / "predict.json").stat().st_mode & 0o777 == 0o666 & ~_umask()
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+@pytest.mark.skipif(os.geteuid() == 0, reason="root writes into read-only folders; the os.access case covers it")
+def test_read_only_run_dir_is_refused_before_any_work(tmp_path: Path, capsys) -> None:
+    ro = tmp_path / "ro"
+    ro.mkdir()
+    ro.chmod(0o555)
+    try:
+        rc = main(["train", "--stage", "warmstart", "--run-dir", str(ro / "run"), "--data-root", str(tmp_path / "c")])
+        err = capsys.readouterr().err
+    finally:
+        ro.chmod(0o755)
+    assert rc == 2 and str(ro) in err and "not writable" in err
+    assert list(ro.iterdir()) == [] and not (tmp_path / "c").exists()
