@@ -100,7 +100,11 @@ def _write_all_or_nothing(out: Path, write: Any) -> dict[str, Any]:
         anc = anc.parent
     tmp = Path(tempfile.mkdtemp(prefix=".rbencore-predict-", dir=anc))
     try:
-        summary = write(tmp)
+        try:
+            summary = write(tmp)
+        except OSError as exc:  # name the destination, not the hidden temporary file
+            name = Path(exc.filename).name if exc.filename else "results"
+            raise OSError(exc.errno, f"could not write {Path(out) / name}: {exc.strerror or exc}") from None
         with StagedOutputs(out) as stage:
             for f in sorted(tmp.iterdir()):
                 stage.write_text(f.name, f.read_text(encoding="utf-8"))

@@ -34,7 +34,14 @@ def test_refine_cli_killed_with_sigkill_resumes_to_the_same_bytes(tiny_recipe: d
                                                                    tmp_path: Path) -> None:
     d = tiny_recipe
     one_per_call = dataclasses.replace(tiny_cfg, refine=dataclasses.replace(tiny_cfg.refine, batch_size=1))
-    run_refine(one_per_call, d["warm_dir"], tmp_path / "full", d["data"])  # the uninterrupted reference
+    import torch
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # as the CLI processes (OMP_NUM_THREADS=1): the same float reductions
+    try:
+        run_refine(one_per_call, d["warm_dir"], tmp_path / "full", d["data"])  # the uninterrupted reference
+    finally:
+        torch.set_num_threads(threads)
     reference = (tmp_path / "full" / "refined.jsonl").read_bytes()
     n_demos = len(d["data"].train)
     assert reference.count(b"\n") == n_demos >= 3
@@ -84,7 +91,9 @@ def test_predict_on_a_full_disk_leaves_no_partial_results(tiny_recipe: dict, tmp
     rc = main(["predict", "--run-dir", str(tiny_recipe["warm_dir"]), "--demos", str(demos), "--out", str(out),
                "--max-new-tokens", "8"])
     err = capsys.readouterr().err
-    assert rc == 2 and "No space left on device" in err and err.count("\n") == 1 and "Traceback" not in err
+    last = err.strip().splitlines()[-1]
+    assert rc == 2 and "Traceback" not in err and err.count("error:") == 1
+    assert last == f"rbencore-nav predict: error: [Errno 28] could not write {out / 'per_sample.jsonl'}: No space left on device"
     assert calls[:2] == ["predictions.jsonl", "per_sample.jsonl"]
     assert not out.exists()  # neither the first file nor any staging folder is left
     assert sorted(p.name for p in tmp_path.iterdir()) == ["val.jsonl"]
