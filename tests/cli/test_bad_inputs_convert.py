@@ -70,7 +70,8 @@ def test_malformed_record_is_an_error(cli, tmp_path: Path, record: dict, field: 
     ann = _annotations(tmp_path, [record, _rec("good")])
     res = cli("convert", "nuscenes", "--annotations", ann, "--out", tmp_path / "o")
     assert res.rc == 2, res.err
-    assert res.err.startswith(f"rbencore-nav convert nuscenes: error: {ann}: ") and res.err.count("\n") == 1
+    *notes, last = res.err.splitlines()  # warnings may come first (e.g. no images); the error is one last line
+    assert last.startswith(f"rbencore-nav convert nuscenes: error: {ann}: ") and "error:" not in "".join(notes)
     assert f"field '{field}'" in res.err and message in res.err
     assert ("record 0" if field == "token" else "record 'bad'") in res.err
     assert not (tmp_path / "o" / "demos.jsonl").exists()

@@ -54,7 +54,8 @@ def test_malformed_record_fails_with_token_and_field(samples, tmp_path, capsys):
     rc = main(["convert", "nuscenes", "--annotations", str(path), "--out", str(tmp_path / "o")])
     assert rc == 2
     msg = capsys.readouterr().err  # errors go to stderr (exit-code contract)
-    assert msg.startswith("rbencore-nav convert nuscenes: error: ") and str(path) in msg
+    last = msg.splitlines()[-1]  # a warning (no images) may come first; the error is the last line
+    assert last.startswith("rbencore-nav convert nuscenes: error: ") and str(path) in last
     assert token in msg and "planning_target" in msg and "expected 6 points, got 1" in msg
 
 
