@@ -42,7 +42,8 @@ def progress_bar(total: int | None, desc: str = "", unit: str = "it") -> Any:
         return _NoBar()
     from tqdm.auto import tqdm
 
-    return tqdm(total=total, desc=desc, unit=unit, leave=False, dynamic_ncols=True)
+    # disable=False: progress_enabled() already honoured TQDM_DISABLE (tqdm would read it again as a default)
+    return tqdm(total=total, desc=desc, unit=unit, leave=False, dynamic_ncols=True, disable=False)
 
 
 def progress(items: Iterable[T], *, total: int | None = None, desc: str = "") -> Iterator[T]:
@@ -52,7 +53,7 @@ def progress(items: Iterable[T], *, total: int | None = None, desc: str = "") ->
         return
     from tqdm.auto import tqdm
 
-    yield from tqdm(items, total=total, desc=desc, leave=False, dynamic_ncols=True)
+    yield from tqdm(items, total=total, desc=desc, leave=False, dynamic_ncols=True, disable=False)
 
 
 class ConsoleHandler(logging.Handler):
