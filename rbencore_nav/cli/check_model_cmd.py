@@ -20,6 +20,8 @@ import argparse
 import json
 from pathlib import Path
 
+from rbencore_nav.cli.contract import positive_float
+
 HELP = "size the recipe's model on the meta device: LoRA modules, trainable/frozen parameters, memory per GPU"
 
 
@@ -37,7 +39,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="assumed text tokens of a prompt, besides the image (default: %(default)s)")
     p.add_argument("--completion-tokens", type=int, default=None,
                    help="trained tokens per row (default: refine.max_new_tokens)")
-    p.add_argument("--gpu-memory", type=float, default=80.0, metavar="GIB",
+    p.add_argument("--gpu-memory", type=positive_float, default=80.0, metavar="GIB",
                    help="memory of one GPU for the fit verdict (default: %(default)s GiB)")
     p.add_argument("--lora-experts", action="store_true",
                    help="MoE: also put LoRA on the fused expert tensors (peft target_parameters; not the recipe's)")

@@ -81,6 +81,17 @@ def positive_float(text: str) -> float:
     return value
 
 
+def nonneg_float(text: str) -> float:
+    """argparse ``type`` for a finite number >= 0."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number >= 0, got {text!r}") from None
+    if not (value >= 0 and value != float("inf")):
+        raise argparse.ArgumentTypeError(f"must be a finite number >= 0, got {text}")
+    return value
+
+
 def missing_extra(exc: ImportError) -> str | None:
     """``pip install`` hint for an import error of an optional dependency (None for anything else)."""
     name = (exc.name or "").split(".")[0]

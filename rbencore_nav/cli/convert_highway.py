@@ -12,17 +12,17 @@ from __future__ import annotations
 
 import argparse
 
-from rbencore_nav.cli.contract import unit_fraction
+from rbencore_nav.cli.contract import bounded_int, unit_fraction
 
 HELP = "record highway-env expert demonstrations (embedded driving data)"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", required=True, help="output folder")
-    parser.add_argument("--episodes", type=int, default=40, help="episodes to record (default 40)")
-    parser.add_argument("--steps", type=int, default=80, help="demonstrations per episode at 2 Hz (default 80)")
-    parser.add_argument("--seed", type=int, default=0, help="run seed (default 0)")
-    parser.add_argument("--workers", type=int, default=2, help="processes; output does not depend on it")
+    parser.add_argument("--episodes", type=bounded_int(1), default=40, help="episodes to record (default 40)")
+    parser.add_argument("--steps", type=bounded_int(1), default=80, help="demonstrations per episode at 2 Hz (default 80)")
+    parser.add_argument("--seed", type=bounded_int(0), default=0, help="run seed (default 0)")
+    parser.add_argument("--workers", type=bounded_int(1), default=2, help="processes; output does not depend on it")
     parser.add_argument("--env-id", default="highway-fast-v0", help="highway-env id (default highway-fast-v0)")
     parser.add_argument("--env-config", default=None, help="JSON object of env config overrides")
     parser.add_argument("--val-fraction", type=unit_fraction, default=0.2, help="fraction of episodes held out (default 0.2)")

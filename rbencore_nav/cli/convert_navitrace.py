@@ -28,7 +28,7 @@ import json
 import logging
 from typing import Any
 
-from rbencore_nav.cli.contract import unit_fraction
+from rbencore_nav.cli.contract import bounded_int, nonneg_float, positive_float, unit_fraction
 from rbencore_nav.datasets.navitrace.split import SCENE_KEYS
 
 HELP = "NaviTrace parquet + VQA reasoning primitives -> demos.jsonl, images/, report.json"
@@ -47,20 +47,20 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--base-url", help="openai: endpoint base URL, e.g. http://127.0.0.1:8000/v1")
     p.add_argument("--model", help="openai: model name")
     p.add_argument("--api-key-env", help="openai: environment variable holding the API key (none sent if unset)")
-    p.add_argument("--concurrency", type=int, default=4, help="openai: requests in flight (default: %(default)s)")
-    p.add_argument("--timeout", type=float, default=120.0, help="openai: per-request timeout in s")
-    p.add_argument("--retries", type=int, default=3, help="openai: retries per request (default: %(default)s)")
+    p.add_argument("--concurrency", type=bounded_int(1), default=4, help="openai: requests in flight (default: %(default)s)")
+    p.add_argument("--timeout", type=positive_float, default=120.0, help="openai: per-request timeout in s")
+    p.add_argument("--retries", type=bounded_int(0), default=3, help="openai: retries per request (default: %(default)s)")
     p.add_argument("--model-path", help="transformers: local model folder (never downloaded)")
-    p.add_argument("--max-new-tokens", type=int, default=2048, help="transformers/openai: answer token cap")
-    p.add_argument("--temperature", type=float, default=0.0, help="sampling temperature (0 = greedy)")
-    p.add_argument("--batch-size", type=int, default=8, help="VQA requests per backend call (default: %(default)s)")
+    p.add_argument("--max-new-tokens", type=bounded_int(1), default=2048, help="transformers/openai: answer token cap")
+    p.add_argument("--temperature", type=nonneg_float, default=0.0, help="sampling temperature (0 = greedy)")
+    p.add_argument("--batch-size", type=bounded_int(1), default=8, help="VQA requests per backend call (default: %(default)s)")
     p.add_argument("--cache", help="VQA answer cache folder (default: OUT/vqa_cache)")
-    p.add_argument("--limit", type=int, help="read only the first N samples")
+    p.add_argument("--limit", type=bounded_int(1), help="read only the first N samples")
     p.add_argument("--max-failed-frac", type=unit_fraction, default=0.0,
                    help="exit 1 when more than this fraction of keys failed (default: %(default)s)")
     p.add_argument("--holdout", type=open_fraction, default=None, metavar="F",
                    help="write split.json holding out a fraction F in (0, 1) of the scenes (paper: 0.2)")
-    p.add_argument("--holdout-seed", type=int, default=0, help="seed of the scene holdout (default: %(default)s)")
+    p.add_argument("--holdout-seed", type=bounded_int(0), default=0, help="seed of the scene holdout (default: %(default)s)")
     p.add_argument("--scene-key", choices=SCENE_KEYS, default="image",
                    help="scene identity: SHA-256 of the encoded image bytes, or of the decoded pixels "
                         "(default: %(default)s)")

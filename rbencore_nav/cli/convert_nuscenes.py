@@ -22,7 +22,7 @@ import argparse
 import json
 import sys
 
-from rbencore_nav.cli.contract import unit_fraction
+from rbencore_nav.cli.contract import bounded_int, unit_fraction
 
 HELP = "convert Agent-Driver nuScenes language annotations"
 
@@ -37,8 +37,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--version", default="v1.0-trainval", help="nuScenes version for --dataroot")
     parser.add_argument("--out", required=True, help="output folder")
     parser.add_argument("--skip-invalid", action="store_true", help="skip and count malformed records")
-    parser.add_argument("--limit", type=int, default=None, help="convert a seeded random subset of N records")
-    parser.add_argument("--seed", type=int, default=0, help="seed of the --limit subset (default: 0)")
+    parser.add_argument("--limit", type=bounded_int(1), default=None, help="convert a seeded random subset of N records")
+    parser.add_argument("--seed", type=bounded_int(0), default=0, help="seed of the --limit subset (default: 0)")
     parser.add_argument("--max-invalid-fraction", type=unit_fraction, default=0.05,
                         help="exit 1 when more than this fraction of records is skipped (default: 0.05)")
     parser.add_argument("--json", action="store_true", help="print the full report as JSON")

@@ -221,8 +221,18 @@ def test_set_is_checked_after_a_valid_file_and_wins(cli, tmp_path: Path, base_ya
     (["eval", "--max-invalid-frac", "-1"], ["--max-invalid-frac"]),
     (["eval", "--max-invalid-frac", "1.5"], ["--max-invalid-frac"]),
     (["check-model", "--config", "BASE", "--gpus", "0"], ["--gpus"]),
-], ids=lambda v: " ".join(v) if isinstance(v, list) and v and v[0] in ("train", "refine", "predict", "sim", "eval",
-                                                                       "check-model") else None)
+    (["check-model", "--config", "BASE", "--gpu-memory", "-8"], ["--gpu-memory"]),
+    (["convert", "highway", "--out", "OUT", "--episodes", "0"], ["--episodes"]),
+    (["convert", "highway", "--out", "OUT", "--workers", "0"], ["--workers"]),
+    (["convert", "highway", "--out", "OUT", "--steps", "1.5"], ["--steps"]),
+    (["convert", "nuscenes", "--annotations", "FILE", "--out", "OUT", "--limit", "0"], ["--limit"]),
+    (["convert", "nuscenes", "--annotations", "FILE", "--out", "OUT", "--seed", "-3"], ["--seed"]),
+    (["convert", "navitrace", "--out", "OUT", "--temperature", "-1"], ["--temperature"]),
+    (["convert", "navitrace", "--out", "OUT", "--timeout", "0"], ["--timeout"]),
+    (["convert", "navitrace", "--out", "OUT", "--batch-size", "0"], ["--batch-size"]),
+    (["convert", "navitrace", "--out", "OUT", "--retries", "-1"], ["--retries"]),
+], ids=lambda v: " ".join(v) if isinstance(v, list) and v and v[0] in (
+    "train", "refine", "predict", "sim", "eval", "check-model", "convert") else None)
 def test_bad_options_name_the_option(cli, tmp_path: Path, base_yaml: Path, args: list[str], names: list[str]
                                      ) -> None:
     (tmp_path / "FILE").write_text("{}\n")
