@@ -469,6 +469,13 @@ def _check_across(cfg: RecipeConfig, values: dict[str, tuple[Any, str]]) -> None
                 return values[k][1]
         return DEFAULT
 
+    from rbencore_nav.metrics.planning.conventions import PRESETS
+
+    planning = [p.name for p in PRESETS]
+    unknown = [name for name in cfg.eval.metrics if name not in planning]
+    if unknown:
+        raise ConfigError(f"{where('eval.metrics')}: eval.metrics: unknown planning presets {unknown}; valid: "
+                          f"{', '.join(planning)}")
     m = cfg.model
     if m.min_pixels > m.max_pixels:
         raise ConfigError(f"{where('model.min_pixels', 'model.max_pixels')}: model.min_pixels ({m.min_pixels}) "

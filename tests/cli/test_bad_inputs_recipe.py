@@ -59,6 +59,7 @@ YAML_CASES = [
     ("metrics-empty", "eval: {metrics: []}\n", "eval.metrics", 2),
     ("metrics-string", "eval: {metrics: uniad}\n", "eval.metrics", 2),
     ("metrics-numbers", "eval: {metrics: [1, 2]}\n", "eval.metrics", 2),
+    ("metrics-unknown-preset", "eval: {metrics: [uniad, l2_everywhere]}\n", "eval.metrics", 2),
     ("baselines-unknown", "baselines: [foo]\n", "baselines", 2),
     ("baselines-string", "baselines: noreason\n", "baselines", 2),
     ("seed-negative", "seed: -1\n", "seed", 2),

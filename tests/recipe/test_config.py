@@ -54,3 +54,68 @@ def test_unknown_keys_and_bad_values_are_errors(tmp_path: Path) -> None:
 def test_every_field_documented() -> None:
     lines = describe_config().splitlines()
     assert len(lines) > 30 and all("#" in line and not line.rstrip().endswith("#") for line in lines)
+
+
+def test_no_coercion_and_yaml12_exponents(tmp_path: Path) -> None:
+    from rbencore_nav.recipe.config import ConfigError
+
+    cfg = load_config(None, ["train.lr=1e-4", "train.epochs=3", "pretrain.lr=2.5E-3"])
+    assert cfg.train.lr == 1e-4 and isinstance(cfg.train.epochs, float) and cfg.train.epochs == 3.0
+    assert cfg.pretrain.lr == 2.5e-3
+    for override, problem in [("predict.action_forcing=ture", "expected true or false, got the string 'ture'"),
+                              ("refine.k=2.7", "expected an integer, got the number 2.7"),
+                              ("refine.k=true", "expected an integer, got the boolean true"),
+                              ("data.primitives=Plan", "expected a list, got the string 'Plan'"),
+                              ("train.lr='1e-4'", "expected a number, got the string '1e-4' (numbers are written without quotes)"),
+                              ("refine.k=0", "must be >= 1, got 0"),
+                              ("warmstart.d=1.01", "must be in [0.0, 1.0], got 1.01"),
+                              ("refine.temperature=0", "must be > 0.0, got 0.0")]:
+        with pytest.raises(ConfigError) as exc:
+            load_config(None, [override])
+        key = override.split("=")[0]
+        assert str(exc.value) == f"--set {override}: {key}: {problem}"
+
+
+def test_file_errors_name_file_line_and_key(tmp_path: Path) -> None:
+    from rbencore_nav.recipe.config import ConfigError
+
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text("name: x\nrefine:\n  k: 3\n  temperature: 0.7\n  k: 4\n")
+    with pytest.raises(ConfigError, match=rf"^{cfg}:5: refine.k: duplicate key \(first at line 3\)$"):
+        load_config(cfg)
+    cfg.write_text("name: x\nwarmstart:\n  d: 0.5\n  m: 2.0\n")
+    with pytest.raises(ConfigError, match=rf"^{cfg}:4: warmstart.m: expected an integer, got the number 2.0$"):
+        load_config(cfg)
+    cfg.write_text("refine: {k: 3\n")
+    with pytest.raises(ConfigError, match=rf"^{cfg}:2:1: YAML syntax error"):
+        load_config(cfg)
+
+
+def test_sources_follow_defaults_file_and_set(tmp_path: Path) -> None:
+    from rbencore_nav.recipe.config import resolve_config
+
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text("name: x\nrefine:\n  k: 3\n")
+    res = resolve_config(cfg, ["refine.k=5", "seed=2"])
+    assert (res.config.refine.k, res.config.seed, res.config.name) == (5, 2, "x")
+    assert res.sources["refine.k"] == "--set refine.k=5" and res.sources["seed"] == "--set seed=2"
+    assert res.sources["name"] == f"{cfg}:1" and res.sources["refine.temperature"] == "default"
+    text = describe_config(res)
+    assert 'name = "x"  # [' + f"{cfg}:1] (str) run name" in text.splitlines()
+
+
+def test_valid_configs_resolve_to_the_same_values_as_before() -> None:
+    """The strict loader changes no value of a shipped config (stage hashes stay valid)."""
+    import yaml
+
+    for path in sorted((REPO / "configs").glob("*.yaml")):
+        if path.name.startswith("accelerate"):
+            continue
+        raw = yaml.safe_load(path.read_text())
+        cfg = load_config(path).to_dict()
+        for section, values in raw.items():
+            if isinstance(values, dict):
+                for key, value in values.items():
+                    assert cfg[section][key] == value, (path.name, section, key)
+            else:
+                assert cfg[section] == values, (path.name, section)
