@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 from pathlib import Path
 from typing import Any
 
@@ -59,6 +60,10 @@ def run(args: argparse.Namespace) -> int:
     if not demos:
         raise ValueError(f"--demos {args.demos}: no demonstrations to predict")
     summary = _predict(args, demos)
+    if summary["n_parse_failed"]:
+        logging.getLogger(__name__).warning(
+            "predict: %d of %d outputs did not parse; they are written as fallbacks (parse_failed) and eval counts "
+            "them (n_fallback)", summary["n_parse_failed"], summary["n_samples"])
     print(json.dumps(summary, indent=1, default=str))
     return 0
 
