@@ -3,6 +3,7 @@
 Examples:
     rbencore-nav predict --run-dir runs/boot --demos runs/data_cache/data/highway/val.jsonl --out runs/boot/pred
     rbencore-nav predict --run-dir runs/boot --demos val.jsonl --out pred_forced --mode forced
+    rbencore-nav predict --mode zeroshot --base /models/Qwen3-VL-4B-Instruct --demos val.jsonl --out pred_zs
     rbencore-nav eval --metric uniad --metric stp3 --pred runs/boot/pred/predictions.jsonl --gt <eval bundle>
     rbencore-nav predict --run-dir runs/nt/bootstrap --demos runs/navitrace/demos.jsonl \\
         --sample-ids runs/navitrace/split.json --out runs/nt/pred     # NaviTrace: the held-out scenes only
@@ -25,11 +26,14 @@ HELP = "predict actions (with or without action forcing) for evaluation demonstr
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--run-dir", type=Path, required=True, help="trained run directory (contains adapter/)")
+    p.add_argument("--run-dir", type=Path, help="trained run directory (contains adapter/); not with zeroshot")
+    p.add_argument("--base", type=Path, help="zeroshot: the base checkpoint folder (answers without any adapter)")
     p.add_argument("--demos", type=Path, required=True, help="demonstrations JSONL to predict")
     p.add_argument("--out", type=Path, required=True, help="output folder")
-    p.add_argument("--mode", choices=["reason", "forced", "noreason"], default="reason",
-                   help="reason: reasoning then action; forced: action forcing (default: %(default)s)")
+    p.add_argument("--mode", choices=["reason", "forced", "noreason", "zeroshot"], default="reason",
+                   help="reason: reasoning then action; forced: action forcing; noreason: the no-reasoning "
+                        "format; zeroshot: the base checkpoint with a native chain-of-thought prompt "
+                        "(default: %(default)s)")
     p.add_argument("--max-new-tokens", type=bounded_int(1), default=None,
                    help="generation cap (default: the run's predict.max_new_tokens)")
     p.add_argument("--batch-size", type=bounded_int(1), default=16, help="demos per generate call (default: 16)")
@@ -43,10 +47,14 @@ def run(args: argparse.Namespace) -> int:
     from rbencore_nav.cli.outputs import check_inputs, check_run_dir
     from rbencore_nav.recipe.data import load_demos_jsonl
 
+    zeroshot = args.mode == "zeroshot"
+    if zeroshot != (args.base is not None) or zeroshot == (args.run_dir is not None):
+        raise SystemExit("give --run-dir (a trained run) or, with --mode zeroshot, --base (a checkpoint)")
     check_inputs(demos=args.demos)
     check_run_dir(args.out, "--out")
-    if not Path(args.run_dir).is_dir():
-        raise FileNotFoundError(f"--run-dir {args.run_dir}: no such run folder")
+    folder, flag = (args.base, "--base") if zeroshot else (args.run_dir, "--run-dir")
+    if not Path(folder).is_dir():
+        raise FileNotFoundError(f"{flag} {folder}: no such folder")
     demos = load_demos_jsonl(args.demos)
     if args.sample_ids:
         from rbencore_nav.datasets.navitrace.split import parse_id_list
@@ -59,7 +67,7 @@ def run(args: argparse.Namespace) -> int:
         demos = demos[: args.limit]
     if not demos:
         raise ValueError(f"--demos {args.demos}: no demonstrations to predict")
-    summary = _predict(args, demos)
+    summary = _predict_zero_shot(args, demos) if zeroshot else _predict(args, demos)
     if summary["n_parse_failed"]:
         logging.getLogger(__name__).warning(
             "predict: %d of %d outputs did not parse; they are written as fallbacks (parse_failed) and eval counts "
@@ -92,6 +100,14 @@ def _predict(args: argparse.Namespace, demos: list) -> dict[str, Any]:
     return _write_all_or_nothing(args.out, lambda folder: write_predictions(preds, demos, folder, meta))
 
 
+def _predict_zero_shot(args: argparse.Namespace, demos: list) -> dict[str, Any]:
+    """The zero-shot baseline (``recipe.predict.predict_zero_shot``), its files written all or nothing."""
+    from rbencore_nav.recipe.predict import predict_zero_shot
+
+    return _write_all_or_nothing(args.out, lambda folder: predict_zero_shot(
+        args.base, demos, folder, max_new_tokens=args.max_new_tokens, batch_size=args.batch_size))
+
+
 def _write_all_or_nothing(out: Path, write: Any) -> dict[str, Any]:
     """Run ``write(folder)`` into a hidden temporary folder, then move its files into ``out`` together: a failed
     write (e.g. a full disk) leaves no partial set of result files behind."""
@@ -107,9 +123,11 @@ def _write_all_or_nothing(out: Path, write: Any) -> dict[str, Any]:
     try:
         try:
             summary = write(tmp)
-        except OSError as exc:  # name the destination, not the hidden temporary file
-            name = Path(exc.filename).name if exc.filename else "results"
-            raise OSError(exc.errno, f"could not write {Path(out) / name}: {exc.strerror or exc}") from None
+        except OSError as exc:  # a write into the hidden folder: name the destination instead
+            if not exc.filename or Path(exc.filename).parent != tmp:
+                raise
+            raise OSError(exc.errno, f"could not write {Path(out) / Path(exc.filename).name}: "
+                                     f"{exc.strerror or exc}") from None
         with StagedOutputs(out) as stage:
             for f in sorted(tmp.iterdir()):
                 stage.write_text(f.name, f.read_text(encoding="utf-8"))

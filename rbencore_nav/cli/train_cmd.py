@@ -5,11 +5,15 @@ Examples:
     rbencore-nav train --stage bootstrap --config configs/tiny_highway.yaml --run-dir runs/boot \\
         --refined runs/refine/refined.jsonl
     rbencore-nav train --stage noreason --config configs/tiny_highway.yaml --run-dir runs/noreason
+    rbencore-nav train --stage all_noreason --config configs/tiny_highway.yaml --run-dir runs/all_noreason \
+        --parent runs/all               # the all-primitives run post-trained without reasoning
     torchrun --nproc_per_node=4 -m rbencore_nav.cli.main train --stage warmstart --config configs/nuscenes_av.yaml \\
         --run-dir runs/av_warm          # DDP through the HF Trainer; FSDP: configs/accelerate_fsdp.yaml
 
 Stages: warmstart (joint prior/posterior on reasoning dropout), bootstrap (fresh adapter on refined traces),
-all (baseline: every primitive), noreason (baseline). The ``random`` baseline is the warmstart run itself.
+all (baseline: every primitive), noreason (baseline), all_noreason (baseline: the ``all`` run continued on
+reasoning-free sequences, evaluated with action forcing). The ``random`` baseline is the warmstart run itself; the
+zero-shot baseline needs no training (``rbencore-nav predict --mode zeroshot``).
 """
 
 from __future__ import annotations
@@ -20,8 +24,8 @@ from pathlib import Path
 
 from rbencore_nav.cli.recipe_args import add_recipe_arguments, load_recipe, show_config
 
-STAGES = ("warmstart", "bootstrap", "all", "noreason")
-HELP = "train a stage: warmstart | bootstrap | all | noreason"
+STAGES = ("warmstart", "bootstrap", "all", "noreason", "all_noreason")
+HELP = "train a stage: warmstart | bootstrap | all | noreason | all_noreason"
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -30,6 +34,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help=f"the stage to train (required): {' | '.join(STAGES)}")
     p.add_argument("--run-dir", type=Path, help="output run directory (adapter, stage.json, logs)")
     p.add_argument("--refined", type=Path, help="refined.jsonl from `rbencore-nav refine` (stage bootstrap)")
+    p.add_argument("--parent", type=Path, help="run directory of the stage this one continues (all_noreason: the "
+                   "all run)")
     p.add_argument("--overwrite", action="store_true",
                    help="replace a finished stage in --run-dir that was made with another config or other inputs "
                         "(default: refuse; the same config and inputs skip the stage)")
@@ -50,11 +56,14 @@ def run(args: argparse.Namespace) -> int:
     load_config(args.config, args.overrides)  # fail on a bad config before any data or model work
     check_run_dir(args.run_dir)
     check_inputs(refined=args.refined)
+    if args.parent is not None and not (Path(args.parent) / "adapter").is_dir():
+        raise FileNotFoundError(f"--parent {args.parent}: no adapter/ (train that stage first)")
     from rbencore_nav.recipe.stages import run_train_stage
 
     cfg, data, base = load_recipe(args)
     rec = run_train_stage(cfg, args.stage, args.run_dir, data, base,
-                          refined=str(args.refined) if args.refined else None, overwrite=args.overwrite)
+                          refined=str(args.refined) if args.refined else None, parent=args.parent,
+                          overwrite=args.overwrite)
     tr = rec["train"]
     print(json.dumps({"stage": rec["stage"], "run_dir": str(args.run_dir), "reused": rec["reused"],
                       "n_sequences": rec["n_sequences"],

@@ -164,8 +164,11 @@ class RecipeConfig:
     predict: PredictConfig = field(default_factory=PredictConfig)
     eval: EvalConfig = field(default_factory=EvalConfig)
     closed_loop: ClosedLoopConfig = field(default_factory=ClosedLoopConfig)
-    baselines: list = _f(["noreason", "all", "random"], "baselines trained on the same data and budget", items="str",
-                         choices=BASELINES)
+    baselines: list = _f(["noreason", "all", "random", "all_noreason", "zeroshot"],
+                         "baselines: noreason, all, random (the warm start), all_noreason (the all run post-trained "
+                         "without reasoning, predicted with action forcing), zeroshot (the base checkpoint, native "
+                         "chain-of-thought prompt); trained ones share the data and train.max_steps",
+                         items="str", choices=BASELINES)
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
