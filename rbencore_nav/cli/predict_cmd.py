@@ -9,14 +9,18 @@ Examples:
         --sample-ids runs/navitrace/split.json --out runs/nt/pred     # NaviTrace: the held-out scenes only
 
 Writes ``predictions.jsonl`` (driving: token, trajectory, parse_failed; NaviTrace: sample_id, embodiment, trace), ``per_sample.jsonl``
-(text, generated tokens, latency, parse failure) and ``predict.json``.
+(text, generated tokens, latency, parse failure) and ``predict.json`` (its ``run_dir`` relative to ``--out``).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import logging
 from pathlib import Path
+from typing import Any
+
+from rbencore_nav.cli.contract import bounded_int
 
 HELP = "predict actions (with or without action forcing) for evaluation demonstrations"
 
@@ -30,20 +34,27 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="reason: reasoning then action; forced: action forcing; noreason: the no-reasoning "
                         "format; zeroshot: the base checkpoint with a native chain-of-thought prompt "
                         "(default: %(default)s)")
-    p.add_argument("--max-new-tokens", type=int, default=None)
-    p.add_argument("--batch-size", type=int, default=16)
-    p.add_argument("--limit", type=int, default=0, help="predict only the first N demonstrations")
+    p.add_argument("--max-new-tokens", type=bounded_int(1), default=None,
+                   help="generation cap (default: the run's predict.max_new_tokens)")
+    p.add_argument("--batch-size", type=bounded_int(1), default=16, help="demos per generate call (default: 16)")
+    p.add_argument("--limit", type=bounded_int(0), default=0, help="predict only the first N demonstrations")
     p.add_argument("--sample-ids", default=None, metavar="IDS_OR_FILE",
                    help="navigation: predict only demonstrations of these samples (meta.sample_id): a split.json "
                         "(its test side; SPLIT.json:train for the other), a file with one id per line, or a,b,c")
 
 
 def run(args: argparse.Namespace) -> int:
+    from rbencore_nav.cli.outputs import check_inputs, check_run_dir
     from rbencore_nav.recipe.data import load_demos_jsonl
-    from rbencore_nav.recipe.predict import predict_run, predict_zero_shot
 
-    if (args.mode == "zeroshot") != (args.base is not None) or (args.mode == "zeroshot") == (args.run_dir is not None):
-        raise SystemExit("predict: give --run-dir (a trained run) or, with --mode zeroshot, --base (a checkpoint)")
+    zeroshot = args.mode == "zeroshot"
+    if zeroshot != (args.base is not None) or zeroshot == (args.run_dir is not None):
+        raise SystemExit("give --run-dir (a trained run) or, with --mode zeroshot, --base (a checkpoint)")
+    check_inputs(demos=args.demos)
+    check_run_dir(args.out, "--out")
+    folder, flag = (args.base, "--base") if zeroshot else (args.run_dir, "--run-dir")
+    if not Path(folder).is_dir():
+        raise FileNotFoundError(f"{flag} {folder}: no such folder")
     demos = load_demos_jsonl(args.demos)
     if args.sample_ids:
         from rbencore_nav.datasets.navitrace.split import parse_id_list
@@ -54,11 +65,73 @@ def run(args: argparse.Namespace) -> int:
             raise ValueError(f"--sample-ids {args.sample_ids}: no demonstration of {args.demos} belongs to them")
     if args.limit:
         demos = demos[: args.limit]
-    if args.mode == "zeroshot":
-        summary = predict_zero_shot(args.base, demos, args.out, max_new_tokens=args.max_new_tokens,
-                                    batch_size=args.batch_size)
-    else:
-        summary = predict_run(args.run_dir, demos, args.out, mode=args.mode, max_new_tokens=args.max_new_tokens,
-                              batch_size=args.batch_size)
+    if not demos:
+        raise ValueError(f"--demos {args.demos}: no demonstrations to predict")
+    summary = _predict_zero_shot(args, demos) if zeroshot else _predict(args, demos)
+    if summary["n_parse_failed"]:
+        logging.getLogger(__name__).warning(
+            "predict: %d of %d outputs did not parse; they are written as fallbacks (parse_failed) and eval counts "
+            "them (n_fallback)", summary["n_parse_failed"], summary["n_samples"])
     print(json.dumps(summary, indent=1, default=str))
     return 0
+
+
+def _predict(args: argparse.Namespace, demos: list) -> dict[str, Any]:
+    """``predict_run`` with a progress bar over the demonstrations: the same batches (greedy decoding, so the
+    outputs do not depend on how the calls are split), one bar update per generate call."""
+    from rbencore_nav.core.progress import progress_bar
+    from rbencore_nav.models.reasoner import Qwen3VLReasoner
+    from rbencore_nav.recipe.predict import predict_demos, write_predictions
+
+    reasoner = Qwen3VLReasoner.load(args.run_dir, trainable=False)
+    preds: list = []
+    with progress_bar(len(demos), desc=f"predict ({args.mode})", unit="demo") as bar:
+        for s in range(0, len(demos), args.batch_size):
+            chunk = demos[s:s + args.batch_size]
+            preds += predict_demos(reasoner, chunk, mode=args.mode, max_new_tokens=args.max_new_tokens,
+                                   batch_size=args.batch_size)
+            bar.update(len(chunk))
+    import os
+
+    # the run folder relative to the output folder (metadata that moves with the two)
+    run_dir = os.path.relpath(Path(args.run_dir).resolve(), Path(args.out).resolve())
+    meta = {"run_dir": run_dir, "mode": args.mode, "max_new_tokens": args.max_new_tokens,
+            "device": str(reasoner.device), "dtype": str(reasoner.dtype)}
+    return _write_all_or_nothing(args.out, lambda folder: write_predictions(preds, demos, folder, meta))
+
+
+def _predict_zero_shot(args: argparse.Namespace, demos: list) -> dict[str, Any]:
+    """The zero-shot baseline (``recipe.predict.predict_zero_shot``), its files written all or nothing."""
+    from rbencore_nav.recipe.predict import predict_zero_shot
+
+    return _write_all_or_nothing(args.out, lambda folder: predict_zero_shot(
+        args.base, demos, folder, max_new_tokens=args.max_new_tokens, batch_size=args.batch_size))
+
+
+def _write_all_or_nothing(out: Path, write: Any) -> dict[str, Any]:
+    """Run ``write(folder)`` into a hidden temporary folder, then move its files into ``out`` together: a failed
+    write (e.g. a full disk) leaves no partial set of result files behind."""
+    import shutil
+    import tempfile
+
+    from rbencore_nav.core.staging import StagedOutputs
+
+    anc = Path(out)
+    while not anc.exists() and anc != anc.parent:
+        anc = anc.parent
+    tmp = Path(tempfile.mkdtemp(prefix=".rbencore-predict-", dir=anc))
+    try:
+        try:
+            summary = write(tmp)
+        except OSError as exc:  # a write into the hidden folder: name the destination instead
+            if not exc.filename or Path(exc.filename).parent != tmp:
+                raise
+            raise OSError(exc.errno, f"could not write {Path(out) / Path(exc.filename).name}: "
+                                     f"{exc.strerror or exc}") from None
+        with StagedOutputs(out) as stage:
+            for f in sorted(tmp.iterdir()):
+                stage.write_text(f.name, f.read_text(encoding="utf-8"))
+            stage.commit()
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    return summary
