@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import logging
 import shutil
-import sys
 import time
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
@@ -26,6 +25,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from rbencore_nav.core.progress import train_progress_callback
 from rbencore_nav.models.loading import load_base
 from rbencore_nav.models.training import LogCallback
 
@@ -129,8 +129,8 @@ def pretrain_checkpoint(base_dir: str | Path, out_dir: str | Path, texts: Sequen
         lr_scheduler_type="linear", warmup_steps=warmup_steps, weight_decay=0.0, seed=seed, data_seed=seed,
         logging_strategy="steps", logging_steps=max(1, steps // 10), save_strategy="no", report_to="none",
         remove_unused_columns=False, dataloader_num_workers=0, use_cpu=not on_cuda,
-        bf16=on_cuda and model.dtype == torch.bfloat16, disable_tqdm=not sys.stderr.isatty())
-    trainer = Trainer(model=model, args=args, train_dataset=_Blocks(blocks), callbacks=[LogCallback()])
+        bf16=on_cuda and model.dtype == torch.bfloat16, disable_tqdm=True)  # the bar: train_progress_callback
+    trainer = Trainer(model=model, args=args, train_dataset=_Blocks(blocks), callbacks=[LogCallback(), train_progress_callback()])
     trainer.remove_callback(PrinterCallback)
     t0 = time.perf_counter()
     result = trainer.train()

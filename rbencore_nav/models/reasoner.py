@@ -303,9 +303,15 @@ class Qwen3VLReasoner(TrainingMixin):
             changes["image_root"] = str(image_root)
         reasoner = cls(pm, processor, replace(cfg, **changes))
         if not trainable:
-            pm.merge_adapter()
-            reasoner._merged = True
+            reasoner.merge_for_inference()
         return reasoner
+
+    def merge_for_inference(self) -> None:
+        """Merge the LoRA weights into the base (peft ``merge_adapter``): the same function, faster to sample and
+        score; the reasoner can no longer train or be saved."""
+        if not self._merged:
+            self.model.merge_adapter()
+            self._merged = True
 
     @property
     def merged(self) -> bool:

@@ -160,6 +160,7 @@ def predict_zero_shot(base: str | Path, demos: Sequence[Demonstration], out_dir:
     # a fresh LoRA adapter is the identity (LoRA B = 0): the answers are the base checkpoint's own
     reasoner = Qwen3VLReasoner.create(base, primitive_types=tuple(types or primitive_set(domain)), domain=domain,
                                       max_new_tokens=max_new_tokens or 256, **pixels)
+    reasoner.merge_for_inference()
     preds = predict_demos(reasoner, demos, mode="zeroshot", max_new_tokens=max_new_tokens, batch_size=batch_size)
     meta = {"base": str(base), "mode": "zeroshot", "max_new_tokens": max_new_tokens,
             "device": str(reasoner.device), "dtype": str(reasoner.dtype)}

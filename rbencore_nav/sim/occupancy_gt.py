@@ -1,4 +1,4 @@
-"""Planning-metric occupancy from simulated vehicles' future boxes (via ``metrics.occupancy``)."""
+"""Planning-metric occupancy from simulated vehicles' future boxes (via ``metrics.planning.occupancy``)."""
 
 from __future__ import annotations
 

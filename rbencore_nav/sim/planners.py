@@ -190,7 +190,7 @@ class ExpertPlanner(Planner):
         return road, ego
 
 class ModelPlanner(Planner):
-    """Wraps ``predict_fn(demos) -> list[PlanOutput]`` (e.g. ``engine.predict.make_predict_fn(run_dir, forced)``).
+    """Wraps ``predict_fn(demos) -> list[PlanOutput]`` (e.g. ``recipe.predict.make_predict_fn(run_dir, forced)``).
 
     Each observation becomes a :class:`Demonstration` through :meth:`PlannerObservation.to_demonstration`,
     i.e. the same context builder as the recorded demonstrations.

@@ -133,7 +133,7 @@ def _frames() -> list[list[dict]]:
 def _hand_cells(k: int, with_pedestrian: bool) -> set[tuple[int, int]]:
     """Occupied (row, col) cells of frame k, by hand from the grid convention.
 
-    Grid (UniAD occflow / ``planning-metrics`` §1-2): x, y in [-50, 50) m, 0.5 m cells, 200 x 200, first cell
+    Grid (UniAD occflow; docs/metrics.md): x, y in [-50, 50) m, 0.5 m cells, 200 x 200, first cell
     centre -49.75 m, ``[row = y index, col = x index]``. A corner c becomes the integer vertex
     round((c + 50) / 0.5) (round half to even); the polygon on those vertices is filled including its boundary,
     clipped to the grid.

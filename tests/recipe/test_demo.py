@@ -38,8 +38,9 @@ def test_demo_runs_every_stage_and_writes_the_summary(tmp_path: Path, capsys: py
         assert uniad["counts"]["n_samples"] == 2 and set(uniad["summary"]["l2"]) == {"1s", "2s", "3s", "avg"}
         assert uniad["counts"]["n_fallback"] == m["n_parse_failed"]  # every parse failure is counted as a fallback
         assert m["eval"]["parsed"]["counts"]["n_valid"] == 2 - m["n_parse_failed"]
-    cv = s["methods"]["Constant velocity"]["eval"]["uniad"]["summary"]["l2"]["avg"]
-    assert cv == pytest.approx(_cv_l2(out), abs=1e-9)  # the table's CV row = an independent numpy L2
+    cv = s["methods"]["Constant velocity"]["eval"]["uniad"]["summary"]
+    assert cv["l2_float64"]["avg"] == pytest.approx(_cv_l2(out), abs=1e-9)  # = an independent numpy L2
+    assert cv["l2"]["avg"] == pytest.approx(_cv_l2(out), rel=2e-6)  # the table: the reference's float32 state
     assert set(s["closed_loop"]) == {"Expert", "Constant velocity", "R&B-EnCoRe"}
     assert {"warmstart", "refine", "bootstrap", "baseline noreason", "baseline all",
             "baseline all_noreason"} <= set(s["timings_s"])
@@ -66,7 +67,7 @@ def _cv_l2(out: Path) -> float:
     distance at 1 s, 2 s and 3 s (steps 2, 4, 6), averaged over the three."""
     import numpy as np
 
-    rows = [json.loads(x) for x in (out / "predict" / "constant_velocity" / "predictions.jsonl").read_text().split()
+    rows = [json.loads(x) for x in (out / "predict" / "constant_velocity" / "predictions.jsonl").read_text().splitlines()
             if x]
     gt = np.load(out / "data" / "highway" / "eval_bundle" / "planning_gt.npz")
     tok = [str(t) for t in gt["tokens"]]

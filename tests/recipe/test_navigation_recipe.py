@@ -107,7 +107,8 @@ def nav_cfg() -> RecipeConfig:
     return load_config(CONFIG, OVERRIDES)
 
 
-def test_recipe_end_to_end(nav_root: Path, nav_cfg: RecipeConfig) -> None:
+def test_recipe_end_to_end(nav_root: Path, nav_cfg: RecipeConfig, monkeypatch: pytest.MonkeyPatch) -> None:
+    from rbencore_nav.models import sampling
     from rbencore_nav.recipe.base import resolve_base
     from rbencore_nav.recipe.predict import predict_run
     from rbencore_nav.recipe.stages import run_refine, run_train_stage
@@ -119,7 +120,17 @@ def test_recipe_end_to_end(nav_root: Path, nav_cfg: RecipeConfig) -> None:
     assert warm["train"]["steps"] == 3 and sum(warm["sequence_kinds"].values()) == 4 * 8
     assert set(warm["sequence_kinds"]) <= {"prior", "posterior"}
 
+    received: list[float] = []  # the temperature each sampling step divides the logits by (not the echoed config)
+    step = sampling._gumbel_step
+
+    def spy(logits, temperature, *args, **kwargs):
+        received.append(temperature)
+        return step(logits, temperature, *args, **kwargs)
+
+    monkeypatch.setattr(sampling, "_gumbel_step", spy)
     out = run_refine(nav_cfg, nav_root / "warm", nav_root / "refine", data)
+    monkeypatch.undo()
+    assert received and set(received) == {0.7}
     rows = [json.loads(x) for x in (nav_root / "refine" / "refined.jsonl").read_text().splitlines()]
     assert [r["demo_id"] for r in rows] == [d.id for d in data.train]
     assert all(len(r["candidates"]) == 2 and abs(sum(r["weights"]) - 1) < 1e-9 for r in rows)
