@@ -70,26 +70,26 @@ def bounded_int(minimum: int) -> Callable[[str], int]:
     return parse
 
 
-def positive_float(text: str) -> float:
-    """argparse ``type`` for a finite number > 0."""
+def _float_above(text: str, minimum: float, inclusive: bool) -> float:
+    """``text`` as a finite float > ``minimum`` (>= when ``inclusive``), else ``ArgumentTypeError``."""
+    bar = f"{'>=' if inclusive else '>'} {minimum:g}"
     try:
         value = float(text)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number > 0, got {text!r}") from None
-    if not (value > 0 and value != float("inf")):
-        raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {text}")
+        raise argparse.ArgumentTypeError(f"expected a number {bar}, got {text!r}") from None
+    if not ((value >= minimum if inclusive else value > minimum) and value != float("inf")):
+        raise argparse.ArgumentTypeError(f"must be a finite number {bar}, got {text}")
     return value
+
+
+def positive_float(text: str) -> float:
+    """argparse ``type`` for a finite number > 0."""
+    return _float_above(text, 0.0, inclusive=False)
 
 
 def nonneg_float(text: str) -> float:
     """argparse ``type`` for a finite number >= 0."""
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number >= 0, got {text!r}") from None
-    if not (value >= 0 and value != float("inf")):
-        raise argparse.ArgumentTypeError(f"must be a finite number >= 0, got {text}")
-    return value
+    return _float_above(text, 0.0, inclusive=True)
 
 
 def missing_extra(exc: ImportError) -> str | None:

@@ -66,7 +66,17 @@ class LogCallback(TrainerCallback):
 
     def on_log(self, args, state, control, logs=None, **kwargs):  # noqa: D102
         if logs and state.is_world_process_zero:
-            logger.info("step %d/%d: %s", state.global_step, state.max_steps, logs)
+            logger.info("step %d/%d: %s", state.global_step, state.max_steps, format_logs(logs))
+
+
+def format_logs(logs: dict[str, Any]) -> str:
+    """One readable line of a Trainer log dict: ``loss 0.8841, grad_norm 0.849, learning_rate 1.59e-03``."""
+    def fmt(v: Any) -> str:
+        if isinstance(v, float):
+            return f"{v:.3e}" if v != 0 and abs(v) < 1e-2 else f"{v:.4g}"
+        return str(v)
+
+    return ", ".join(f"{k} {fmt(v)}" for k, v in logs.items())
 
 
 class CompletionDataset(torch.utils.data.Dataset):
