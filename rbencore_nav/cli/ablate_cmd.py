@@ -1,18 +1,22 @@
-"""Ablate the number of posterior samples K or the dropout rate d (paper Fig. 12, App. D).
+"""Ablation studies (paper Figs. 4, 9-12): sweep one config field over values x refinement seeds, resumably.
 
 Examples:
-    rbencore-nav ablate --config configs/tiny_driving.yaml --param refine.k --values 2,4,8,16 --out runs/abl_k
-    rbencore-nav ablate --config configs/nuscenes_av.yaml --param refine.k --values 8,12,16,32 --seeds 0,1 \\
+    rbencore-nav ablate --config configs/tiny_driving.yaml --param refine.k --values 1,2,4,8 --out runs/abl_k
+    rbencore-nav ablate --config configs/nuscenes_av.yaml --param refine.k --values 4,8,12,16,32 --seeds 0,1,2 \\
         --out runs/abl_k
+    rbencore-nav ablate --config configs/nuscenes_av.yaml --param refine.seed --values 0-31 --out runs/abl_seeds
     rbencore-nav ablate --config configs/tiny_driving.yaml --param warmstart.d --values 0.1,0.3,0.5,0.7,0.9 \\
         --out runs/abl_d
-    rbencore-nav fit-scaling runs/abl_k/ablation.csv --k-col k --y-col uniad_col_avg --plot fit.png
+    rbencore-nav plot study runs/abl_k                      # redraw the figures
+    rbencore-nav fit-scaling runs/abl_k/ablation.csv --metric uniad.collision.avg
 
-Per (value, seed): [warmstart] -> refine -> bootstrap -> predict on val -> UniAD / ST-P3 open-loop evaluation.
-For ``refine.k`` one warmstart per seed is shared by every K. Seeds change training and sampling only; the
-data are those of the config's seed. Re-running the same command resumes (finished stages are skipped).
-Writes ``ablation.csv``, ``ablation.json`` and plots into ``--out``; prints a table and, for K, the fit
-``y = (a/K)^b + c``.
+Each (value, seed) is a cell folder under ``--out/cells``: refine -> bootstrap -> predict on val -> evaluation
+with the config's presets (``eval.metrics``). Seeds are refinement seeds: one warm start (trained with the
+config's seed) is shared unless the swept field changes it (``warmstart.*``, ``train.*``, ...: one per value).
+Re-running the same command reuses finished cells; a changed value or config re-runs only the affected steps.
+One progress line per cell (``-v`` shows the INFO lines; a bar with ETA on a terminal). Writes
+``ablation.csv`` (tidy), ``ablation.json`` and the figures. For ``refine.k`` the law ``y = (a/K)^b + c`` is fitted
+(``--fit-metric``); a refused or degenerate fit exits 1 (every file is still written).
 """
 
 from __future__ import annotations
@@ -22,16 +26,24 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from rbencore_nav.cli.contract import EXIT_OK, EXIT_THRESHOLD
 from rbencore_nav.cli.recipe_args import show_config
 
-HELP = "ablate refine.k (K-scaling fit) or warmstart.d: train, predict and evaluate per value"
+HELP = "sweep a config field (refine.k, warmstart.d, refine.seed, ...) over values x seeds; resumable"
 
 
 def _csv_list(text: str) -> list[str]:
     items = [t.strip() for t in text.split(",") if t.strip()]
     if not items:
         raise argparse.ArgumentTypeError(f"expected a comma-separated list, got {text!r}")
-    return items
+    out: list[str] = []
+    for t in items:  # integer ranges: 0-31
+        lo, sep, hi = t.partition("-")
+        if sep and lo.isdigit() and hi.isdigit():
+            out += [str(i) for i in range(int(lo), int(hi) + 1)]
+        else:
+            out.append(t)
+    return out
 
 
 def _int_list(text: str) -> list[int]:
@@ -42,37 +54,51 @@ def _int_list(text: str) -> list[int]:
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
+    """Options of ``rbencore-nav ablate``."""
     p.add_argument("--config", type=Path, help="recipe YAML (configs/*.yaml); defaults apply when omitted")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.KEY=VALUE",
                    help="override a config value, e.g. --set train.max_steps=50 (repeatable)")
-    p.add_argument("--param", help="parameter to ablate: refine.k or warmstart.d")
-    p.add_argument("--values", type=_csv_list, help="comma-separated values, e.g. 2,4,8,16 or 0.1,0.5,0.9")
-    p.add_argument("--seeds", type=_int_list, default=[0], help="comma-separated recipe seeds (default: 0)")
-    p.add_argument("--out", type=Path, help="ablation folder (run folders, ablation.csv/json, plots)")
+    p.add_argument("--param", help="config field to sweep (refine.k, warmstart.d, refine.temperature, ...) or "
+                   "refine.seed (values are refinement seeds)")
+    p.add_argument("--values", type=_csv_list, help="comma-separated values (integer ranges like 0-31 allowed)")
+    p.add_argument("--seeds", type=_int_list, default=[0], help="comma-separated refinement seeds (default: 0)")
+    p.add_argument("--out", type=Path, help="study folder (cells, ablation.csv/json, figures)")
     p.add_argument("--data-root", type=Path, default=None,
                    help="where data and the tiny base model are cached (default: the --out folder)")
-    p.add_argument("--fit-col", default="uniad_col_avg",
-                   help="metric the K-scaling law is fitted to (default: %(default)s)")
+    p.add_argument("--fit-metric", default=None,
+                   help="metric of the K-scaling fit (default: <first eval preset>.collision.avg)")
     p.add_argument("--n-boot", type=int, default=2000, help="bootstrap resamples of the fit CI (default: 2000)")
+    p.add_argument("--no-baselines", action="store_true", help="skip the baseline methods (reference lines)")
+    p.add_argument("--warmstart-per-seed", action="store_true",
+                   help="train one warm start per seed too (default: one shared warm start, the paper's protocol)")
+    p.add_argument("--refuse-changed", action="store_true",
+                   help="refuse (exit 2) instead of re-running a cell step whose config or inputs changed")
     p.add_argument("--show-config", action="store_true", help="print every config field with its help and exit")
 
 
-def format_table(report: Any) -> str:
-    """Plain-text table of the rows (value, seed, UniAD / ST-P3 L2 and collision, parse failures, tokens, ESS)."""
-    col = report.column
-    head = [col, "seed", "uniad L2", "uniad col%", "stp3 L2", "stp3 col%", "L2 1s", "L2 2s", "L2 3s",
-            "parse fail", "tokens", "ESS"]
-    lines = [" | ".join(f"{h:>10}" for h in head)]
-    for r in report.rows:
-        m = r.metrics
-        cells = [f"{r.value:g}", str(r.seed), *(f"{m[k]:.3f}" for k in (
-            "uniad_l2_avg", "uniad_col_avg", "stp3_l2_avg", "stp3_col_avg", "uniad_l2_1s", "uniad_l2_2s",
-            "uniad_l2_3s")), f"{r.n_parse_failed}/{r.n_samples}", f"{r.mean_tokens:.1f}", f"{r.mean_ess:.2f}"]
-        lines.append(" | ".join(f"{c:>10}" for c in cells))
+def format_table(report: Any, metrics: list[str]) -> str:
+    """Plain-text table: value, seed, reused, the given metrics, fallbacks / samples, ESS."""
+    head = ["value", "seed", "reused", *metrics, "fallback", "ESS"]
+    lines = [" | ".join(f"{h:>12}" for h in head)]
+    for c in report.cells:
+        vals = [c["metrics"].get(m) for m in metrics]
+        cells = [str(c["value"]), str(c["seed"]), "yes" if c["reused"] else "no",
+                 *("-" if v is None else f"{v:.3f}" for v in vals),
+                 f"{c['counts']['n_fallback']}/{c['counts']['n_samples']}", f"{c['mean_ess']:.2f}"]
+        lines.append(" | ".join(f"{x:>12}" for x in cells))
     return "\n".join(lines)
 
 
+def _print_fit(fit: Any) -> None:
+    if fit.get("formula"):
+        r2 = "n/a" if fit.get("r2") is None else f"{fit['r2']:.4f}"
+        print(f"K scaling ({fit['metric']}): {fit['formula']}  R2 = {r2}")
+        for name, (lo, hi) in fit.get("ci", {}).items():
+            print(f"  {name}: {fit['ci_level']:.0%} CI [{lo}, {hi}]")
+
+
 def run(args: argparse.Namespace) -> int:
+    """Run the study and print its table, the fit and the written files; exit 1 on a refused/degenerate fit."""
     if args.show_config:
         return show_config()
     missing = [f"--{n}" for n in ("param", "values", "out") if getattr(args, n) is None]
@@ -80,23 +106,22 @@ def run(args: argparse.Namespace) -> int:
         print(f"rbencore-nav ablate: error: {', '.join(missing)} required", file=sys.stderr)
         return 2
     from rbencore_nav.recipe.config import load_config
-    from rbencore_nav.recipe.study import run_ablation
+    from rbencore_nav.recipe.study import run_study
 
-    try:
-        cfg = load_config(args.config, args.overrides)
-        report = run_ablation(cfg, args.out, param=args.param, values=args.values, seeds=args.seeds,
-                              data_root=args.data_root, fit_col=args.fit_col, n_boot=args.n_boot)
-    except (OSError, ValueError, KeyError) as exc:
-        print(f"rbencore-nav ablate: error: {exc}", file=sys.stderr)
-        return 2
-    print(format_table(report))
-    if report.fit is not None:
-        fit = report.fit
-        r2 = "n/a" if fit.get("r2") is None else f"{fit['r2']:.4f}"
-        flags = f"  (degenerate: {', '.join(fit['degenerate'])})" if fit.get("degenerate") else ""
-        print(f"K scaling ({fit['y_col']}): {fit['formula']}  R2 = {r2}{flags}")
-    elif report.fit_note:
-        print(report.fit_note)
+    cfg = load_config(args.config, args.overrides)
+    report = run_study(cfg, args.out, param=args.param, values=args.values, seeds=args.seeds,
+                       data_root=args.data_root, fit_metric=args.fit_metric, n_boot=args.n_boot,
+                       baselines=not args.no_baselines, warmstart_per_seed=args.warmstart_per_seed,
+                       overwrite=not args.refuse_changed)
+    metrics = [f"{p}.{q}.avg" for p in cfg.eval.metrics for q in ("l2", "collision")]
+    print(format_table(report, [m for m in metrics if report.cells and m in report.cells[0]["metrics"]]))
+    print(f"{len(report.cells)} cells: {report.n_reused} reused, {len(report.cells) - report.n_reused} run")
     for f in report.files:
         print(f"wrote {f}")
-    return 0
+    if report.fit is not None:
+        _print_fit(report.fit)
+        if not report.fit_ok:
+            print(f"rbencore-nav ablate: K-scaling fit of {report.fit['metric']} refused or degenerate: "
+                  f"{report.fit['note']} (see `rbencore-nav fit-scaling --help`)", file=sys.stderr)
+            return EXIT_THRESHOLD
+    return EXIT_OK

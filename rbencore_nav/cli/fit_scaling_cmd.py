@@ -3,11 +3,15 @@
 Examples:
     rbencore-nav fit-scaling k_vs_collision.csv
     rbencore-nav fit-scaling runs.csv --k-col num_samples --y-col col_avg --plot fit.png --out fit.json
+    rbencore-nav fit-scaling runs/abl_k/ablation.csv --metric uniad.collision.avg --plot fit.png
+
+A tidy CSV (``rbencore-nav ablate``'s ``ablation.csv``: columns ``K``, ``metric``, ``y``) needs ``--metric`` to
+pick the rows of one metric (it is refused when several metrics are present and none is chosen).
 
 Several rows with the same K (one per seed) enable a stratified bootstrap confidence interval.
 
 Degenerate fits (listed in the output JSON's ``fit.degenerate``, printed on stderr, exit code 1):
-    zero_variance   every y is equal (R2 undefined: null)
+    zero_variance   every y is equal: refused, no curve (a, b, c, R2 null)
     few_k           fewer than 4 distinct K (3 parameters interpolate 3 points exactly)
     not_decreasing  y does not decrease with K (the law with a, b > 0 is strictly decreasing)
     flat_fit        the fitted curve is constant over the data (R2 ~ 0)
@@ -39,6 +43,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("csv", type=Path, metavar="FILE.csv", help="CSV with a header row")
     parser.add_argument("--k-col", default="K", help="column holding K (default: K)")
     parser.add_argument("--y-col", default="y", help="column holding the metric (default: y)")
+    parser.add_argument("--metric", default=None,
+                        help="tidy CSV: use only the rows whose 'metric' column equals this (e.g. uniad.collision.avg)")
     parser.add_argument("--n-boot", type=int, default=2000, help="bootstrap resamples (default: 2000)")
     parser.add_argument("--seed", type=int, default=0, help="bootstrap seed (default: 0)")
     parser.add_argument("--ci", type=float, default=0.95, help="confidence level (default: 0.95)")
@@ -46,10 +52,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", type=Path, default=None, help="write the fit as JSON")
 
 
-def read_k_y(path: Path, k_col: str, y_col: str) -> tuple[list[float], list[float]]:
+def read_k_y(path: Path, k_col: str, y_col: str, metric: str | None = None) -> tuple[list[float], list[float]]:
     """Read two numeric columns of a CSV; errors name the file, the line and the column.
 
     The file must be UTF-8 text without a BOM, with unique column names; every K and y must be a finite number.
+    A tidy file with a ``metric`` column keeps the rows of ``metric`` only (required when it holds several).
     """
     from rbencore_nav.core.strict_json import read_text
 
@@ -61,9 +68,19 @@ def read_k_y(path: Path, k_col: str, y_col: str) -> tuple[list[float], list[floa
     for col in (k_col, y_col):
         if col not in cols:
             raise ValueError(f"{path}: no column {col!r}; columns: {cols}")
+    rows = [(reader.line_num, row) for row in reader]
+    if "metric" in cols:
+        names = list(dict.fromkeys(r["metric"] for _, r in rows))
+        if metric is None and len(names) > 1:
+            raise ValueError(f"{path}: holds {len(names)} metrics; choose one with --metric (e.g. {names[0]!r})")
+        if metric is not None:
+            if metric not in names:
+                raise ValueError(f"{path}: no rows of metric {metric!r}; metrics: {names[:12]}")
+            rows = [(n, r) for n, r in rows if r["metric"] == metric]
+    elif metric is not None:
+        raise ValueError(f"{path}: --metric given but the file has no 'metric' column; columns: {cols}")
     ks, ys = [], []
-    for row in reader:
-        lineno = reader.line_num
+    for lineno, row in rows:
         for col, dest in ((k_col, ks), (y_col, ys)):
             try:
                 value = float(row[col])
@@ -88,7 +105,7 @@ def _fit(args: argparse.Namespace, ks: list[float], ys: list[float]) -> ScalingF
 
 
 def _print_fit(fit: ScalingFit) -> None:
-    if "no_convergence" not in fit.degenerate:
+    if fit.ok or all(math.isfinite(v) for v in (fit.a, fit.b, fit.c)):
         print(fit.formula(digits=4))
         r2 = "n/a" if not math.isfinite(fit.r2) else f"{fit.r2:.6f}"
         print(f"a = {fit.a:.6g}  b = {fit.b:.6g}  c = {fit.c:.6g}  R2 = {r2}  "
@@ -105,34 +122,32 @@ def run(args: argparse.Namespace) -> int:
     for flag, path in (("--out", args.out), ("--plot", args.plot)):
         if path is not None:
             check_output_dir(path.parent, flag)
-    ks, ys = read_k_y(args.csv, args.k_col, args.y_col)
+    ks, ys = read_k_y(args.csv, args.k_col, args.y_col, args.metric)
     fit = _fit(args, ks, ys)
     _print_fit(fit)
-    config = {"csv": str(args.csv), "k_col": args.k_col, "y_col": args.y_col, "n_boot": args.n_boot,
+    config = {"csv": str(args.csv), "k_col": args.k_col, "y_col": args.y_col, "metric": args.metric, "n_boot": args.n_boot,
               "seed": args.seed, "ci": args.ci}
     if args.out:
         atomic_write_json(args.out, {"fit": fit.to_dict(), "config": config, "env": env_block(config)},
                           allow_nan=False)
         print(f"wrote {args.out}")
-    if args.plot and "no_convergence" not in fit.degenerate:
+    if args.plot and all(math.isfinite(v) for v in (fit.a, fit.b, fit.c)):
         _plot(fit, ks, ys, args)
     if fit.degenerate:
+        from rbencore_nav.metrics.scaling import FLAG_MEANING
+
         print(f"rbencore-nav fit-scaling: degenerate fit of {args.csv}: {', '.join(fit.degenerate)} "
               "(see `rbencore-nav fit-scaling --help`)", file=sys.stderr)
+        for flag in fit.degenerate:
+            print(f"  {flag}: {FLAG_MEANING.get(flag, '')}", file=sys.stderr)
         return 1
     return 0
 
 
 def _plot(fit: ScalingFit, ks: list[float], ys: list[float], args: argparse.Namespace) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     from rbencore_nav.viz.scaling import plot_scaling
+    from rbencore_nav.viz.study import metric_label, save_figure
 
-    fig, _ = plot_scaling(fit, ks, ys, y_label=args.y_col)
-    args.plot.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(args.plot, bbox_inches="tight")
-    plt.close(fig)
+    fig, _ = plot_scaling(fit, ks, ys, y_label=metric_label(args.metric) if args.metric else args.y_col)
+    save_figure(fig, args.plot)
     print(f"wrote {args.plot}")

@@ -6,11 +6,16 @@ Examples:
         --out plots/
     rbencore-nav plot navitrace --gt navitrace/ --pred model=model.jsonl --samples s001 s002 --penalty-mask \\
         --out plots/
+    rbencore-nav plot study runs/abl_k                     # the figures of an ablation study (ablation.json)
+    rbencore-nav plot refined --run highway=runs/demo --run nuscenes=runs/nusc --out refined.png
 
 ``bev`` writes one ``<token>.png`` per token (or one ``bev_grid.png`` with --grid); colliding steps come from
 ``evaluate_planning(per_sample=True)`` under --metric (default uniad). ``navitrace`` writes one
 ``<sample_id>_<embodiment>.png`` per row, with each prediction's score (--metric, default navitrace) in the
-title; --penalty-mask shades the penalty mask of GT #1.
+title; --penalty-mask shades the penalty mask of GT #1. A method keeps its colour in every image of a command.
+``study`` redraws every figure of ``rbencore-nav ablate`` from its ``ablation.json`` (into the study folder or
+--out). ``refined`` draws the refined primitive distributions of one or several runs side by side (a run is a
+folder with ``refine/`` or a refine folder itself; its sibling ``warmstart/`` gives the realised keep rates).
 """
 
 from __future__ import annotations
@@ -21,7 +26,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-HELP = "plot predictions: 'bev' (planning, per token) or 'navitrace' (image overlays)"
+HELP = "plot 'bev' / 'navitrace' overlays, an ablation 'study', or 'refined' primitive distributions"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -45,6 +50,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     for p in (bev, nav):
         p.add_argument("--pred", action="append", default=[], metavar="NAME=FILE", help="predictions (repeatable)")
         p.add_argument("--out", type=Path, required=True, help="output folder")
+    st = sub.add_parser("study", help="the figures of an ablation study folder (ablation.json)")
+    st.add_argument("study_dir", type=Path, metavar="DIR", help="folder written by `rbencore-nav ablate`")
+    st.add_argument("--out", type=Path, default=None, help="output folder (default: DIR)")
+    rf = sub.add_parser("refined", help="refined primitive distributions of runs, side by side")
+    rf.add_argument("--run", action="append", default=[], required=True, metavar="LABEL=DIR",
+                    help="a run folder (with refine/) or a refine folder (repeatable)")
+    rf.add_argument("--out", type=Path, required=True, help="output PNG")
 
 
 def _safe(name: str) -> str:
@@ -67,8 +79,11 @@ def run(args: argparse.Namespace) -> int:
     from rbencore_nav.cli.eval_cmd import named_paths
 
     try:
-        preds = named_paths(args.pred)
-        written = (_run_bev if args.plot_kind == "bev" else _run_navitrace)(args, preds)
+        if args.plot_kind in ("study", "refined"):
+            written = _run_study(args) if args.plot_kind == "study" else _run_refined(args)
+        else:
+            preds = named_paths(args.pred)
+            written = (_run_bev if args.plot_kind == "bev" else _run_navitrace)(args, preds)
     except (ValueError, KeyError, FileNotFoundError, PermissionError) as exc:
         print(f"rbencore-nav plot: error: {exc}", file=sys.stderr)
         return 2
@@ -196,3 +211,54 @@ def _run_navitrace(args: argparse.Namespace, preds: list[tuple[str, Path]]) -> l
     if wanted is not None and wanted - seen:
         raise ValueError(f"samples not found in {args.gt}: {sorted(wanted - seen)[:5]}")
     return out
+
+
+# --------------------------------------------------------------------------------------------- studies
+
+
+def _run_study(args: argparse.Namespace) -> list[Path]:
+    from rbencore_nav.core.strict_json import load_json
+    from rbencore_nav.viz.study import write_study_figures
+
+    path = args.study_dir / "ablation.json"
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: not found; pass a folder written by `rbencore-nav ablate`")
+    study = load_json(path)
+    if not study.get("cells"):
+        raise ValueError(f"{path}: the study has no cells")
+    return write_study_figures(study, args.out or args.study_dir)
+
+
+def refined_run(label: str, folder: Path) -> Any:
+    """A :class:`~rbencore_nav.viz.study.RefinedRun` from a run folder (``refine/``, ``warmstart/``) or a refine
+    folder: frequencies and n from ``primitive_stats``, K and d from the refine ``stage.json``, the realised keep
+    rates from the sibling warm start when there is one."""
+    from rbencore_nav.core.strict_json import load_json
+    from rbencore_nav.viz.study import RefinedRun
+
+    ref = folder / "refine" if (folder / "refine" / "stage.json").is_file() else folder
+    stage_file = ref / "stage.json"
+    if not stage_file.is_file():
+        raise FileNotFoundError(f"{folder}: no refine stage.json (expected {stage_file} or {folder}/refine/)")
+    stage = load_json(stage_file)
+    if "primitive_stats" not in stage:
+        raise ValueError(f"{stage_file}: not a finished refine stage (no primitive_stats)")
+    stats = stage["primitive_stats"]
+    warm_file = ref.parent / "warmstart" / "stage.json"
+    warm = load_json(warm_file) if warm_file.is_file() else {}
+    d = stage["config"]["recipe"].get("warmstart", {}).get("d") if "recipe" in stage.get("config", {}) else None
+    if d is None and stage.get("warmstart_rate") is not None:
+        d = round(1.0 - float(stage["warmstart_rate"]), 6)
+    prims = stats["primitives"]
+    return RefinedRun(label, {p["name"]: p["freq_refined"] for p in prims}, int(stats["n_demos"]), d,
+                      stage.get("k"), warm.get("keep_rate") or None, int(warm.get("n_traces", 0)),
+                      {p["name"]: p["freq_candidates"] for p in prims}, int(stats["n_candidates"]))
+
+
+def _run_refined(args: argparse.Namespace) -> list[Path]:
+    from rbencore_nav.cli.eval_cmd import named_paths
+    from rbencore_nav.viz.study import plot_refined_distributions, save_figure
+
+    runs = [refined_run(label, folder) for label, folder in named_paths(args.run)]
+    fig, _ = plot_refined_distributions(runs)
+    return [save_figure(fig, args.out)]

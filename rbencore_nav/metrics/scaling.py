@@ -10,10 +10,11 @@ repeated on stratified bootstrap resamples — y values are resampled with repla
 interval of each parameter is reported. K values with a single y contribute that value unchanged to every
 resample. Without repeats no interval is computed (``ci`` is empty) because there is nothing to resample.
 
-Degenerate fits: a fit is returned whenever the optimiser converges, but :attr:`ScalingFit.degenerate` lists
+Degenerate fits: a fit is returned whenever the optimiser converges (and y is not constant), but :attr:`ScalingFit.degenerate` lists
 every reason not to trust it (the CLI exits 1 when it is non-empty):
 
-* ``zero_variance``: every y is equal, so R2 is undefined (``r2`` NaN, ``null`` in JSON);
+* ``zero_variance``: every y is equal: the fit is refused (parameters and R2 NaN, ``null`` in JSON), since any
+  ``b`` with ``a -> 0`` "fits" a constant;
 * ``few_k``: fewer than :data:`MIN_RELIABLE_K` (4) distinct K; three parameters interpolate three points
   exactly, so R2 = 1 says nothing;
 * ``not_decreasing``: the per-K mean of y does not decrease with K (least-squares slope against log K >= 0),
@@ -78,6 +79,11 @@ class ScalingFit:
     boot_params: np.ndarray | None = field(default=None, repr=False, compare=False)
     degenerate: tuple[str, ...] = ()
 
+    @property
+    def ok(self) -> bool:
+        """True when no degeneracy flag is set (the fit may be reported)."""
+        return not self.degenerate
+
     def predict(self, k: np.ndarray | float) -> np.ndarray:
         """Fitted y at ``k`` (> 0); same shape as ``k``."""
         k = np.asarray(k, dtype=np.float64)
@@ -103,7 +109,7 @@ class ScalingFit:
         return {"form": "y = (a/K)^b + c", "a": _num(self.a), "b": _num(self.b), "c": _num(self.c),
                 "r2": _num(self.r2), "n_points": self.n_points, "n_k": self.n_k,
                 "ci": {k: [_num(v[0]), _num(v[1])] for k, v in self.ci.items()}, "ci_level": self.ci_level,
-                "ci_method": self.ci_method, "degenerate": list(self.degenerate)}
+                "ci_method": self.ci_method, "degenerate": list(self.degenerate), "ok": self.ok}
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> ScalingFit:
@@ -226,6 +232,12 @@ def fit_k_scaling(k: Sequence[float] | np.ndarray, y: Sequence[float] | np.ndarr
     if not 0.0 < ci < 1.0:
         raise ValueError(f"ci must be in (0, 1), got {ci}")
     k, y = _validate(k, y)
+    if float(np.ptp(y)) == 0.0:  # nothing to fit: refused, never a curve on a 1e-16 scale
+        logger.info("scaling fit refused: every y equals %g", float(y[0]))
+        nan = float("nan")
+        flags = ("zero_variance", "few_k") if np.unique(k).size < MIN_RELIABLE_K else ("zero_variance",)
+        return ScalingFit(a=nan, b=nan, c=nan, r2=nan, n_points=int(k.size), n_k=int(np.unique(k).size),
+                          ci_method="none: refused (zero variance)", degenerate=flags)
     popt = _best_fit(k, y, _initial_guesses(k, y))
     resid = float(np.sum((scaling_law(k, *popt) - y) ** 2))
     total = float(np.sum((y - y.mean()) ** 2))
@@ -262,6 +274,18 @@ def degeneracies(k: np.ndarray, y: np.ndarray, popt: Sequence[float]) -> tuple[s
     if a <= _AT_BOUND or b <= _AT_BOUND or a > _A_RUNAWAY * float(ks.max()):
         out.append("at_bound")
     return tuple(out)
+
+
+#: What each degeneracy flag means, for messages.
+FLAG_MEANING = {
+    "zero_variance": "every y is equal: nothing to fit (refused)",
+    "few_k": f"fewer than {MIN_RELIABLE_K} distinct K: three parameters interpolate three points",
+    "not_decreasing": "y does not decrease with K, the law (a, b > 0) always does",
+    "flat_fit": "the fitted curve is constant over the data",
+    "at_bound": "a or b at its bound (or a ran off): parameters not identified",
+    "no_convergence": "the optimiser did not converge",
+    "invalid_values": "some points have no value",
+}
 
 
 def unfitted(k: Sequence[float] | np.ndarray, reason: str = "no_convergence") -> ScalingFit:

@@ -1,165 +1,180 @@
-"""K and d ablations: the recipe re-run per value of one parameter, evaluated open loop (paper Fig. 12, App. D).
+"""Resumable ablation studies (paper Figs. 4, 9-12): one config field swept over values x refinement seeds.
 
-Supported parameters:
-    * ``refine.k``     number of posterior samples K. ONE warmstart per seed (``warmstart_s<seed>/``, trained
-      with the recipe's own config) is shared by every K; per K: refine (K) -> bootstrap -> predict on val ->
-      UniAD / ST-P3 evaluation, in ``k<K>_s<seed>/{refine,bootstrap,predict}``. With >= 3 distinct K the
-      scaling law ``y = (a/K)^b + c`` is fitted to the collision rate (:func:`fit_k_scaling`).
-    * ``warmstart.d``  reasoning-dropout rate d. Per d: warmstart -> refine -> bootstrap -> predict -> eval in
-      ``d<d>_s<seed>/{warmstart,refine,bootstrap,predict}``.
+A study is a grid of **cells**, one per ``(value, seed)``; each cell is a run directory
+``<out>/cells/<name><value>_s<seed>/`` holding ``refine/``, ``bootstrap/``, ``predict/`` and ``eval.json``.
 
-Seeds: each seed replaces ``cfg.seed`` for training, dropout, sampling and resampling. The data (and the tiny
-base checkpoint) are prepared ONCE with the recipe's own seed, so every (value, seed) run sees the same
-demonstrations and starts from the same base weights; the seeds measure training/sampling variance only.
+Protocol (the paper's): the **seed** of a cell is its refinement seed (posterior sampling, resampling and the
+bootstrap stage's training); the warm start is trained ONCE with the recipe's own seed and shared by every cell
+that does not change it. A swept field the warm start depends on (``warmstart.*``, ``train.*``, ``model.*``,
+``data.*``, ``seed``) gets one warm start per value (``<out>/warmstart/<name><value>``); ``warmstart_per_seed``
+trains one per seed too (training variance on top of refinement variance). ``refine.seed`` is a pseudo-field:
+its values ARE the refinement seeds (``--values 0,1,...,31`` with one warm start: the paper's 32 seeds).
 
-Resuming: finished training and refine stages are skipped by :func:`run_train_stage` / :func:`run_refine`
-(an interrupted refine resumes from its shard); predictions + evaluation are
-cached in ``<point>/eval.json`` keyed by the bootstrap stage's config hash. Re-running the same command
-therefore only does the missing work.
+Resuming and change detection rely on the stages' own provenance: :func:`run_train_stage` / :func:`run_refine`
+skip a stage finished with the same resolved config and inputs and (with ``overwrite``, the default for a study
+folder) re-run one whose config or inputs changed; predictions + evaluation are cached in ``eval.json`` keyed by
+the bootstrap stage's hash. A cell is **reused** when every one of its steps was skipped.
 
-Outputs in ``out_dir``: ``ablation.csv`` (one row per (value, seed); the value column is ``k`` or ``d`` so
-``rbencore-nav fit-scaling ablation.csv --k-col k --y-col uniad_col_avg`` works directly), ``ablation.json``
-(rows, fit, config, env block), ``metrics_vs_<k|d>.png``, ``primitive_freq_vs_<k|d>.png`` and, for K,
-``k_scaling.png``.
+Baselines: each method of :data:`rbencore_nav.recipe.demo.METHODS` other than the ablated R&B-EnCoRe stage (and
+listed in ``cfg.baselines``, as the demo does) is trained once with the base config under ``<out>/baselines/``,
+predicted and evaluated with the same presets, plus constant velocity; the figures draw them as references.
+
+Outputs in ``out``: ``ablation.csv`` (tidy: one row per cell x metric; columns ``param, value, K | d, seed,
+metric, y, unit, n_samples, n_valid, n_invalid, n_fallback, reused, cell``), ``ablation.json`` (cells with their
+resolved configs, metrics, counts, primitive frequencies and realised warm-start rates; baselines; the K-scaling
+fit; env block with versions and git SHA; strict JSON) and the figures of :mod:`rbencore_nav.viz.study`.
 
 Example:
     cfg = load_config("configs/tiny_driving.yaml")
-    report = run_ablation(cfg, "runs/ablate_k", param="refine.k", values=[2, 4, 8, 16], seeds=(0, 1))
+    report = run_study(cfg, "runs/ablate_k", param="refine.k", values=[2, 4, 8, 16], seeds=(0, 1))
 """
 
 from __future__ import annotations
 
-import csv
 import dataclasses
-import io
-import json
 import logging
 import math
-from collections.abc import Mapping, Sequence
+import time
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
-from rbencore_nav.core.provenance import atomic_write_json, atomic_write_text, config_hash, env_block
+from rbencore_nav.core.provenance import atomic_write_json, config_hash, env_block
 from rbencore_nav.recipe.config import RecipeConfig
 
 log = logging.getLogger(__name__)
 
-#: Ablatable parameter -> CSV value column.
-SUPPORTED: dict[str, str] = {"refine.k": "k", "warmstart.d": "d"}
-CONVENTIONS = ("uniad", "stp3")
-HORIZONS = ("1s", "2s", "3s", "avg")
-#: Metric columns, e.g. ``uniad_l2_avg`` (m) and ``uniad_col_avg`` (percent).
-METRIC_COLUMNS = tuple(f"{c}_{m}_{h}" for c in CONVENTIONS for m in ("l2", "col") for h in HORIZONS)
-DEFAULT_FIT_COL = "uniad_col_avg"
+REFINE_SEED = "refine.seed"
+#: Short names of the usual fields (cell folder prefix and the CSV alias column ``fit-scaling`` defaults to).
+SHORT: dict[str, str] = {"refine.k": "K", "warmstart.d": "d", REFINE_SEED: "refine_seed"}
+#: Top-level config sections (or fields) the warm start depends on (``recipe.stages`` trains it from these).
+WARM_SECTIONS = ("seed", "data", "model", "pretrain", "train", "warmstart")
+CSV_COLUMNS = ("param", "value", "seed", "metric", "y", "unit", "n_samples", "n_valid", "n_invalid", "n_fallback",
+               "reused", "cell")
 
 
 @dataclass(frozen=True)
-class AblationRow:
-    """The result of one (value, seed) run.
+class Cell:
+    """One ``(value, seed)`` of a study and where it lives.
 
     Attributes:
-        param: Ablated parameter (``refine.k`` or ``warmstart.d``).
-        value: Its value (int for K, float for d).
-        seed: Recipe seed of the run.
-        metrics: ``METRIC_COLUMNS`` -> value; L2 in metres, collision in percent (open loop, val split).
-        n_samples: Evaluated demonstrations.
-        n_parse_failed: Predictions whose trajectory could not be parsed (scored as stationary).
-        mean_tokens: Mean generated tokens per prediction.
-        mean_ess: Mean effective sample size of the refine stage's importance weights.
-        refined_freq: Primitive name -> frequency in the refined traces (0..1).
-        run_dir: The run's folder.
+        value: Value of the swept field (the refinement seed itself for ``refine.seed``).
+        seed: Refinement seed (``cfg.seed`` of refine and bootstrap).
+        name: Folder name under ``cells/``.
+        warm: Folder name under ``warmstart/`` of the warm start it uses.
     """
 
-    param: str
-    value: int | float
+    value: Any
     seed: int
-    metrics: Mapping[str, float]
-    n_samples: int
-    n_parse_failed: int
-    mean_tokens: float
-    mean_ess: float
-    refined_freq: Mapping[str, float]
-    run_dir: str
-
-    def flat(self) -> dict[str, Any]:
-        """One CSV row: value column (``k``/``d``), seed, metrics, counts, ``freq_<primitive>``, run_dir."""
-        return {SUPPORTED[self.param]: self.value, "seed": self.seed, **dict(self.metrics),
-                "n_samples": self.n_samples, "n_parse_failed": self.n_parse_failed, "mean_tokens": self.mean_tokens,
-                "mean_ess": self.mean_ess, **{f"freq_{k}": v for k, v in self.refined_freq.items()},
-                "run_dir": self.run_dir}
-
-    def to_dict(self) -> dict[str, Any]:
-        return {"param": self.param, "value": self.value, "seed": self.seed, "metrics": dict(self.metrics),
-                "n_samples": self.n_samples, "n_parse_failed": self.n_parse_failed, "mean_tokens": self.mean_tokens,
-                "mean_ess": self.mean_ess, "refined_freq": dict(self.refined_freq), "run_dir": self.run_dir}
-
-    @classmethod
-    def from_dict(cls, d: Mapping[str, Any]) -> AblationRow:
-        return cls(param=d["param"], value=d["value"], seed=int(d["seed"]), metrics=dict(d["metrics"]),
-                   n_samples=int(d["n_samples"]), n_parse_failed=int(d["n_parse_failed"]),
-                   mean_tokens=float(d["mean_tokens"]), mean_ess=float(d["mean_ess"]),
-                   refined_freq=dict(d["refined_freq"]), run_dir=str(d["run_dir"]))
+    name: str
+    warm: str
 
 
 @dataclass(frozen=True)
-class AblationReport:
-    """All rows of an ablation plus the K-scaling fit (or why there is none) and the written files.
+class StudyReport:
+    """What :func:`run_study` did and wrote.
 
     Attributes:
-        param: Ablated parameter.
-        rows: One :class:`AblationRow` per (seed, value), seeds outer.
-        fit: ``ScalingFit.to_dict()`` plus ``y_col`` (``refine.k`` only), or None.
-        fit_note: Why there is no fit ("" when there is one, or for ``warmstart.d``).
-        files: Written outputs (CSV, JSON, plots).
-        config: The base recipe config (before per-run value/seed overrides).
+        param: The swept field.
+        cells: One record per cell (the ``cells`` list of ``ablation.json``).
+        baselines: ``{method label: record}`` (metrics, counts, folder).
+        fit: K-scaling fit (``ScalingFit.to_dict()`` + ``metric``, ``ok``) or None when not attempted.
+        n_reused: Cells whose every step was skipped.
+        files: Written outputs.
     """
 
     param: str
-    rows: tuple[AblationRow, ...]
+    cells: tuple[Mapping[str, Any], ...]
+    baselines: Mapping[str, Any] = field(default_factory=dict)
     fit: Mapping[str, Any] | None = None
-    fit_note: str = ""
+    n_reused: int = 0
     files: tuple[str, ...] = ()
-    config: Mapping[str, Any] = field(default_factory=dict)
 
     @property
-    def column(self) -> str:
-        return SUPPORTED[self.param]
-
-    def to_dict(self) -> dict[str, Any]:
-        return {"param": self.param, "column": self.column, "rows": [r.to_dict() for r in self.rows],
-                "fit": None if self.fit is None else dict(self.fit), "fit_note": self.fit_note,
-                "files": list(self.files), "config": dict(self.config)}
+    def fit_ok(self) -> bool:
+        """False when a fit was attempted and refused or flagged degenerate."""
+        return self.fit is None or bool(self.fit.get("ok"))
 
 
-# ------------------------------------------------------------------------------------------ validation
+# ------------------------------------------------------------------------------------------ values and cells
 
 
-def _check_values(param: str, values: Sequence[Any]) -> list[int | float]:
-    """Validated, typed values (ints for K, floats for d); no duplicates."""
-    if param not in SUPPORTED:
-        raise ValueError(f"ablation parameter {param!r} is not supported; supported: {', '.join(SUPPORTED)}")
-    if not values:
-        raise ValueError(f"ablation of {param}: no values given")
-    out: list[int | float] = []
-    for v in values:
+def field_value(cfg: RecipeConfig, param: str) -> Any:
+    """The current value of a dotted config field (``refine.k``, ``seed``); ``KeyError`` naming valid fields."""
+    node: Any = cfg
+    for part in param.split("."):
+        if not dataclasses.is_dataclass(node) or part not in {f.name for f in dataclasses.fields(node)}:
+            valid = sorted(f.name for f in dataclasses.fields(node)) if dataclasses.is_dataclass(node) else []
+            raise KeyError(f"ablation parameter {param!r}: no config field {part!r}; valid here: {valid} "
+                           f"(or {REFINE_SEED!r})")
+        node = getattr(node, part)
+    return node
+
+
+def with_value(cfg: RecipeConfig, param: str, value: Any) -> RecipeConfig:
+    """``cfg`` with the dotted field ``param`` replaced by ``value`` (nested frozen dataclasses rebuilt)."""
+    head, _, rest = param.partition(".")
+    if not rest:
+        return dataclasses.replace(cfg, **{head: value})
+    return dataclasses.replace(cfg, **{head: with_value(getattr(cfg, head), rest, value)})
+
+
+def _coerce(param: str, current: Any, v: Any) -> Any:
+    """``v`` as the type of the field's current value; numbers must be finite."""
+    if isinstance(current, bool):
+        if str(v).lower() not in ("true", "false", "1", "0"):
+            raise ValueError(f"ablation of {param}: {v!r} is not a boolean")
+        return str(v).lower() in ("true", "1")
+    if isinstance(current, (int, float)):
         try:
             f = float(v)
         except (TypeError, ValueError):
             raise ValueError(f"ablation of {param}: value {v!r} is not a number") from None
-        if param == "refine.k":
-            if not (math.isfinite(f) and f == int(f) and f >= 1):
-                raise ValueError(f"ablation of refine.k: K must be an integer >= 1, got {v!r}")
-            out.append(int(f))
-        else:
-            if not (math.isfinite(f) and 0.0 <= f <= 1.0):
-                raise ValueError(f"ablation of warmstart.d: d must be in [0, 1], got {v!r}")
-            out.append(f)
+        if not math.isfinite(f):
+            raise ValueError(f"ablation of {param}: value {v!r} is not finite")
+        if isinstance(current, int):
+            if f != int(f):
+                raise ValueError(f"ablation of {param}: {v!r} is not an integer")
+            return int(f)
+        return f
+    if isinstance(current, str):
+        return str(v)
+    raise ValueError(f"ablation of {param}: fields of type {type(current).__name__} cannot be swept")
+
+
+def check_values(cfg: RecipeConfig, param: str, values: Sequence[Any]) -> list[Any]:
+    """Validated values of ``param`` typed like the field (``refine.seed``: non-negative ints); distinct."""
+    if not values:
+        raise ValueError(f"ablation of {param}: no values given")
+    current = 0 if param == REFINE_SEED else field_value(cfg, param)
+    out = [_coerce(param, current, v) for v in values]
+    if param in ("refine.k", REFINE_SEED) and any(v < (1 if param == "refine.k" else 0) for v in out):
+        raise ValueError(f"ablation of {param}: values must be integers >= {1 if param == 'refine.k' else 0}")
+    if param == "warmstart.d" and any(not 0.0 <= v <= 1.0 for v in out):
+        raise ValueError(f"ablation of warmstart.d: d must be in [0, 1], got {list(values)}")
     if len(set(out)) != len(out):
         raise ValueError(f"ablation of {param}: duplicate values in {list(values)}")
     return out
+
+
+def _fmt_value(v: Any) -> str:
+    return f"{v:g}" if isinstance(v, float) else str(v)
+
+
+def plan_cells(param: str, values: Sequence[Any], seeds: Sequence[int], *, warm_per_value: bool,
+               warm_per_seed: bool = False) -> list[Cell]:
+    """The grid, seeds outer: cell and warm-start folder names (``K16_s0`` in ``warmstart/shared``, ...)."""
+    short = SHORT.get(param, param.replace(".", "_"))
+    if param == REFINE_SEED:
+        pairs = [(v, int(v)) for v in values]
+    else:
+        pairs = [(v, int(s)) for s in seeds for v in values]
+    cells = []
+    for v, s in pairs:
+        warm = f"{short}{_fmt_value(v)}" if warm_per_value else "shared"
+        cells.append(Cell(v, s, f"{short}{_fmt_value(v)}_s{s}", f"{warm}_s{s}" if warm_per_seed else warm))
+    return cells
 
 
 def _check_seeds(seeds: Sequence[Any]) -> list[int]:
@@ -172,233 +187,331 @@ def _check_seeds(seeds: Sequence[Any]) -> list[int]:
     return out
 
 
-def with_value(cfg: RecipeConfig, param: str, value: int | float) -> RecipeConfig:
-    section, key = param.split(".")
-    return dataclasses.replace(cfg, **{section: dataclasses.replace(getattr(cfg, section), **{key: value})})
+# ------------------------------------------------------------------------------------------ one cell
 
 
-def point_name(param: str, value: int | float, seed: int) -> str:
-    """Run folder name of one (value, seed), e.g. ``k16_s0`` or ``d0.5_s1``."""
-    return f"{SUPPORTED[param]}{value:g}_s{seed}"
+def metric_values(ev: Mapping[str, Any], presets: Sequence[str]) -> tuple[dict[str, float | None], dict[str, str]]:
+    """``{"<preset>.<quantity>.<horizon>": value}`` and their units from :func:`evaluate_predictions` output.
+
+    The quantities are the summary's mappings that have a unit (``l2`` in m, ``collision`` in percent).
+    """
+    values: dict[str, float | None] = {}
+    units: dict[str, str] = {}
+    for p in presets:
+        summary = ev[p]["summary"]
+        for q, unit in (summary.get("units") or {}).items():
+            if not isinstance(summary.get(q), Mapping):
+                continue
+            for h, v in summary[q].items():
+                values[f"{p}.{q}.{h}"] = None if v is None or not math.isfinite(float(v)) else float(v)
+                units[f"{p}.{q}.{h}"] = unit
+    return values, units
 
 
-# ------------------------------------------------------------------------------------------ one run
+def _counts(ev: Mapping[str, Any], preset: str) -> dict[str, int]:
+    c = ev[preset]["counts"]
+    return {k: int(c.get(k) or 0) for k in ("n_samples", "n_valid", "n_invalid", "n_missing", "n_fallback")}
 
 
-def _refine(cfg: RecipeConfig, warm_dir: Path, run_dir: Path, data: Any) -> dict[str, Any]:
-    """:func:`run_refine` (which skips a finished refine of the same config), single process only."""
-    from rbencore_nav.recipe.stages import run_refine
+def _cached_eval(cache: Path, key: Mapping[str, Any], make: Callable[[], dict[str, Any]]) -> tuple[dict, bool]:
+    """``(record, reused)``: ``cache`` when it holds ``key``'s hash, else ``make()`` written there."""
+    from rbencore_nav.core.strict_json import load_json
 
-    out = run_refine(cfg, warm_dir, run_dir, data)
-    if "primitive_stats" not in out:
-        raise RuntimeError("run_ablation runs in a single process; it does not support torchrun ranks")
+    h = config_hash(key)
+    if cache.is_file():
+        rec = load_json(cache)
+        if rec.get("key_hash") == h:
+            return rec, True
+    rec = {**make(), "key": dict(key), "key_hash": h}
+    atomic_write_json(cache, rec)
+    return rec, False
+
+
+@dataclass(frozen=True)
+class _Ctx:
+    """What every cell shares: the base config, data, base checkpoint, evaluation GT and output folder."""
+
+    cfg: RecipeConfig
+    param: str
+    out: Path
+    data: Any
+    base: Path
+    gt: Any
+    overwrite: bool
+    warm_per_seed: bool = False
+    shared_warm: bool = True
+
+    @property
+    def presets(self) -> tuple[str, ...]:
+        return tuple(self.cfg.eval.metrics)
+
+    def eval_key(self, cfg: RecipeConfig, stage_hash: str, mode: str) -> dict[str, Any]:
+        return {"stage": stage_hash, "mode": mode, "max_new_tokens": cfg.predict.max_new_tokens,
+                "batch_size": cfg.predict.batch_size, "val": [d.id for d in self.data.val],
+                "eval_gt": self.data.eval_gt, "metrics": list(self.presets)}
+
+    def predict_eval(self, run_dir: Path, pdir: Path, cfg: RecipeConfig, mode: str) -> dict[str, Any]:
+        from rbencore_nav.recipe.demo import evaluate_predictions
+        from rbencore_nav.recipe.predict import predict_run
+
+        pred = predict_run(run_dir, list(self.data.val), pdir, mode=mode, max_new_tokens=cfg.predict.max_new_tokens,
+                           batch_size=cfg.predict.batch_size)
+        return {"predict": pred, "eval": evaluate_predictions(pdir / "predictions.jsonl", self.gt, self.presets)}
+
+
+def _warm(ctx: _Ctx, cell: Cell, cell_cfg: RecipeConfig) -> tuple[Path, dict[str, Any]]:
+    """Train (or reuse) the cell's warm start: the cell's config when the warm start depends on the swept field
+    (else the base config), with the base seed unless warm starts are per seed (or ``seed`` is swept)."""
+    from rbencore_nav.recipe.stages import run_train_stage
+
+    wcfg = ctx.cfg if cell.warm.startswith("shared") else cell_cfg
+    if ctx.param != "seed":
+        wcfg = dataclasses.replace(wcfg, seed=cell.seed if ctx.warm_per_seed else ctx.cfg.seed)
+    wdir = ctx.out / "warmstart" / cell.warm
+    return wdir, run_train_stage(wcfg, "warmstart", wdir, ctx.data, ctx.base, overwrite=ctx.overwrite)
+
+
+def cell_config(cfg: RecipeConfig, param: str, cell: Cell) -> RecipeConfig:
+    """The resolved config of one cell: the swept value and the refinement seed applied."""
+    vcfg = cfg if param == REFINE_SEED else with_value(cfg, param, cell.value)
+    return vcfg if param == "seed" else dataclasses.replace(vcfg, seed=cell.seed)
+
+
+def run_cell(ctx: _Ctx, cell: Cell) -> dict[str, Any]:
+    """warm start -> refine -> bootstrap -> predict on val -> evaluation, each step skipped when finished."""
+    from rbencore_nav.recipe.stages import run_refine, run_train_stage
+
+    t0 = time.perf_counter()
+    ccfg = cell_config(ctx.cfg, ctx.param, cell)
+    point = ctx.out / "cells" / cell.name
+    wdir, warm = _warm(ctx, cell, ccfg)
+    refine = run_refine(ccfg, wdir, point / "refine", ctx.data, overwrite=ctx.overwrite)
+    if "primitive_stats" not in refine:
+        raise RuntimeError("run_study runs in a single process; it does not support torchrun ranks")
+    boot = run_train_stage(ccfg, "bootstrap", point / "bootstrap", ctx.data, ctx.base, overwrite=ctx.overwrite,
+                           refined=str(point / "refine" / "refined.jsonl"))
+    ev, ev_reused = _cached_eval(point / "eval.json", ctx.eval_key(ccfg, boot["config_hash"], "reason"),
+                                 lambda: ctx.predict_eval(point / "bootstrap", point / "predict", ccfg, "reason"))
+    values, units = metric_values(ev["eval"], ctx.presets)
+    stats = refine["primitive_stats"]
+    reused = bool(warm.get("reused") and refine.get("reused") and boot.get("reused") and ev_reused)
+    return {"value": cell.value, "seed": cell.seed, "cell": cell.name, "dir": str(point), "warm_dir": str(wdir),
+            "k": ccfg.refine.k, "d": ccfg.warmstart.d, "config": ccfg.to_dict(), "metrics": values, "units": units,
+            "counts": _counts(ev["eval"], ctx.presets[0]), "refined_freq":
+                {p["name"]: float(p["freq_refined"]) for p in stats["primitives"]},
+            "candidate_freq": {p["name"]: float(p["freq_candidates"]) for p in stats["primitives"]},
+            "n_refined": int(stats["n_demos"]), "n_candidates": int(stats["n_candidates"]),
+            "warm_keep_rate": dict(warm.get("keep_rate", {})), "n_warm_traces": int(warm.get("n_traces", 0)),
+            "mean_ess": float(stats["mean_ess"]), "mean_tokens": ev["predict"].get("mean_tokens"),
+            "reused": reused, "seconds": round(time.perf_counter() - t0, 2)}
+
+
+# ------------------------------------------------------------------------------------------ baselines
+
+
+def _baseline_methods(cfg: RecipeConfig) -> list[Any]:
+    """The demo's methods except the ablated stage (``bootstrap``), filtered as the demo filters them."""
+    from rbencore_nav.recipe.demo import METHODS
+
+    out = []
+    for m in METHODS:
+        if m.run == "bootstrap" or (m.mode == "forced" and not cfg.predict.action_forcing):
+            continue
+        if m.run != "warmstart" and m.run not in cfg.baselines and m.mode not in cfg.baselines:
+            continue
+        out.append(m)
     return out
 
 
-def _predict_eval(cfg: RecipeConfig, point: Path, boot: Mapping[str, Any], data: Any) -> dict[str, Any]:
-    """Predict the val split with the bootstrapped run and evaluate it; cached in ``point/eval.json``."""
-    from rbencore_nav.recipe.demo import evaluate_predictions
-    from rbencore_nav.recipe.predict import predict_run
+def run_baselines(ctx: _Ctx) -> dict[str, dict[str, Any]]:
+    """Train (once), predict and evaluate every baseline method with the base config, plus constant velocity."""
+    from rbencore_nav.recipe.predict import predict_zero_shot
+    from rbencore_nav.recipe.stages import STAGES, run_train_stage
 
-    ids = [d.id for d in data.val]
-    key = {"bootstrap": boot["config_hash"], "max_new_tokens": cfg.predict.max_new_tokens,
-           "batch_size": cfg.predict.batch_size, "val": ids, "eval_gt": data.eval_gt}
-    cache = point / "eval.json"
-    if cache.is_file():
-        rec = json.loads(cache.read_text())
-        if rec.get("key_hash") == config_hash(key):
-            log.info("predictions + evaluation already in %s; skipping", cache)
-            return rec
-    pdir = point / "predict"
-    pred = predict_run(point / "bootstrap", list(data.val), pdir, mode="reason",
-                       max_new_tokens=cfg.predict.max_new_tokens, batch_size=cfg.predict.batch_size)
-    rec = {"predict": pred, "eval": evaluate_predictions(pdir, data.eval_gt, ids), "key": key,
-           "key_hash": config_hash(key)}
-    atomic_write_json(cache, rec)
-    return rec
+    out: dict[str, dict[str, Any]] = {}
+    root = ctx.out / "baselines"
+    for m in _baseline_methods(ctx.cfg):
+        pdir = root / "predict" / f"{m.run}_{m.mode}"
+        if m.mode == "zeroshot":
+            key = {"zeroshot": str(ctx.base), **ctx.eval_key(ctx.cfg, "base", m.mode)}
+
+            def make(pdir: Path = pdir) -> dict[str, Any]:
+                from rbencore_nav.recipe.demo import evaluate_predictions
+
+                pred = predict_zero_shot(ctx.cfg, ctx.base, ctx.data.types, list(ctx.data.val), pdir)
+                return {"predict": pred, "eval": evaluate_predictions(pdir / "predictions.jsonl", ctx.gt,
+                                                                       ctx.presets)}
+        elif m.run in STAGES:
+            # the random-primitives baseline IS the shared warm start when there is one (same config and seed)
+            shared = ctx.out / "warmstart" / "shared"
+            rdir = shared if m.run == "warmstart" and ctx.shared_warm else root / m.run
+            rec = run_train_stage(ctx.cfg, m.run, rdir, ctx.data, ctx.base, overwrite=ctx.overwrite)
+            key = ctx.eval_key(ctx.cfg, rec["config_hash"], m.mode)
+
+            def make(rdir: Path = rdir, pdir: Path = pdir, mode: str = m.mode) -> dict[str, Any]:
+                return ctx.predict_eval(rdir, pdir, ctx.cfg, mode)
+        else:
+            log.warning("ablate: baseline %r (run %r) is neither a training stage nor zero-shot; left out",
+                        m.label, m.run)
+            continue
+        ev, _ = _cached_eval(pdir / "eval.json", key, make)
+        out[m.label] = _baseline_record(ctx, ev, str(pdir))
+    out["Constant velocity"] = _constant_velocity(ctx)
+    return out
 
 
-def _make_row(param: str, value: int | float, seed: int, point: Path, refine: Mapping[str, Any],
-              ev: Mapping[str, Any]) -> AblationRow:
-    metrics = {}
-    for conv in CONVENTIONS:
-        for short, name in (("l2", "l2"), ("col", "collision")):
-            for h in HORIZONS:
-                metrics[f"{conv}_{short}_{h}"] = float(ev["eval"][conv][name][h])
-    stats = refine["primitive_stats"]
-    return AblationRow(param=param, value=value, seed=seed, metrics=metrics,
-                       n_samples=int(ev["eval"]["n_samples"]), n_parse_failed=int(ev["predict"]["n_parse_failed"]),
-                       mean_tokens=float(ev["predict"]["mean_tokens"]), mean_ess=float(stats["mean_ess"]),
-                       refined_freq={p["name"]: float(p["freq_refined"]) for p in stats["primitives"]},
-                       run_dir=str(point))
+def _baseline_record(ctx: _Ctx, ev: Mapping[str, Any], where: str) -> dict[str, Any]:
+    values, units = metric_values(ev["eval"], ctx.presets)
+    return {"metrics": values, "units": units, "counts": _counts(ev["eval"], ctx.presets[0]), "dir": where}
 
 
-def _run_point(cfg: RecipeConfig, param: str, value: int | float, out: Path, data: Any, base: Path) -> AblationRow:
-    """One (value, seed): [warmstart] -> refine -> bootstrap -> predict -> eval (``cfg`` carries the seed)."""
-    from rbencore_nav.recipe.stages import run_train_stage
+def _constant_velocity(ctx: _Ctx) -> dict[str, Any]:
+    import json
 
-    vcfg = with_value(cfg, param, value)
-    point = out / point_name(param, value, cfg.seed)
-    if param == "refine.k":
-        warm = out / f"warmstart_s{cfg.seed}"
-        run_train_stage(cfg, "warmstart", warm, data, base)  # shared by every K of this seed
-    else:
-        warm = point / "warmstart"
-        run_train_stage(vcfg, "warmstart", warm, data, base)
-    refine = _refine(vcfg, warm, point / "refine", data)
-    boot = run_train_stage(vcfg, "bootstrap", point / "bootstrap", data, base,
-                           refined=str(point / "refine" / "refined.jsonl"))
-    ev = _predict_eval(vcfg, point, boot, data)
-    row = _make_row(param, value, cfg.seed, point, refine, ev)
-    log.warning("ablate %s=%s seed %d: UniAD L2 %.3f m, col %.3f %%", param, value, cfg.seed,
-                row.metrics["uniad_l2_avg"], row.metrics["uniad_col_avg"])
-    return row
+    from rbencore_nav.core.provenance import atomic_write_text
+    from rbencore_nav.recipe.demo import constant_velocity_predictions, evaluate_predictions
+
+    pdir = ctx.out / "baselines" / "predict" / "constant_velocity"
+    rows = [{"token": t, "trajectory": traj, "parse_failed": False}
+            for t, traj in constant_velocity_predictions(list(ctx.data.val)).items()]
+    atomic_write_text(pdir / "predictions.jsonl", "".join(json.dumps(r) + "\n" for r in rows))
+    ev = {"eval": evaluate_predictions(pdir / "predictions.jsonl", ctx.gt, ctx.presets)}
+    return _baseline_record(ctx, ev, str(pdir))
 
 
 # ------------------------------------------------------------------------------------------ outputs
 
 
-def rows_csv(rows: Sequence[AblationRow]) -> str:
-    """CSV text of ``rows`` (header = union of the flat keys, first-seen order)."""
-    flat = [r.flat() for r in rows]
-    cols: list[str] = []
-    for f in flat:
-        cols += [k for k in f if k not in cols]
+def tidy_rows(param: str, cells: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
+    """One row per cell x metric (:data:`CSV_COLUMNS` plus the ``K`` / ``d`` alias of ``value``), metrics first,
+    then ``refined_freq.<primitive>`` (fraction), ``mean_ess`` and ``mean_tokens``."""
+    alias = SHORT.get(param)
+    rows = []
+    for c in cells:
+        extra = {**{f"refined_freq.{k}": (v, "fraction") for k, v in c["refined_freq"].items()},
+                 "mean_ess": (c["mean_ess"], "samples"), "mean_tokens": (c["mean_tokens"], "tokens")}
+        items = [(m, v, c["units"].get(m, "")) for m, v in c["metrics"].items()]
+        items += [(m, v, u) for m, (v, u) in extra.items()]
+        for metric, y, unit in items:
+            row = {"param": param, "value": c["value"], "seed": c["seed"], "metric": metric,
+                   "y": "" if y is None else y, "unit": unit, **{k: c["counts"][k] for k in CSV_COLUMNS[6:10]},
+                   "reused": c["reused"], "cell": c["cell"]}
+            if alias is not None:
+                row = {"param": param, "value": c["value"], alias: c["value"], **row}
+            rows.append(row)
+    return rows
+
+
+def write_csv(path: Path, rows: Sequence[Mapping[str, Any]]) -> Path:
+    """Write dict rows as CSV (header = the first row's keys)."""
+    import csv
+    import io
+
+    from rbencore_nav.core.provenance import atomic_write_text
+
     buf = io.StringIO()
-    writer = csv.DictWriter(buf, fieldnames=cols, lineterminator="\n")
+    writer = csv.DictWriter(buf, fieldnames=list(rows[0]) if rows else list(CSV_COLUMNS), lineterminator="\n")
     writer.writeheader()
-    writer.writerows(flat)
-    return buf.getvalue()
+    writer.writerows(rows)
+    return atomic_write_text(path, buf.getvalue())
 
 
-def _by_value(rows: Sequence[AblationRow], get: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Sorted distinct values, mean and std (ddof=0) over seeds of ``get(row)``."""
-    xs = sorted({r.value for r in rows})
-    ys = [np.array([get(r) for r in rows if r.value == x], dtype=np.float64) for x in xs]
-    return np.array(xs, dtype=np.float64), np.array([y.mean() for y in ys]), np.array([y.std() for y in ys])
-
-
-def plot_metrics(rows: Sequence[AblationRow], path: Path) -> Path:
-    """2x2 panels (UniAD / ST-P3 x L2 / collision) of the metric vs the ablated value, mean ± std over seeds."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    param = rows[0].param
-    fig, axes = plt.subplots(2, 2, figsize=(8.0, 5.6), dpi=110, sharex=True)
-    panels = [(c, s, lab) for c in CONVENTIONS for s, lab in (("l2", "L2 avg (m)"), ("col", "collision avg (%)"))]
-    for ax, (conv, short, label) in zip(axes.flat, panels, strict=True):
-        x, m, s = _by_value(rows, lambda r, k=f"{conv}_{short}_avg": r.metrics[k])
-        ax.errorbar(x, m, yerr=s, marker="o", capsize=3)
-        ax.set_title(f"{conv.upper()} {label}", fontsize=9)
-        ax.grid(True, alpha=0.3)
-        if param == "refine.k":
-            ax.set_xscale("log", base=2)
-    n_seeds = len({r.seed for r in rows})
-    for ax in axes[1]:
-        ax.set_xlabel(f"{param} (mean ± std over {n_seeds} seed{'s' if n_seeds > 1 else ''})")
-    fig.tight_layout()
-    return _save(fig, path)
-
-
-def plot_frequency(rows: Sequence[AblationRow], path: Path, d: float | None) -> Path:
-    """Refined primitive frequency vs the ablated value (one line per primitive) with the warmstart rate 1 - d."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    param = rows[0].param
-    fig, ax = plt.subplots(figsize=(6.4, 3.8), dpi=110)
-    for name in rows[0].refined_freq:
-        x, m, s = _by_value(rows, lambda r, n=name: r.refined_freq[n])
-        ax.errorbar(x, m, yerr=s, marker="o", capsize=2, label=name)
-    if param == "refine.k":
-        ax.axhline(1.0 - float(d), color="k", ls="--", lw=1, label="warmstart 1 - d")
-        ax.set_xscale("log", base=2)
-    else:
-        xs = np.array(sorted({r.value for r in rows}), dtype=np.float64)
-        ax.plot(xs, 1.0 - xs, "k--", lw=1, label="warmstart 1 - d")
-    ax.set_ylim(0, 1)
-    ax.set_xlabel(param)
-    ax.set_ylabel("refined frequency")
-    ax.legend(fontsize=7, ncol=2)
-    ax.grid(True, alpha=0.3)
-    fig.tight_layout()
-    return _save(fig, path)
-
-
-def _save(fig: Any, path: Path) -> Path:
-    import matplotlib.pyplot as plt
-
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, bbox_inches="tight")
-    plt.close(fig)
-    return path
-
-
-def fit_scaling(rows: Sequence[AblationRow], out: Path, y_col: str = DEFAULT_FIT_COL,
-                n_boot: int = 2000) -> tuple[dict[str, Any] | None, str, Path | None]:
-    """Fit ``y = (a/K)^b + c`` to ``y_col`` over the rows and plot it; never raises on a failed fit.
+def fit_study(cells: Sequence[Mapping[str, Any]], metric: str, *, n_boot: int = 2000) -> dict[str, Any]:
+    """Fit ``y = (a/K)^b + c`` to ``metric`` over the cells; never raises on a refused or failed fit.
 
     Returns:
-        ``(fit dict with y_col, "", plot path)`` or ``(None, reason, None)`` when the fit is impossible.
+        ``ScalingFit.to_dict()`` plus ``metric``, ``ok`` (no degeneracy flag) and ``note``; a refused fit (fewer
+        than 3 distinct K, a missing value) has null parameters and its reason in ``degenerate``.
     """
-    from rbencore_nav.metrics.scaling import fit_k_scaling
+    from rbencore_nav.metrics.scaling import fit_k_scaling, unfitted
 
-    if y_col not in METRIC_COLUMNS:
-        raise ValueError(f"fit column {y_col!r} is not a metric column; valid: {', '.join(METRIC_COLUMNS)}")
-    k = [float(r.value) for r in rows]
-    y = [r.metrics[y_col] for r in rows]
-    n_k = len(set(k))
-    if n_k < 3:
-        return None, f"scaling fit skipped: {n_k} distinct K (need >= 3)", None
-    try:
-        fit = fit_k_scaling(k, y, n_boot=n_boot, seed=0)
-        from rbencore_nav.viz.scaling import plot_scaling
+    pts = [(float(c["k"]), c["metrics"].get(metric)) for c in cells]
+    if any(y is None for _, y in pts):
+        if metric not in cells[0]["metrics"]:
+            raise ValueError(f"fit metric {metric!r} is not a study metric; valid: {', '.join(cells[0]['metrics'])}")
+        fit, note = unfitted([k for k, _ in pts], "invalid_values"), "some cells have no value for the metric"
+    else:
+        ks, ys = [k for k, _ in pts], [float(y) for _, y in pts]
+        try:
+            fit, note = fit_k_scaling(ks, ys, n_boot=n_boot, seed=0), ""
+        except ValueError as exc:
+            fit, note = unfitted(ks, "few_k"), f"refused: {exc}"
+        except RuntimeError as exc:
+            fit, note = unfitted(ks), str(exc)
+    d = fit.to_dict()
+    if fit.boot_params is not None:
+        import numpy as np
 
-        fig, _ = plot_scaling(fit, k, y, y_label=y_col)
-        path = _save(fig, out / "k_scaling.png")
-    except (ValueError, RuntimeError, FloatingPointError, np.linalg.LinAlgError) as exc:
-        log.warning("scaling fit of %s skipped: %s", y_col, exc)
-        return None, f"scaling fit skipped: {exc}", None
-    return {**fit.to_dict(), "formula": fit.formula(), "y_col": y_col}, "", path
+        grid = np.geomspace(min(ks), max(ks), 100)
+        lo, hi = fit.predict_band(grid)
+        d["band"] = {"k": grid.tolist(), "low": lo.tolist(), "high": hi.tolist()}
+    return {**d, "formula": None if "a" in d and d["a"] is None else fit.formula(), "metric": metric,
+            "ok": not fit.degenerate, "note": note or ", ".join(fit.degenerate)}
+
+
+def strict(obj: Any) -> Any:
+    """``obj`` with every non-finite float replaced by None (for strict JSON)."""
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, Mapping):
+        return {k: strict(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [strict(v) for v in obj]
+    return obj
 
 
 # ------------------------------------------------------------------------------------------ entry point
 
 
-def run_ablation(cfg: RecipeConfig, out_dir: str | Path, *, param: str, values: Sequence[Any],
-                 seeds: Sequence[int] = (0,), data_root: str | Path | None = None,
-                 fit_col: str = DEFAULT_FIT_COL, n_boot: int = 2000) -> AblationReport:
-    """Run the recipe once per (value, seed) of ``param`` and tabulate, plot and (for K) fit the results.
+def _progress_line(i: int, n: int, cell: Cell, rec: Mapping[str, Any], run_times: list[float], param: str,
+                   headline: str) -> str:
+    left = n - i
+    eta = (sum(run_times) / len(run_times)) * left if run_times else 0.0
+    y = rec["metrics"].get(headline)
+    shown = "n/a" if y is None else f"{y:.3f} {rec['units'].get(headline, '')}".strip()
+    how = "reused" if rec["reused"] else f"ran in {rec['seconds']:.1f} s"
+    return (f"ablate cell {i}/{n} {param}={_fmt_value(cell.value)} seed {cell.seed}: {how}; {headline} {shown}; "
+            f"ETA {eta:.0f} s")
+
+
+def run_study(cfg: RecipeConfig, out_dir: str | Path, *, param: str, values: Sequence[Any],
+              seeds: Sequence[int] = (0,), data_root: str | Path | None = None, fit_metric: str | None = None,
+              n_boot: int = 2000, baselines: bool = True, warmstart_per_seed: bool = False, overwrite: bool = True,
+              figures: bool = True) -> StudyReport:
+    """Run (or resume) the study of ``param`` over ``values`` x ``seeds`` and write its table, JSON and figures.
 
     Args:
-        cfg: The base recipe (driving domain; its seed prepares the data and the tiny base checkpoint).
-        out_dir: Ablation folder (run folders, CSV, JSON, plots); re-running resumes.
-        param: ``refine.k`` or ``warmstart.d``.
-        values: Values of ``param`` (K: integers >= 1; d: in [0, 1]); distinct.
-        seeds: Recipe seeds; each (value, seed) is a separate run.
+        cfg: The base recipe (driving domain; its seed prepares the data, the base checkpoint and the warm start).
+        out_dir: Study folder; re-running resumes (finished cells are reused).
+        param: Any dotted config field (``refine.k``, ``warmstart.d``, ``refine.temperature``, ...) or
+            ``refine.seed`` (values are refinement seeds; ``seeds`` is then ignored).
+        values: Values of ``param`` (typed like the field); distinct.
+        seeds: Refinement seeds; each (value, seed) is a cell.
         data_root: Where data and the tiny base are cached (default: ``out_dir``).
-        fit_col: Metric column the K-scaling law is fitted to (default ``uniad_col_avg``, percent).
-        n_boot: Bootstrap resamples of the fit's CI (used only when K values repeat, i.e. several seeds).
+        fit_metric: Metric of the K-scaling fit (``refine.k`` only; default: headline preset's ``collision.avg``).
+        n_boot: Bootstrap resamples of the fit's CI (effective with several seeds per K).
+        baselines: Also train / evaluate the baseline methods (reference lines of the figures).
+        warmstart_per_seed: Train one warm start per seed (and value) instead of sharing one.
+        overwrite: Re-run a cell step whose config or inputs changed (False: refuse, naming what differs).
+        figures: Write the figures (:func:`rbencore_nav.viz.study.write_study_figures`).
 
     Returns:
-        The :class:`AblationReport` (also written to ``out_dir/ablation.json``).
+        The :class:`StudyReport` (the same content is in ``out_dir/ablation.json``).
 
     Raises:
-        ValueError: Unsupported ``param``, bad values/seeds, a non-driving recipe or no evaluation data.
+        ValueError: Bad field, values or seeds, a non-driving recipe, or no evaluation data.
     """
+    from rbencore_nav.core.progress import progress_bar
+    from rbencore_nav.evaluation.reference_files import load_planning_gt
     from rbencore_nav.recipe.base import resolve_base
     from rbencore_nav.recipe.data import prepare_data
 
-    vals, seed_list = _check_values(param, values), _check_seeds(seeds)
-    if fit_col not in METRIC_COLUMNS:
-        raise ValueError(f"fit column {fit_col!r} is not a metric column; valid: {', '.join(METRIC_COLUMNS)}")
+    vals, seed_list = check_values(cfg, param, values), _check_seeds(seeds)
     if cfg.data.domain != "driving":
-        raise ValueError(f"ablate evaluates open-loop planning (UniAD/ST-P3); data.domain {cfg.data.domain!r} "
-                         "is not supported")
+        raise ValueError(f"ablate evaluates open-loop planning ({', '.join(cfg.eval.metrics)}); data.domain "
+                         f"{cfg.data.domain!r} is not supported")
+    top = param.split(".")[0]
+    cells = plan_cells(param, vals, seed_list, warm_per_value=top in WARM_SECTIONS, warm_per_seed=warmstart_per_seed)
     out = Path(out_dir)
     root = Path(data_root) if data_root is not None else out
     data = prepare_data(cfg, root)
@@ -406,27 +519,43 @@ def run_ablation(cfg: RecipeConfig, out_dir: str | Path, *, param: str, values: 
         raise ValueError(f"ablate needs evaluation data (data.val and data.eval_gt); source {data.source!r} has "
                          f"{len(data.val)} val demonstrations and eval_gt={data.eval_gt!r}")
     base = resolve_base(cfg, root, data.train, data.types)
-    rows = [_run_point(dataclasses.replace(cfg, seed=s), param, v, out, data, base)
-            for s in seed_list for v in vals]
-    return _write_outputs(cfg, param, rows, out, fit_col, n_boot, {"values": vals, "seeds": seed_list})
+    gt = load_planning_gt(data.eval_gt).subset([d.id for d in data.val])
+    ctx = _Ctx(cfg, param, out, data, base, gt, overwrite, warmstart_per_seed,
+               shared_warm=top not in WARM_SECTIONS and not warmstart_per_seed)
+    headline = fit_metric or f"{cfg.eval.metrics[0]}.collision.avg"
+    records, run_times = [], []
+    with progress_bar(len(cells), desc=f"ablate {param}", unit="cell") as bar:
+        for i, cell in enumerate(cells, 1):
+            rec = run_cell(ctx, cell)
+            records.append(rec)
+            if not rec["reused"]:
+                run_times.append(rec["seconds"])
+            log.info("%s", _progress_line(i, len(cells), cell, rec, run_times, param, headline))
+            bar.update(1)
+    base_recs = run_baselines(ctx) if baselines else {}
+    fit = fit_study(records, headline, n_boot=n_boot) if param == "refine.k" else None
+    return _write(ctx, records, base_recs, fit, {"values": vals, "seeds": seed_list, "fit_metric": headline,
+                                                 "warmstart_per_seed": warmstart_per_seed}, figures)
 
 
-def _write_outputs(cfg: RecipeConfig, param: str, rows: list[AblationRow], out: Path, fit_col: str, n_boot: int,
-                   spec: dict[str, Any]) -> AblationReport:
-    col = SUPPORTED[param]
-    files = [atomic_write_text(out / "ablation.csv", rows_csv(rows))]
-    files.append(plot_metrics(rows, out / f"metrics_vs_{col}.png"))
-    files.append(plot_frequency(rows, out / f"primitive_freq_vs_{col}.png", cfg.warmstart.d))
-    fit, note = None, ""
-    if param == "refine.k":
-        fit, note, plot = fit_scaling(rows, out, fit_col, n_boot)
-        if plot is not None:
-            files.append(plot)
-        elif note:
-            log.warning("%s", note)
+def _write(ctx: _Ctx, cells: list[dict[str, Any]], baselines: dict[str, Any], fit: dict[str, Any] | None,
+           spec: dict[str, Any], figures: bool) -> StudyReport:
+    out = ctx.out
+    n_reused = sum(bool(c["reused"]) for c in cells)
+    files = [write_csv(out / "ablation.csv", tidy_rows(ctx.param, cells))]
+    resolved = {"param": ctx.param, **spec, "recipe": ctx.cfg.to_dict()}
+    study = strict({"param": ctx.param, "column": SHORT.get(ctx.param, ctx.param), **spec,
+                    "protocol": "refinement seeds share the warm start unless it depends on the swept field",
+                    "presets": list(ctx.presets), "cells": cells, "baselines": baselines, "fit": fit,
+                    "counts": {"n_cells": len(cells), "n_reused": n_reused, "n_run": len(cells) - n_reused},
+                    "config": ctx.cfg.to_dict(), "env": env_block(resolved)})
+    if figures:
+        from rbencore_nav.viz.study import write_study_figures
+
+        files += write_study_figures(study, out)
     files.append(out / "ablation.json")
-    report = AblationReport(param=param, rows=tuple(rows), fit=fit, fit_note=note,
-                            files=tuple(str(f) for f in files), config=cfg.to_dict())
-    resolved = {"param": param, **spec, "fit_col": fit_col, "recipe": cfg.to_dict()}
-    atomic_write_json(out / "ablation.json", {**report.to_dict(), "ablation": resolved, "env": env_block(resolved)})
-    return report
+    study["files"] = [str(f) for f in files]
+    atomic_write_json(out / "ablation.json", study, allow_nan=False)
+    if fit is not None and not fit["ok"]:
+        log.warning("K-scaling fit of %s is not trustworthy: %s", fit["metric"], fit["note"])
+    return StudyReport(ctx.param, tuple(cells), baselines, fit, n_reused, tuple(str(f) for f in files))

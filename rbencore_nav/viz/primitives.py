@@ -80,7 +80,7 @@ def plot_primitive_frequencies(names: Sequence[str], series: Sequence[FrequencyS
     for i, s in enumerate(series):
         f = np.array([float(s.freq.get(n, 0.0)) for n in names])
         lo, hi = wilson_interval(f, s.n)
-        err = np.vstack([f - lo, hi - f])
+        err = np.clip(np.vstack([f - lo, hi - f]), 0.0, None)  # rounding at p = 0 or 1
         ax.bar(x + (i - (len(series) - 1) / 2) * width, f, width, yerr=err, capsize=2,
                color=PRIMITIVE_BAR_COLORS[i % len(PRIMITIVE_BAR_COLORS)], label=f"{s.label} (n={s.n})",
                error_kw={"lw": 0.8})
