@@ -122,6 +122,7 @@ def run(args: argparse.Namespace) -> int:
         _print_fit(report.fit)
         if not report.fit_ok:
             print(f"rbencore-nav ablate: K-scaling fit of {report.fit['metric']} refused or degenerate: "
-                  f"{report.fit['note']} (see `rbencore-nav fit-scaling --help`)", file=sys.stderr)
+                  f"{', '.join(report.fit['degenerate'])} ({report.fit['note']}; see `rbencore-nav fit-scaling --help`)",
+                  file=sys.stderr)
             return EXIT_THRESHOLD
     return EXIT_OK

@@ -138,21 +138,23 @@ def bev_inputs(args: argparse.Namespace, preds: list[tuple[str, Path]]) -> list[
 def _run_bev(args: argparse.Namespace, preds: list[tuple[str, Path]]) -> list[Path]:
     from rbencore_nav.evaluation.report import resolve_metric
     from rbencore_nav.viz.bev import plot_bev, plot_bev_grid
+    from rbencore_nav.viz.style import method_colors
 
     preset = resolve_metric(args.metric, "planning").preset
     items = bev_inputs(args, preds)
+    colors = method_colors([n for n, _ in preds])
     if args.grid:
         names = [n for n, _ in preds]
         fig, _ = plot_bev_grid([it["token"] for it in items], {it["token"]: it["occ"] for it in items},
                                {it["token"]: it["gt"] for it in items},
                                {n: {it["token"]: it["preds"][n] for it in items if n in it["preds"]} for n in names},
                                collisions={n: {it["token"]: it["collisions"][n] for it in items if n in it["preds"]}
-                                           for n in names}, convention=preset)
+                                           for n in names}, convention=preset, colors=colors)
         return [_save(fig, args.out / "bev_grid.png")]
     out = []
     for it in items:
         fig, _ = plot_bev(it["occ"], it["gt"], it["preds"], collisions=it["collisions"], title=it["token"],
-                          convention=preset)
+                          convention=preset, colors=colors)
         out.append(_save(fig, args.out / f"{_safe(it['token'])}.png"))
     return out
 
@@ -182,8 +184,10 @@ def _run_navitrace(args: argparse.Namespace, preds: list[tuple[str, Path]]) -> l
     from rbencore_nav.metrics.navitrace.geometry import penalty_mask
     from rbencore_nav.metrics.navitrace.scoring import score_trace
     from rbencore_nav.viz.navitrace_overlay import plot_trace_overlay
+    from rbencore_nav.viz.style import method_colors
 
     spec = resolve_metric(args.metric, "navitrace")
+    colors = method_colors([n for n, _ in preds])
     loaded = {n: load_navitrace_predictions(p) for n, p in preds}
     wanted = set(args.samples) if args.samples else None
     limit = None if wanted else (args.first if args.first is not None else 4)
@@ -206,7 +210,8 @@ def _run_navitrace(args: argparse.Namespace, preds: list[tuple[str, Path]]) -> l
                     px[name] = pts
             mask = penalty_mask(sample.segmentation_mask, gts[0], emb) if args.penalty_mask else None
             fig, _ = plot_trace_overlay(image, gts, px, penalty_mask=mask, score=scores or None,
-                                        title=f"{sample.sample_id} / {emb}")
+                                        title=f"{sample.sample_id} / {emb}", instruction=sample.task or None,
+                                        colors=colors)
             out.append(_save(fig, args.out / f"{_safe(sample.sample_id)}_{_safe(emb)}.png"))
     if wanted is not None and wanted - seen:
         raise ValueError(f"samples not found in {args.gt}: {sorted(wanted - seen)[:5]}")

@@ -3,9 +3,14 @@
 Frame: the current LiDAR frame in metres, **x right, y forward** (forward is up in the plot), equal aspect.
 The occupancy grid is drawn with ``origin="lower"`` so cell ``[row, col]`` sits at
 ``x = -50 + 0.5 col``, ``y = -50 + 0.5 row`` (the metric's layout, :mod:`rbencore_nav.metrics.planning.scoring`).
-The union of the occupied cells of the 6 future frames is shaded; cells that are 255 (past the scene end) and
-never occupied are tinted separately. The ego footprint (never rotated, centre 0.5 m ahead of the waypoint) is
-drawn at every step; counted collisions (footprint hit, GT footprint clear) get a red X.
+Obstacles are drawn **per time step**: the cells occupied at step t are shaded in the t-th colour of
+``style.BEV_TIME_CMAP`` (light = 0.5 s, dark = 3 s; a colour bar names the steps), so a box that the ego only
+passes after it moved away does not look like a collision; :func:`plot_bev_steps` draws one panel per step
+instead. Cells that are 255 (past the scene end) and never occupied are tinted separately. The ego footprint
+(never rotated, centre 0.5 m ahead of the waypoint) is drawn at every step; counted collisions (footprint hit at
+that step, GT footprint clear) get a red X with a legend entry per method. The title carries each method's mean
+L2 over the steps and its number of colliding steps. Methods keep their colour across images
+(``style.method_colors``; pass ``colors`` to share one mapping between calls).
 
 Example:
     >>> fig, ax = plot_bev(occ[i], gt[i], {"model": pred[i]}, title=token)   # doctest: +SKIP
@@ -23,7 +28,7 @@ import numpy as np
 from rbencore_nav.metrics.planning.conventions import PlanningPreset, get_planning_preset
 from rbencore_nav.viz import style
 
-__all__ = ["plot_bev", "plot_bev_grid"]
+__all__ = ["plot_bev", "plot_bev_grid", "plot_bev_steps", "summary_title", "time_colors"]
 
 
 def _new_figure(size_in: tuple[float, float]) -> Any:
@@ -61,26 +66,52 @@ def _auto_collisions(occ: np.ndarray, gt: np.ndarray, preds: dict[str, np.ndarra
     return {name: hits[:, j + 1] & ~hits[:, 0] for j, name in enumerate(preds)}
 
 
-def _draw_grid(ax: Any, occ: np.ndarray, preset: PlanningPreset) -> None:
+def time_colors(n: int) -> list[tuple[float, float, float, float]]:
+    """``n`` RGBA colours of ``style.BEV_TIME_CMAP`` from light (first step) to dark (last step)."""
+    from matplotlib import colormaps
+
+    cmap = colormaps[style.BEV_TIME_CMAP]
+    return [cmap(v) for v in np.linspace(0.3, 1.0, n)]
+
+
+def _draw_grid(ax: Any, occ: np.ndarray, preset: PlanningPreset, steps: Sequence[int] | None = None) -> None:
+    """Shade the ignore cells, then the occupied cells of each step in ``steps`` (default all) in its colour."""
     from matplotlib.colors import ListedColormap
 
     ignore = occ == preset.ignore_value
-    occupied = ((occ != 0) & ~ignore).any(axis=0)
-    layer = np.where(occupied, 2, np.where(ignore.any(axis=0), 1, 0)).astype(float)
-    cmap = ListedColormap(["#ffffff", style.BEV_IGNORE_COLOR, style.BEV_OCCUPIED_COLOR])
+    occupied = (occ != 0) & ~ignore
     lo, hi = preset.grid_lower, preset.grid_upper
-    ax.imshow(layer, cmap=cmap, vmin=0, vmax=2, origin="lower", extent=(lo, hi, lo, hi), interpolation="nearest",
-              zorder=0)
+    kw = {"origin": "lower", "extent": (lo, hi, lo, hi), "interpolation": "nearest", "vmin": 0, "vmax": 1}
+    never = ignore.any(axis=0) & ~occupied.any(axis=0)
+    ax.imshow(np.ma.masked_where(~never, never.astype(float)), cmap=ListedColormap([style.BEV_IGNORE_COLOR]),
+              zorder=0, **kw)
+    colors = time_colors(occ.shape[0])
+    for t in range(occ.shape[0]) if steps is None else steps:
+        layer = np.ma.masked_where(~occupied[t], occupied[t].astype(float))
+        ax.imshow(layer, cmap=ListedColormap([colors[t]]), alpha=style.BEV_OBSTACLE_ALPHA, zorder=1 + t * 1e-3, **kw)
 
 
-def _draw_traj(ax: Any, traj: np.ndarray, color: str, label: str, preset: PlanningPreset, dashed: bool) -> None:
+def _time_colorbar(ax: Any, preset: PlanningPreset) -> None:
+    from matplotlib.cm import ScalarMappable
+    from matplotlib.colors import BoundaryNorm, ListedColormap
+
+    n = preset.horizon
+    norm = BoundaryNorm(np.arange(n + 1) + 0.5, n)
+    sm = ScalarMappable(norm=norm, cmap=ListedColormap(time_colors(n)))
+    cb = ax.figure.colorbar(sm, ax=ax, fraction=0.046, pad=0.02, ticks=np.arange(1, n + 1))
+    cb.ax.set_yticklabels([f"{(t + 1) * preset.dt:g} s" for t in range(n)])
+    cb.ax.set_title("obstacles\nat t", fontsize=7)
+
+
+def _draw_traj(ax: Any, traj: np.ndarray, color: str, label: str, preset: PlanningPreset, dashed: bool,
+               steps: Sequence[int] | None = None) -> None:
     from matplotlib.patches import Rectangle
 
     path = np.vstack([[0.0, 0.0], traj])
     ax.plot(path[:, 0], path[:, 1], "--" if dashed else "-", color=color, lw=2.0, marker="o", ms=3.5,
             label=label, zorder=4)
     w, h = preset.ego_width, preset.ego_length
-    for x, y in traj:
+    for x, y in traj if steps is None else traj[list(steps)]:
         ax.add_patch(Rectangle((x - w / 2, y + preset.ego_forward_offset - h / 2), w, h, facecolor=color,
                                edgecolor=color, alpha=style.BEV_FOOTPRINT_ALPHA, lw=1.0, zorder=3))
 
@@ -96,51 +127,125 @@ def _view(ax: Any, trajs: Sequence[np.ndarray], preset: PlanningPreset) -> None:
     ax.set_ylabel("y (m, forward)")
 
 
+def summary_title(title: str | None, gt: np.ndarray, preds: Mapping[str, np.ndarray],
+                  marks: Mapping[str, np.ndarray]) -> str:
+    """``title`` plus one line per method: mean L2 over the steps (m) and colliding steps (of T)."""
+    lines = [title] if title else []
+    for name, traj in preds.items():
+        l2 = float(np.linalg.norm(traj - gt, axis=-1).mean())
+        hit = np.asarray(marks.get(name, np.zeros(len(gt), dtype=bool)))
+        lines.append(f"{name}: L2 {l2:.2f} m, collision {int(hit.sum())}/{len(gt)} steps")
+    return "\n".join(lines)
+
+
+def _marks(occ: np.ndarray, gt: np.ndarray, preds: dict[str, np.ndarray], preset: PlanningPreset,
+           collisions: Mapping[str, Any] | None) -> dict[str, np.ndarray]:
+    if collisions is None:
+        return _auto_collisions(occ, gt, preds, preset)
+    return {k: np.asarray(v, dtype=bool).reshape(preset.horizon) for k, v in collisions.items()}
+
+
 def plot_bev(occupancy_6: Any, gt: Any, preds: Mapping[str, Any], *,
              collisions: Mapping[str, Any] | None = None, ax: Any = None, title: str | None = None,
-             convention: str | PlanningPreset = "uniad") -> tuple[Any, Any]:
-    """Draw one token's BEV: occupancy union, GT and predicted trajectories, footprints, collision markers.
+             convention: str | PlanningPreset = "uniad", colors: Mapping[str, str] | None = None,
+             colorbar: bool = True) -> tuple[Any, Any]:
+    """Draw one token's BEV: time-graded obstacles, GT and predicted trajectories, footprints, collision markers.
 
     Args:
         occupancy_6: ``(6, 200, 200)`` integer grid ``[row = y, col = x]`` (0 free, 255 past scene end).
         gt: ``(6, 2)`` GT waypoints (m, x right / y forward).
-        preds: ``{label: (6, 2) waypoints}``, drawn in ``style.COLORS`` order.
+        preds: ``{label: (6, 2) waypoints}``, drawn in ``colors`` (stable per method).
         collisions: ``{label: (6,) bool}`` steps to mark; default: computed with the metric's GT-masked
             footprint test.
         ax: Existing matplotlib axes; a new Agg figure of ``style.BEV_FIG_SIZE_IN`` at ``style.DPI`` otherwise.
-        title: Axes title.
+        title: First title line (e.g. the token); the L2 / collision lines follow.
         convention: Preset supplying grid and ego box.
+        colors: ``{label: colour}`` shared between figures; default ``style.method_colors(list(preds))``.
+        colorbar: Add the time-step colour bar.
 
     Returns:
         ``(fig, ax)``.
     """
     preset = get_planning_preset(convention)
     occ, gt_arr, pred_arr = _check(occupancy_6, gt, preds, preset)
-    if collisions is None:
-        marks = _auto_collisions(occ, gt_arr, pred_arr, preset)
-    else:
-        marks = {k: np.asarray(v, dtype=bool).reshape(preset.horizon) for k, v in collisions.items()}
+    marks = _marks(occ, gt_arr, pred_arr, preset, collisions)
     if ax is None:
         ax = _new_figure(style.BEV_FIG_SIZE_IN).add_subplot(1, 1, 1)
-    fig = ax.figure
     _draw_grid(ax, occ, preset)
-    _draw_traj(ax, gt_arr, style.GT_COLOR, "GT", preset, dashed=True)
-    for i, (name, traj) in enumerate(pred_arr.items()):
-        _draw_traj(ax, traj, style.COLORS[i % len(style.COLORS)], str(name), preset, dashed=False)
-        hit = marks.get(name, np.zeros(preset.horizon, dtype=bool))
-        if hit.any():
-            ax.scatter(traj[hit, 0], traj[hit, 1], color=style.COLLISION_COLOR, **style.BEV_COLLISION_MARKER)
+    _draw_methods(ax, gt_arr, pred_arr, marks, preset, colors)
     _view(ax, [gt_arr, *pred_arr.values()], preset)
-    if title:
-        ax.set_title(title)
-    ax.legend(loc="upper right", fontsize="small")
-    return fig, ax
+    ax.set_title(summary_title(title, gt_arr, pred_arr, marks), fontsize=8)
+    _legend(ax, occ, preset)
+    if colorbar:
+        _time_colorbar(ax, preset)
+    return ax.figure, ax
+
+
+def _draw_methods(ax: Any, gt: np.ndarray, preds: dict[str, np.ndarray], marks: Mapping[str, np.ndarray],
+                  preset: PlanningPreset, colors: Mapping[str, str] | None, steps: Sequence[int] | None = None
+                  ) -> None:
+    colors = dict(colors) if colors is not None else style.method_colors(list(preds))
+    _draw_traj(ax, gt, style.GT_COLOR, "GT", preset, dashed=True, steps=steps)
+    for name, traj in preds.items():
+        color = colors.get(name) or style.method_colors([*colors, name])[name]
+        _draw_traj(ax, traj, color, str(name), preset, dashed=False, steps=steps)
+        hit = marks.get(name, np.zeros(preset.horizon, dtype=bool)).copy()
+        if steps is not None:
+            hit &= np.isin(np.arange(preset.horizon), steps)
+        if hit.any():
+            ax.scatter(traj[hit, 0], traj[hit, 1], color=style.COLLISION_COLOR, label=f"collision: {name}",
+                       **style.BEV_COLLISION_MARKER)
+
+
+def _legend(ax: Any, occ: np.ndarray, preset: PlanningPreset) -> None:
+    from matplotlib.patches import Patch
+
+    handles, _ = ax.get_legend_handles_labels()
+    c = time_colors(preset.horizon)
+    handles.append(Patch(facecolor=c[-1], alpha=style.BEV_OBSTACLE_ALPHA, label="obstacles (by time step)"))
+    if (occ == preset.ignore_value).any():
+        handles.append(Patch(facecolor=style.BEV_IGNORE_COLOR, label="past scene end"))
+    ax.legend(handles=handles, loc="upper right", fontsize="x-small", framealpha=0.8)
+
+
+def plot_bev_steps(occupancy_6: Any, gt: Any, preds: Mapping[str, Any], *,
+                   collisions: Mapping[str, Any] | None = None, title: str | None = None,
+                   convention: str | PlanningPreset = "uniad", colors: Mapping[str, str] | None = None
+                   ) -> tuple[Any, np.ndarray]:
+    """One panel per time step: the obstacles of that step and each trajectory's footprint at that step.
+
+    Args: as :func:`plot_bev`.
+
+    Returns:
+        ``(fig, axes)`` with ``axes`` a ``(horizon,)`` object array; panel t is titled with its time.
+    """
+    preset = get_planning_preset(convention)
+    occ, gt_arr, pred_arr = _check(occupancy_6, gt, preds, preset)
+    marks = _marks(occ, gt_arr, pred_arr, preset, collisions)
+    n = preset.horizon
+    w, h = style.BEV_FIG_SIZE_IN
+    ncols = min(3, n)
+    fig = _new_figure((w * ncols, h * math.ceil(n / ncols) + 0.6))
+    axes = np.array(fig.subplots(math.ceil(n / ncols), ncols, squeeze=False), dtype=object).reshape(-1)
+    for t, ax in enumerate(axes):
+        if t >= n:
+            ax.set_visible(False)
+            continue
+        _draw_grid(ax, occ, preset, steps=[t])
+        _draw_methods(ax, gt_arr, pred_arr, marks, preset, colors, steps=[t])
+        _view(ax, [gt_arr, *pred_arr.values()], preset)
+        ax.set_title(f"t = {(t + 1) * preset.dt:g} s", fontsize=9)
+        _legend(ax, occ, preset)
+    fig.suptitle(summary_title(title, gt_arr, pred_arr, marks), fontsize=9)
+    fig.tight_layout()
+    return fig, axes[:n]
 
 
 def plot_bev_grid(tokens: Sequence[str], occupancy: Mapping[str, Any], gt: Mapping[str, Any],
                   preds: Mapping[str, Mapping[str, Any]], *, ncols: int = 3,
                   collisions: Mapping[str, Mapping[str, Any]] | None = None,
-                  convention: str | PlanningPreset = "uniad") -> tuple[Any, np.ndarray]:
+                  convention: str | PlanningPreset = "uniad", colors: Mapping[str, str] | None = None
+                  ) -> tuple[Any, np.ndarray]:
     """A grid of :func:`plot_bev` panels, one per token.
 
     Args:
@@ -151,6 +256,7 @@ def plot_bev_grid(tokens: Sequence[str], occupancy: Mapping[str, Any], gt: Mappi
         ncols: Panels per row.
         collisions: Optional ``{label: {token: (6,) bool}}``.
         convention: Preset supplying grid and ego box.
+        colors: ``{label: colour}``; default ``style.method_colors(list(preds))`` (same in every panel).
 
     Returns:
         ``(fig, axes)`` with ``axes`` a ``(rows, ncols)`` object array (unused panels are hidden).
@@ -161,6 +267,7 @@ def plot_bev_grid(tokens: Sequence[str], occupancy: Mapping[str, Any], gt: Mappi
         missing = [name for name, m in (("occupancy", occupancy), ("gt", gt)) if tok not in m]
         if missing:
             raise KeyError(f"token {tok!r} missing from: {', '.join(missing)}")
+    colors = dict(colors) if colors is not None else style.method_colors(list(preds))
     nrows = math.ceil(len(tokens) / ncols)
     w, h = style.BEV_FIG_SIZE_IN
     fig = _new_figure((w * ncols, h * nrows))
@@ -172,6 +279,6 @@ def plot_bev_grid(tokens: Sequence[str], occupancy: Mapping[str, Any], gt: Mappi
         tok = tokens[k]
         marks = None if collisions is None else {n: c[tok] for n, c in collisions.items() if tok in c}
         plot_bev(occupancy[tok], gt[tok], {n: p[tok] for n, p in preds.items() if tok in p}, collisions=marks, ax=ax,
-                 title=tok, convention=convention)
+                 title=tok, convention=convention, colors=colors)
     fig.tight_layout()
     return fig, axes

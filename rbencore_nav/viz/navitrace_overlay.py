@@ -1,6 +1,9 @@
 """NaviTrace image overlay: the scene image with GT trace(s), predictions and the optional penalty mask.
 
 Frames: pixel coordinates at native resolution, x = column, y = row, origin top-left (as the score uses).
+Each GT trace has its own colour and line style (``style.GT_TRACE_COLORS``), the start (first point of GT 0) and
+the goal (its last point) are marked, every method keeps one colour in all images (``style.method_colors``; pass
+``colors`` to share a mapping), the penalty mask has a legend entry, and the instruction is printed in a box.
 
 Example:
     >>> from rbencore_nav.metrics.navitrace.scoring import penalty_mask                       # doctest: +SKIP
@@ -59,9 +62,45 @@ def _new_axes(height: int, width: int) -> tuple[Any, Any]:
     return fig, fig.add_axes((0.0, 0.0, 1.0, 1.0 - 0.4 / (w_in * height / width + 0.4)))
 
 
+def _draw_gt(ax: Any, traces: Sequence[np.ndarray]) -> None:
+    pts0 = None
+    for j, gt in enumerate(traces):
+        pts = _as_trace(gt, f"GT trace {j}")
+        pts0 = pts if pts0 is None else pts0
+        ax.plot(pts[:, 0], pts[:, 1], color=style.GT_TRACE_COLORS[j % len(style.GT_TRACE_COLORS)],
+                ls=style.NAVITRACE_GT_LINESTYLES[j % len(style.NAVITRACE_GT_LINESTYLES)],
+                label=f"GT {j}" if len(traces) > 1 else "GT", **style.NAVITRACE_GT_STYLE)
+    if pts0 is not None and len(pts0):
+        ax.scatter(pts0[:1, 0], pts0[:1, 1], label="start", **style.START_MARKER)
+        ax.scatter(pts0[-1:, 0], pts0[-1:, 1], label="goal (end of GT 0)" if len(traces) > 1 else "goal",
+                   **style.GOAL_MARKER)
+
+
+def _draw_mask(ax: Any, mask: np.ndarray, shape: tuple[int, int], label: str) -> Any:
+    from matplotlib import colormaps
+    from matplotlib.patches import Patch
+
+    mask = np.asarray(mask, dtype=np.float64)
+    if mask.shape != shape:
+        raise ValueError(f"penalty_mask shape {mask.shape} differs from the image's {shape}")
+    ax.imshow(np.ma.masked_less_equal(mask, 0.0), cmap=style.NAVITRACE_PENALTY_CMAP, vmin=0.0,
+              vmax=style.NAVITRACE_PENALTY_VMAX, alpha=style.NAVITRACE_PENALTY_ALPHA, interpolation="nearest")
+    return Patch(facecolor=colormaps[style.NAVITRACE_PENALTY_CMAP](0.6), alpha=style.NAVITRACE_PENALTY_ALPHA,
+                 label=label)
+
+
+def _instruction(ax: Any, text: str) -> None:
+    import textwrap
+
+    ax.text(0.01, 0.01, textwrap.fill(text, style.NAVITRACE_INSTRUCTION_WRAP), transform=ax.transAxes, fontsize=8,
+            va="bottom", ha="left", bbox={"facecolor": "white", "alpha": 0.8, "edgecolor": "none"}, zorder=8)
+
+
 def plot_trace_overlay(image: Any, gt_traces_px: Sequence[np.ndarray], preds: Mapping[str, np.ndarray], *,
                        penalty_mask: np.ndarray | None = None, score: float | Mapping[str, float] | None = None,
-                       ax: Any = None, title: str | None = None) -> tuple[Any, Any]:
+                       ax: Any = None, title: str | None = None, instruction: str | None = None,
+                       colors: Mapping[str, str] | None = None,
+                       penalty_label: str = "penalty mask (shaded: off-path cost)") -> tuple[Any, Any]:
     """Draw GT trace(s) and predictions over the image.
 
     Args:
@@ -73,6 +112,9 @@ def plot_trace_overlay(image: Any, gt_traces_px: Sequence[np.ndarray], preds: Ma
         score: A score, or ``{label: score}``, shown in the title (NaN shows as "invalid").
         ax: Axes to draw into; a new figure sized to the image's aspect ratio is made when None.
         title: Title text placed before the score.
+        instruction: The task's instruction, printed in a box at the bottom left.
+        colors: ``{label: colour}`` shared between images; default ``style.method_colors(list(preds))``.
+        penalty_label: Legend label of the shaded penalty mask.
 
     Returns:
         ``(fig, ax)``. The axes keep the image frame (points outside the image are clipped).
@@ -81,24 +123,23 @@ def plot_trace_overlay(image: Any, gt_traces_px: Sequence[np.ndarray], preds: Ma
     height, width = rgb.shape[:2]
     fig, ax = _new_axes(height, width) if ax is None else (ax.figure, ax)
     ax.imshow(rgb, interpolation="nearest")
-    if penalty_mask is not None:
-        mask = np.asarray(penalty_mask, dtype=np.float64)
-        if mask.shape != (height, width):
-            raise ValueError(f"penalty_mask shape {mask.shape} differs from the image's {(height, width)}")
-        ax.imshow(np.ma.masked_less_equal(mask, 0.0), cmap=style.NAVITRACE_PENALTY_CMAP, vmin=0.0,
-                  vmax=style.NAVITRACE_PENALTY_VMAX, alpha=style.NAVITRACE_PENALTY_ALPHA, interpolation="nearest")
-    for j, gt in enumerate(gt_traces_px):
-        pts = _as_trace(gt, f"GT trace {j}")
-        ax.plot(pts[:, 0], pts[:, 1], label=f"GT {j}" if len(gt_traces_px) > 1 else "GT", **style.NAVITRACE_GT_STYLE)
-    colors = style.NAVITRACE_PRED_COLORS
-    for i, (name, pred) in enumerate(preds.items()):
+    mask_handle = None if penalty_mask is None else _draw_mask(ax, penalty_mask, (height, width), penalty_label)
+    _draw_gt(ax, gt_traces_px)
+    colors = dict(colors) if colors is not None else style.method_colors(list(preds))
+    for name, pred in preds.items():
         pts = _as_trace(pred, f"prediction {name!r}")
-        ax.plot(pts[:, 0], pts[:, 1], color=colors[i % len(colors)], label=str(name), **style.NAVITRACE_PRED_STYLE)
+        color = colors.get(name) or style.method_colors([*colors, name])[name]
+        ax.plot(pts[:, 0], pts[:, 1], color=color, label=str(name), **style.NAVITRACE_PRED_STYLE)
     ax.set_xlim(-0.5, width - 0.5)
     ax.set_ylim(height - 0.5, -0.5)
     ax.set_axis_off()
-    if gt_traces_px or preds:
-        ax.legend(loc="upper right", fontsize=8, framealpha=0.7)
+    handles, _ = ax.get_legend_handles_labels()
+    if mask_handle is not None:
+        handles.append(mask_handle)
+    if handles:
+        ax.legend(handles=handles, loc="upper right", fontsize=8, framealpha=0.7)
+    if instruction:
+        _instruction(ax, instruction)
     text = _title(title, score)
     if text:
         ax.set_title(text, fontsize=10)

@@ -1,4 +1,8 @@
-"""``run_ablation`` / ``rbencore-nav ablate`` on the tiny recipe: a refine.k ablation with K in {1, 2, 3}."""
+"""``run_study`` / ``rbencore-nav ablate`` on the tiny recipe: cells, shared warm start, resume, change detection.
+
+One K study (K in {1, 2}, seeds {0, 1}) is run once per module; the other tests re-run it or change one input and
+count which cells were reused (every step skipped) and which ran again.
+"""
 
 from __future__ import annotations
 
@@ -11,138 +15,202 @@ from pathlib import Path
 import pytest
 
 from rbencore_nav.cli.main import main
-from rbencore_nav.recipe.study import METRIC_COLUMNS, point_name, run_ablation, with_value
+from rbencore_nav.recipe.study import (
+    check_values,
+    field_value,
+    fit_study,
+    plan_cells,
+    run_study,
+    tidy_rows,
+    with_value,
+)
 
-KS = [1, 2, 3]
-
-
-def _mtimes(root: Path) -> dict[str, int]:
-    files = [*root.rglob("stage.json"), *root.rglob("eval.json"), *root.rglob("adapter_model.safetensors")]
-    return {str(f.relative_to(root)): f.stat().st_mtime_ns for f in files}
+KS = [1, 2]
+SEEDS = (0, 1)
+REPO = Path(__file__).resolve().parents[2]
+TINY_OVERRIDES = ["data.max_train=4", "data.max_val=3", "warmstart.m=2", "train.max_steps=3", "train.batch_size=4",
+                  "train.time_budget_s=0", "refine.k=3", "refine.max_new_tokens=24", "predict.max_new_tokens=32",
+                  "predict.batch_size=4"]  # the session recipe of conftest.py
 
 
 @pytest.fixture(scope="module")
 def abl_cfg(tiny_cfg):
-    """The session recipe (same data and base) with one 2-sequence optimizer step per stage and short posterior
-    samples, to keep three refine -> bootstrap -> predict cycles cheap on CPU."""
+    """The session recipe with one 2-sequence optimizer step per stage and short posterior samples."""
     return dataclasses.replace(tiny_cfg, train=dataclasses.replace(tiny_cfg.train, max_steps=1, batch_size=2),
                                refine=dataclasses.replace(tiny_cfg.refine, max_new_tokens=12))
 
 
 @pytest.fixture(scope="module")
-def k_ablation(abl_cfg, tiny_recipe: dict, tmp_path_factory: pytest.TempPathFactory) -> dict:
+def k_study(abl_cfg, tiny_recipe: dict, tmp_path_factory: pytest.TempPathFactory) -> dict:
     out = tmp_path_factory.mktemp("ablate_k")
-    report = run_ablation(abl_cfg, out, param="refine.k", values=KS, seeds=(0,), data_root=tiny_recipe["root"],
-                          n_boot=0)
-    return {"out": out, "report": report, "mtimes": _mtimes(out)}
+    report = run_study(abl_cfg, out, param="refine.k", values=KS, seeds=SEEDS, data_root=tiny_recipe["root"],
+                       n_boot=0, figures=False)
+    return {"out": out, "report": report}
 
 
-def test_csv_rows_and_columns(k_ablation: dict, tiny_recipe: dict) -> None:
-    out, report = k_ablation["out"], k_ablation["report"]
+def _strict_load(path: Path) -> dict:
+    def refuse(token: str) -> float:
+        raise AssertionError(f"{path} holds a bare {token}")
+
+    return json.loads(path.read_text(), parse_constant=refuse)
+
+
+def test_cells_share_one_warm_start_and_baselines_reuse_it(k_study: dict, tiny_recipe: dict) -> None:
+    out, report = k_study["out"], k_study["report"]
+    assert [(c["value"], c["seed"]) for c in report.cells] == [(1, 0), (2, 0), (1, 1), (2, 1)]
+    assert sorted(p.name for p in (out / "warmstart").iterdir()) == ["shared"]
+    assert {c["warm_dir"] for c in report.cells} == {str(out / "warmstart" / "shared")}
+    assert report.n_reused == 0
+    n_train = len(tiny_recipe["data"].train)
+    for c in report.cells:
+        refine = json.loads((Path(c["dir"]) / "refine" / "stage.json").read_text())
+        assert refine["k"] == c["value"] and refine["config"]["recipe"]["seed"] == c["seed"]
+        rows = (Path(c["dir"]) / "refine" / "refined.jsonl").read_text().splitlines()
+        assert len(rows) == n_train and all(len(json.loads(r)["candidates"]) == c["value"] for r in rows)
+        assert c["config"]["refine"]["k"] == c["value"] and c["config"]["seed"] == c["seed"]
+        assert c["counts"]["n_samples"] == 3 and c["n_refined"] == n_train
+    # the random-primitives baseline is the shared warm start itself: no second warm start was trained
+    assert "Random primitives" in report.baselines and not (out / "baselines" / "warmstart").exists()
+    assert {"No reasoning", "All primitives", "Constant velocity"} <= set(report.baselines)
+    assert report.fit is not None and not report.fit_ok and "few_k" in report.fit["degenerate"]
+
+
+def test_tidy_csv_and_strict_json(k_study: dict) -> None:
+    out, report = k_study["out"], k_study["report"]
     with open(out / "ablation.csv", newline="") as fh:
         rows = list(csv.DictReader(fh))
-    header = list(rows[0])
-    names = [t.name for t in tiny_recipe["data"].types]
-    assert header[:2] == ["k", "seed"]
-    assert set(METRIC_COLUMNS) | {"n_parse_failed", "mean_tokens", "mean_ess", "run_dir"} <= set(header)
-    assert [c for c in header if c.startswith("freq_")] == [f"freq_{n}" for n in names]
-    assert [int(r["k"]) for r in rows] == KS and {r["seed"] for r in rows} == {"0"}
-    for r, rec in zip(rows, report.rows, strict=True):
-        assert int(r["n_samples"]) == 3 and 0 <= int(r["n_parse_failed"]) <= 3
-        assert all(math.isfinite(float(r[c])) for c in METRIC_COLUMNS)
-        assert all(0.0 <= float(r[c]) <= 100.0 for c in METRIC_COLUMNS if "_col_" in c)
-        assert 1.0 - 1e-9 <= float(r["mean_ess"]) <= int(r["k"]) + 1e-9
-        assert float(r["uniad_col_avg"]) == pytest.approx(rec.metrics["uniad_col_avg"])
-    assert float(rows[0]["mean_ess"]) == pytest.approx(1.0)  # K = 1: a single candidate has ESS 1
+    assert list(rows[0])[:4] == ["param", "value", "K", "seed"]
+    assert {"metric", "y", "unit", "n_fallback", "n_invalid", "reused", "cell"} <= set(rows[0])
+    metrics = list(report.cells[0]["metrics"])
+    assert "uniad.collision.avg" in metrics and "stp3.l2.avg" in metrics
+    per_cell = len(metrics) + len(report.cells[0]["refined_freq"]) + 2  # + mean_ess, mean_tokens
+    assert len(rows) == len(report.cells) * per_cell
+    col = [r for r in rows if r["metric"] == "uniad.collision.avg"]
+    assert [(int(r["K"]), int(r["seed"])) for r in col] == [(1, 0), (2, 0), (1, 1), (2, 1)]
+    assert all(r["unit"] == "percent" for r in col)
+    saved = _strict_load(out / "ablation.json")
+    assert saved["counts"] == {"n_cells": 4, "n_reused": 0, "n_run": 4}
+    assert saved["env"]["versions"]["numpy"] and "git_sha" in saved["env"]
+    assert saved["cells"][0]["config"]["refine"]["k"] == 1 and saved["seeds"] == list(SEEDS)
+    assert set(saved["cells"][0]["counts"]) >= {"n_valid", "n_invalid", "n_fallback"}
 
 
-def test_runs_share_one_warmstart_and_use_their_k(k_ablation: dict, tiny_recipe: dict) -> None:
-    out = k_ablation["out"]
-    assert sorted(p.name for p in out.glob("warmstart*")) == ["warmstart_s0"]
-    n_train = len(tiny_recipe["data"].train)
-    for k in KS:
-        point = out / point_name("refine.k", k, 0)
-        assert point.name == f"k{k}_s0" and not (point / "warmstart").exists()
-        stage = json.loads((point / "refine" / "stage.json").read_text())
-        assert stage["k"] == k and stage["config"]["warm_dir"] == str(out / "warmstart_s0")
-        refined = [json.loads(x) for x in (point / "refine" / "refined.jsonl").read_text().splitlines()]
-        assert len(refined) == n_train and all(len(r["candidates"]) == k for r in refined)
-        boot = json.loads((point / "bootstrap" / "stage.json").read_text())
-        assert boot["config"]["recipe"]["refine"]["k"] == k and boot["config"]["recipe"]["seed"] == 0
-        assert (point / "predict" / "predictions.json").is_file()
-    k1 = json.loads((out / "k1_s0" / "refine" / "primitive_stats.json").read_text())
-    assert all(p["freq_refined"] == p["freq_candidates"] for p in k1["primitives"])  # K = 1 resamples nothing
+def test_rerun_reuses_every_cell(k_study: dict, abl_cfg, tiny_recipe: dict) -> None:
+    again = run_study(abl_cfg, k_study["out"], param="refine.k", values=KS, seeds=SEEDS,
+                      data_root=tiny_recipe["root"], n_boot=0, baselines=False, figures=False)
+    assert again.n_reused == 4 and all(c["reused"] for c in again.cells)
+    assert [c["metrics"] for c in again.cells] == [c["metrics"] for c in k_study["report"].cells]
 
 
-def test_json_and_plots(k_ablation: dict) -> None:
-    out, report = k_ablation["out"], k_ablation["report"]
-    saved = json.loads((out / "ablation.json").read_text())
-    assert saved["param"] == "refine.k" and saved["column"] == "k" and len(saved["rows"]) == 3
-    assert saved["config"]["refine"]["k"] == 3 and saved["env"]["versions"]
-    assert saved["rows"] == [r.to_dict() for r in report.rows]
-    for name in ("metrics_vs_k.png", "primitive_freq_vs_k.png"):
-        assert (out / name).stat().st_size > 1000
-    assert (report.fit is None) == bool(report.fit_note)
-    assert (out / "k_scaling.png").is_file() == (report.fit is not None)
+def test_changed_value_reruns_only_its_cells(k_study: dict, abl_cfg, tiny_recipe: dict) -> None:
+    rep = run_study(abl_cfg, k_study["out"], param="refine.k", values=[1, 3], seeds=SEEDS,
+                    data_root=tiny_recipe["root"], n_boot=0, baselines=False, figures=False)
+    assert {(c["value"], c["seed"]): c["reused"] for c in rep.cells} == {(1, 0): True, (3, 0): False,
+                                                                         (1, 1): True, (3, 1): False}
 
 
-def test_fit_scaling_cli_accepts_the_csv(k_ablation: dict, capsys: pytest.CaptureFixture, tmp_path: Path) -> None:
-    out, report = k_ablation["out"], k_ablation["report"]
-    capsys.readouterr()
-    rc = main(["fit-scaling", str(out / "ablation.csv"), "--k-col", "k", "--y-col", "uniad_col_avg",
-               "--n-boot", "0"])
-    cap = capsys.readouterr()
-    # 3 distinct K satisfy fit_k_scaling's input contract, but three parameters through three K is a degenerate
-    # fit (few_k), as is non-convergence: exit 1 with the reasons on stderr (exit-code contract)
-    assert rc == 1 and "degenerate fit" in cap.err
-    if report.fit is not None:
-        assert "few_k" in cap.err and f"a = {report.fit['a']:.6g}  b = {report.fit['b']:.6g}" in cap.out
-    else:
-        assert "no_convergence" in cap.err and "did not converge" in report.fit_note
-    lines = (out / "ablation.csv").read_text().splitlines()
-    two = tmp_path / "two_k.csv"
-    two.write_text("\n".join(lines[:3]) + "\n")
-    assert main(["fit-scaling", str(two), "--k-col", "k", "--y-col", "uniad_col_avg"]) == 2
-    assert "need at least 3 distinct K" in capsys.readouterr().err
+def test_changed_refine_input_reruns_cells_but_not_the_warm_start(abl_cfg, tiny_recipe: dict,
+                                                                    tmp_path: Path) -> None:
+    kw = {"param": "refine.k", "values": [1], "seeds": (0,), "data_root": tiny_recipe["root"], "n_boot": 0,
+          "baselines": False, "figures": False}
+    run_study(abl_cfg, tmp_path, **kw)
+    warm = (tmp_path / "warmstart" / "shared" / "stage.json").stat().st_mtime_ns
+    changed = dataclasses.replace(abl_cfg, refine=dataclasses.replace(abl_cfg.refine, max_new_tokens=10))
+    rep = run_study(changed, tmp_path, **kw)
+    assert rep.n_reused == 0 and rep.cells[0]["config"]["refine"]["max_new_tokens"] == 10
+    assert (tmp_path / "warmstart" / "shared" / "stage.json").stat().st_mtime_ns == warm
+    with pytest.raises(ValueError, match="another config"):
+        run_study(abl_cfg, tmp_path, **kw, overwrite=False)
 
 
-def test_rerun_resumes_without_retraining(k_ablation: dict, abl_cfg, tiny_recipe: dict) -> None:
-    out = k_ablation["out"]
-    again = run_ablation(abl_cfg, out, param="refine.k", values=KS, seeds=(0,), data_root=tiny_recipe["root"],
-                         n_boot=0)
-    assert _mtimes(out) == k_ablation["mtimes"] and len(k_ablation["mtimes"]) == 2 + 4 * len(KS)
-    assert again.rows == k_ablation["report"].rows
+def test_plan_cells_protocols() -> None:
+    seeds = plan_cells("refine.seed", [0, 1, 2], [0], warm_per_value=False)
+    assert [(c.name, c.seed, c.warm) for c in seeds] == [("refine_seed0_s0", 0, "shared"),
+                                                         ("refine_seed1_s1", 1, "shared"),
+                                                         ("refine_seed2_s2", 2, "shared")]
+    d = plan_cells("warmstart.d", [0.1, 0.5], [0, 1], warm_per_value=True)
+    assert [(c.name, c.warm) for c in d] == [("d0.1_s0", "d0.1"), ("d0.5_s0", "d0.5"), ("d0.1_s1", "d0.1"),
+                                             ("d0.5_s1", "d0.5")]
+    per_seed = plan_cells("refine.k", [4], [0, 1], warm_per_value=False, warm_per_seed=True)
+    assert [c.warm for c in per_seed] == ["shared_s0", "shared_s1"]
 
 
-@pytest.mark.parametrize(("param", "values", "match"), [
-    ("train.lr", [1e-3], "not supported; supported: refine.k, warmstart.d"),
-    ("refine.k", [0, 2], "integer >= 1"),
-    ("refine.k", [2.5], "integer >= 1"),
-    ("refine.k", [2, 2], "duplicate"),
-    ("warmstart.d", [1.5], r"in \[0, 1\]"),
-    ("refine.k", [], "no values"),
+def test_values_are_typed_like_the_field(tiny_cfg) -> None:
+    assert check_values(tiny_cfg, "refine.k", ["2", 4.0]) == [2, 4]
+    assert check_values(tiny_cfg, "refine.temperature", ["0.7", 1]) == [0.7, 1.0]
+    assert check_values(tiny_cfg, "warmstart.shuffle", ["true", "0"]) == [True, False]
+    assert field_value(tiny_cfg, "refine.k") == 3
+    assert with_value(tiny_cfg, "warmstart.d", 0.3).warmstart.d == 0.3 and tiny_cfg.warmstart.d == 0.5
+    assert with_value(tiny_cfg, "seed", 7).seed == 7
+
+
+@pytest.mark.parametrize(("param", "values", "exc", "match"), [
+    ("refine.nope", [1], KeyError, "no config field 'nope'"),
+    ("refine.k", [0, 2], ValueError, "integers >= 1"),
+    ("refine.k", [2.5], ValueError, "not an integer"),
+    ("refine.k", [2, 2], ValueError, "duplicate"),
+    ("warmstart.d", [1.5], ValueError, r"in \[0, 1\]"),
+    ("refine.k", [], ValueError, "no values"),
+    ("model.primitives", [1], KeyError, "no config field"),
 ])
-def test_bad_parameters_are_refused(tiny_cfg, tmp_path: Path, param: str, values: list, match: str) -> None:
-    with pytest.raises(ValueError, match=match):
-        run_ablation(tiny_cfg, tmp_path, param=param, values=values)
-    assert not any(tmp_path.iterdir())  # refused before any work
-
-
-def test_cli_refuses_unsupported_param(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
-    rc = main(["ablate", "--param", "train.lr", "--values", "1,2", "--out", str(tmp_path / "a")])
-    assert rc == 2 and "supported: refine.k, warmstart.d" in capsys.readouterr().err
-    assert main(["ablate", "--param", "refine.k", "--values", "1,2,3"]) == 2
-    assert "--out required" in capsys.readouterr().err
-
-
-def test_value_override_and_folder_names(tiny_cfg) -> None:
-    cfg = with_value(tiny_cfg, "warmstart.d", 0.3)
-    assert cfg.warmstart.d == 0.3 and cfg.warmstart.m == tiny_cfg.warmstart.m and tiny_cfg.warmstart.d == 0.5
-    assert with_value(tiny_cfg, "refine.k", 8).refine.k == 8 and tiny_cfg.refine.k == 3
-    assert point_name("warmstart.d", 0.1, 2) == "d0.1_s2" and point_name("refine.k", 16, 0) == "k16_s0"
+def test_bad_parameters_are_refused_before_any_work(tiny_cfg, tmp_path: Path, param, values, exc, match) -> None:
+    with pytest.raises(exc, match=match):
+        run_study(tiny_cfg, tmp_path, param=param, values=values)
+    assert not any(tmp_path.iterdir())
 
 
 def test_non_driving_recipe_is_refused(tiny_cfg, tmp_path: Path) -> None:
     nav = dataclasses.replace(tiny_cfg, data=dataclasses.replace(tiny_cfg.data, domain="navigation"))
-    with pytest.raises(ValueError, match="UniAD/ST-P3"):
-        run_ablation(nav, tmp_path, param="warmstart.d", values=[0.5])
+    with pytest.raises(ValueError, match="open-loop planning"):
+        run_study(nav, tmp_path, param="warmstart.d", values=[0.5])
+
+
+def _cell(k: int, seed: int, y: float | None) -> dict:
+    return {"value": k, "seed": seed, "k": k, "cell": f"K{k}_s{seed}", "metrics": {"m.collision.avg": y},
+            "units": {"m.collision.avg": "percent"}, "counts": {"n_samples": 4, "n_valid": 4, "n_invalid": 0,
+                                                                "n_missing": 0, "n_fallback": 1},
+            "refined_freq": {"A": 0.5}, "mean_ess": 1.5, "mean_tokens": 10.0, "reused": False}
+
+
+def test_fit_study_refusals_are_flagged() -> None:
+    three = [_cell(k, 0, 3.0 / k) for k in (1, 2, 4)]
+    assert fit_study(three, "m.collision.avg", n_boot=0)["degenerate"] == ["few_k"]
+    two = fit_study([_cell(k, 0, 1.0 / k) for k in (1, 2)], "m.collision.avg", n_boot=0)
+    assert (two["ok"], two["degenerate"], two["a"], two["formula"]) == (False, ["few_k"], None, None)
+    assert "refused" in two["note"]
+    flat = fit_study([_cell(k, 0, 0.5) for k in (1, 2, 4, 8)], "m.collision.avg", n_boot=0)
+    assert flat["degenerate"] == ["zero_variance"] and flat["r2"] is None
+    missing = fit_study([_cell(1, 0, None), *three], "m.collision.avg", n_boot=0)
+    assert missing["degenerate"] == ["invalid_values"]
+    # (a/K)^b + c with a = 4, b = 1, c = 0.5 at K = 1, 2, 4, 8: y = 4.5, 2.5, 1.5, 1.0 exactly
+    law = fit_study([_cell(k, 0, 4.0 / k + 0.5) for k in (1, 2, 4, 8)], "m.collision.avg", n_boot=0)
+    assert law["ok"] and law["a"] == pytest.approx(4.0, rel=1e-6) and law["c"] == pytest.approx(0.5, abs=1e-6)
+
+
+def test_tidy_rows_hand_built() -> None:
+    rows = tidy_rows("refine.k", [_cell(4, 1, 2.5)])
+    assert rows[0] == {"param": "refine.k", "value": 4, "K": 4, "seed": 1, "metric": "m.collision.avg", "y": 2.5,
+                       "unit": "percent", "n_samples": 4, "n_valid": 4, "n_invalid": 0, "n_fallback": 1,
+                       "reused": False, "cell": "K4_s1"}
+    assert [r["metric"] for r in rows] == ["m.collision.avg", "refined_freq.A", "mean_ess", "mean_tokens"]
+    assert "K" not in tidy_rows("refine.temperature", [_cell(4, 1, None)])[0]
+    assert tidy_rows("refine.k", [_cell(4, 1, None)])[0]["y"] == ""
+
+
+def test_cli_ablate_resumes_and_exits_1_on_a_degenerate_fit(k_study: dict, tiny_recipe: dict, capsys) -> None:
+    sets = [x for o in [*TINY_OVERRIDES, "train.max_steps=1", "train.batch_size=2", "refine.max_new_tokens=12"]
+            for x in ("--set", o)]
+    rc = main(["ablate", "--config", str(REPO / "configs" / "tiny_driving.yaml"), *sets, "--param", "refine.k",
+               "--values", "1,2", "--seeds", "0,1", "--n-boot", "0", "--no-baselines", "--data-root",
+               str(tiny_recipe["root"]), "--out", str(k_study["out"])])
+    cap = capsys.readouterr()
+    assert rc == 1 and "4 cells: 4 reused, 0 run" in cap.out and "few_k" in cap.err
+    assert "wrote " + str(k_study["out"] / "metrics_vs_K.png") in cap.out
+    assert math.isfinite(float(cap.out.split("\n")[1].split("|")[3]))  # the first cell's uniad.l2.avg
+
+
+def test_cli_refuses_unknown_field(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    rc = main(["ablate", "--param", "refine.nope", "--values", "1,2", "--out", str(tmp_path / "a")])
+    assert rc == 2 and "no config field 'nope'" in capsys.readouterr().err
+    assert main(["ablate", "--param", "refine.k", "--values", "1,2,3"]) == 2
+    assert "--out required" in capsys.readouterr().err
