@@ -31,7 +31,7 @@ def figures(monkeypatch: pytest.MonkeyPatch) -> list[dict]:
     def spy(fig, path):
         axes = []
         for ax in fig.axes:
-            if not ax.get_visible():
+            if not ax.get_visible() or ax.get_legend() is None:  # hidden panels, colour bars
                 continue
             legend = ax.get_legend()
             marks = [c.get_offsets().tolist() for c in ax.collections
@@ -80,7 +80,9 @@ def test_plot_bev_per_token_and_grid(tmp_path, capsys, figures):
     for fig, token in zip(figures, ("t0", "t1"), strict=True):
         assert _png_size(tmp_path / "out" / f"{token}.png") == (500, 500)
         (ax,) = fig["axes"]
-        assert ax["title"] == token and ax["legend"] == ["GT", "m"]
+        # m: x = 0 vs GT x = 10 at every step -> mean L2 10.00 m; 4 colliding steps
+        assert ax["title"] == f"{token}\nm: L2 10.00 m, collision 4/6 steps"
+        assert ax["legend"] == ["GT", "m", "collision: m", "obstacles (by time step)"]
         assert ax["marks"] == [[[0.0, 3.0], [0.0, 4.0], [0.0, 5.0], [0.0, 6.0]]]
         assert ax["lines"]["m"] == [[0.0, 0.0]] + [[0.0, y] for y in range(1, 7)]  # drawn from the origin
     assert capsys.readouterr().out.count("wrote ") == 2
@@ -89,7 +91,7 @@ def test_plot_bev_per_token_and_grid(tmp_path, capsys, figures):
                  "--grid", "--out", str(tmp_path / "grid")]) == 0
     assert _png_size(tmp_path / "grid" / "bev_grid.png") == (1500, 500)  # 3 columns x 1 row of 500 px panels
     (fig,) = figures
-    assert [a["title"] for a in fig["axes"]] == ["t2", "t0"]  # the unused third panel is hidden
+    assert [a["title"].split("\n")[0] for a in fig["axes"]] == ["t2", "t0"]  # the unused third panel is hidden
     assert all(a["marks"] == [[[0.0, 3.0], [0.0, 4.0], [0.0, 5.0], [0.0, 6.0]]] for a in fig["axes"])
     assert main(["plot", "bev", "--gt", str(gt), "--tokens", "nope", "--out", str(tmp_path / "x")]) == 2
     assert "tokens not in the GT: ['nope']" in capsys.readouterr().err
@@ -101,7 +103,8 @@ def test_plot_bev_without_collisions_has_no_marks(tmp_path, figures):
     assert main(["plot", "bev", "--gt", str(gt), "--pred", f"replay={tmp_path / 'replay.json'}", "--tokens", "t1",
                  "--out", str(tmp_path / "out")]) == 0
     (ax,) = figures[0]["axes"]
-    assert ax["legend"] == ["GT", "replay"] and ax["marks"] == []
+    assert ax["legend"] == ["GT", "replay", "obstacles (by time step)"] and ax["marks"] == []
+    assert ax["title"] == "t1\nreplay: L2 0.00 m, collision 0/6 steps"
 
 
 def test_plot_navitrace_hand_scored(hand_navitrace, tmp_path, capsys, figures):
@@ -111,7 +114,9 @@ def test_plot_navitrace_hand_scored(hand_navitrace, tmp_path, capsys, figures):
     assert rc == 0
     assert sorted(p.name for p in (tmp_path / "out").glob("*.png")) == ["hand_000_Bicycle.png", "hand_000_Human.png"]
     by_name = {f["name"]: f["axes"][0] for f in figures}
-    for emb, legend in (("Human", ["GT 0", "GT 1", "m", "txt"]), ("Bicycle", ["GT", "m", "txt"])):
+    mask_label = "penalty mask (shaded: off-path cost)"
+    for emb, legend in (("Human", ["GT 0", "GT 1", "start", "goal (end of GT 0)", "m", "txt", mask_label]),
+                        ("Bicycle", ["GT", "start", "goal", "m", "txt", mask_label])):
         # 100 x 80 image: 8 in x 100 dpi = 800 px wide, (8 * 80 / 100 + 0.4) in x 100 dpi = 680 px high
         assert _png_size(tmp_path / "out" / f"hand_000_{emb}.png") == (800, 680)
         ax = by_name[f"hand_000_{emb}.png"]

@@ -1,4 +1,5 @@
-"""Tests for rbencore_nav.viz.bev: renders to PNG of the expected size, pixels land where the data are."""
+"""Tests for rbencore_nav.viz.bev: PNG size, time-graded obstacles, collision marks and legend, L2 / collision
+numbers in the title, per-step panels, stable method colours."""
 
 from __future__ import annotations
 
@@ -10,7 +11,7 @@ from matplotlib.colors import to_rgb
 from PIL import Image
 
 from rbencore_nav.viz import style
-from rbencore_nav.viz.bev import plot_bev, plot_bev_grid
+from rbencore_nav.viz.bev import plot_bev, plot_bev_grid, plot_bev_steps, time_colors
 
 
 def _sample() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -36,14 +37,16 @@ def test_plot_bev_png_size_and_pixels():
     assert Image.open(io.BytesIO(buf.getvalue())).size == (int(w * style.DPI), int(h * style.DPI))
     img = _rgba(fig)
     assert img.shape == (int(h * style.DPI), int(w * style.DPI), 4)
-    # view: centre (5, 3) m, half span 13 m; the block cell at (16.5, 12) m is drawn in the occupancy colour
-    px, py = ax.transData.transform((16.5, 12.0))
-    np.testing.assert_allclose(img[int(img.shape[0] - py), int(px), :3] / 255, to_rgb(style.BEV_OCCUPIED_COLOR),
-                               atol=0.02)
+    # view: centre (5, 3) m, half span 13 m; a free cell stays white (the obstacle layers: next tests)
     px, py = ax.transData.transform((-4.0, -6.0))
     assert (img[int(img.shape[0] - py), int(px), :3] > 250).all()
     assert ax.get_aspect() == 1.0
-    assert ax.get_title() == "token-0"
+    # pred x = 0 vs GT x = 10 at every step: L2 10.00 m; steps 2..5 collide (see the next test)
+    assert ax.get_title() == "token-0\nmodel: L2 10.00 m, collision 4/6 steps"
+    legend = [t.get_text() for t in ax.get_legend().get_texts()]
+    assert legend == ["GT", "model", "collision: model", "obstacles (by time step)"]
+    colorbar = [a for a in fig.axes if a is not ax]
+    assert [t.get_text() for t in colorbar[0].get_yticklabels()] == ["0.5 s", "1 s", "1.5 s", "2 s", "2.5 s", "3 s"]
 
 
 def test_collisions_are_marked_automatically():
@@ -58,17 +61,57 @@ def test_collisions_are_marked_automatically():
     assert not [c for c in ax2.collections if c.get_offsets().shape[0]]
 
 
+def test_obstacles_are_drawn_per_time_step():
+    occ = np.zeros((6, 200, 200), dtype=np.uint8)
+    for t in range(6):  # a box 2 m ahead of where the ego is at step t: moving away, never hit
+        occ[t, 112 + 4 * t:116 + 4 * t, 96:104] = 1
+    gt = np.stack([np.full(6, 10.0), np.arange(1, 7, dtype=float)], axis=-1)
+    pred = np.stack([np.zeros(6), 0.5 * np.arange(1, 7, dtype=float)], axis=-1)
+    fig, ax = plot_bev(occ, gt, {"model": pred}, colorbar=False)
+    layers = [im for im in ax.get_images()][1:]  # the first image is the past-scene-end tint
+    assert len(layers) == 6
+    for t, im in enumerate(layers):  # step t's layer holds exactly step t's cells, in step t's colour
+        shown = ~np.ma.getmaskarray(im.get_array())
+        np.testing.assert_array_equal(shown, occ[t] == 1)
+        np.testing.assert_allclose(im.get_cmap()(0.0), time_colors(6)[t])
+    assert "collision 0/6 steps" in ax.get_title()
+    fig, axes = plot_bev_steps(occ, gt, {"model": pred}, title="tok")
+    assert [a.get_title() for a in axes] == ["t = 0.5 s", "t = 1 s", "t = 1.5 s", "t = 2 s", "t = 2.5 s", "t = 3 s"]
+    for t, a in enumerate(axes):
+        (im,) = a.get_images()[1:]
+        np.testing.assert_array_equal(~np.ma.getmaskarray(im.get_array()), occ[t] == 1)
+    assert fig._suptitle.get_text() == "tok\nmodel: L2 10.01 m, collision 0/6 steps".replace("10.01", _l2(pred, gt))
+
+
+def _l2(pred, gt) -> str:
+    return f"{np.linalg.norm(pred - gt, axis=-1).mean():.2f}"
+
+
+def test_method_colours_are_stable_across_images():
+    occ, gt, pred = _sample()
+    colors = style.method_colors(["b", "R&B-EnCoRe", "a"])
+    assert colors["R&B-EnCoRe"] == style.KNOWN_METHOD_COLORS["R&B-EnCoRe"]
+    assert len(set(colors.values())) == 3
+    _, ax1 = plot_bev(occ, gt, {"a": pred, "b": gt + 1}, colors=colors, colorbar=False)
+    _, ax2 = plot_bev(occ, gt, {"b": gt + 1}, colors=colors, colorbar=False)
+    c1 = {ln.get_label(): ln.get_color() for ln in ax1.get_lines()}
+    c2 = {ln.get_label(): ln.get_color() for ln in ax2.get_lines()}
+    assert c1["b"] == c2["b"] == colors["b"] and c1["a"] == colors["a"] and c1["GT"] == style.GT_COLOR
+
+
 def test_plot_bev_grid_and_errors():
     occ, gt, pred = _sample()
     toks = ["a", "b", "c", "d"]
     fig, axes = plot_bev_grid(toks, dict.fromkeys(toks, occ), dict.fromkeys(toks, gt),
                               {"m1": dict.fromkeys(toks, pred), "m2": dict.fromkeys(toks, gt + 0.5)}, ncols=3)
     assert axes.shape == (2, 3) and not axes[1, 2].get_visible()
-    assert [ax.get_title() for ax in axes.flat[:4]] == toks
+    assert [ax.get_title().split("\n")[0] for ax in axes.flat[:4]] == toks
+    assert axes[0, 0].get_title().split("\n")[1:] == ["m1: L2 10.00 m, collision 4/6 steps",
+                                                      "m2: L2 0.71 m, collision 0/6 steps"]  # |(0.5, 0.5)|
     assert _rgba(fig).shape[:2] == (2 * int(style.BEV_FIG_SIZE_IN[1] * style.DPI),
                                     3 * int(style.BEV_FIG_SIZE_IN[0] * style.DPI))
     fig, axes = plot_bev_grid(["a", "b"], {"a": occ, "b": occ}, {"a": gt, "b": gt}, {"m": {"a": pred}})
-    assert [t.get_text() for t in axes[0, 1].get_legend().get_texts()] == ["GT"]  # "m" has no prediction for b
+    assert [t.get_text() for t in axes[0, 1].get_legend().get_texts()] == ["GT", "obstacles (by time step)"]
     with pytest.raises(KeyError, match="'e'"):
         plot_bev_grid(["e"], {"a": occ}, {"a": gt}, {"m": {"a": pred}})
     with pytest.raises(ValueError, match="occupancy_6"):

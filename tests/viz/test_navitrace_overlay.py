@@ -38,10 +38,10 @@ def test_overlay_png_pixels_on_full_figure_axes() -> None:
     png = _png(fig)
     assert png.size == (200, 100)
     assert png.getpixel((100, 50)) == GREY  # untouched image pixel
-    gt_px = np.array(png.getpixel((150, 50)), dtype=int)
-    assert np.abs(gt_px - _hex_rgb(style.NAVITRACE_GT_STYLE["color"])).max() <= 40
+    gt_px = np.array(png.getpixel((150, 80)), dtype=int)  # below the legend (upper right)
+    assert np.abs(gt_px - _hex_rgb(style.GT_TRACE_COLORS[0])).max() <= 40
     pred_px = np.array(png.getpixel((40, 50)), dtype=int)
-    assert np.abs(pred_px - _hex_rgb(style.NAVITRACE_PRED_COLORS[0])).max() <= 40
+    assert np.abs(pred_px - _hex_rgb(style.method_colors(["model"])["model"])).max() <= 40
 
 
 def test_overlay_default_figure_with_mask_score_and_pil_image() -> None:
@@ -67,3 +67,27 @@ def test_overlay_rejects_bad_shapes() -> None:
         plot_trace_overlay(np.zeros((10, 10)), [], {})
     with pytest.raises(ValueError, match="prediction 'p'"):
         plot_trace_overlay(img, [], {"p": np.zeros(4)})
+
+
+def test_overlay_legend_markers_instruction_and_colours() -> None:
+    img = np.full((120, 160, 3), GREY, dtype=np.uint8)
+    gt = np.array([[80.0, 115.0], [80.0, 60.0], [80.0, 10.0]])
+    mask = np.zeros((120, 160))
+    mask[:, :40] = 320.0
+    colors = style.method_colors(["a", "b"])
+    _, ax = plot_trace_overlay(img, [gt, gt + [5, 0]], {"a": gt + [10, 0], "b": gt - [10, 0]}, penalty_mask=mask,
+                               instruction="Walk to the bench, staying on the sidewalk.", colors=colors)
+    legend = [t.get_text() for t in ax.get_legend().get_texts()]
+    assert legend == ["GT 0", "GT 1", "start", "goal (end of GT 0)", "a", "b",
+                      "penalty mask (shaded: off-path cost)"]
+    lines = {ln.get_label(): ln for ln in ax.get_lines()}
+    assert lines["GT 0"].get_color() != lines["GT 1"].get_color()
+    assert lines["GT 0"].get_linestyle() != lines["GT 1"].get_linestyle()
+    assert lines["a"].get_color() == colors["a"] and lines["b"].get_color() == colors["b"]
+    start, goal = (c for c in ax.collections if c.get_label() in ("start", "goal (end of GT 0)"))
+    assert start.get_offsets().tolist() == [[80.0, 115.0]] and goal.get_offsets().tolist() == [[80.0, 10.0]]
+    assert [t.get_text() for t in ax.texts] == ["Walk to the bench, staying on the sidewalk."]
+    # the same mapping keeps b's colour when it is drawn alone
+    _, ax2 = plot_trace_overlay(img, [gt], {"b": gt}, colors=colors)
+    assert {ln.get_label(): ln.get_color() for ln in ax2.get_lines()}["b"] == colors["b"]
+    assert [t.get_text() for t in ax2.get_legend().get_texts()] == ["GT", "start", "goal", "b"]
