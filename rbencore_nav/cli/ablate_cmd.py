@@ -121,6 +121,10 @@ def run(args: argparse.Namespace) -> int:
     if report.fit is not None:
         _print_fit(report.fit)
         if not report.fit_ok:
+            from rbencore_nav.metrics.scaling import FLAG_MEANING
+
+            for flag in report.fit["degenerate"]:
+                print(f"  {flag}: {FLAG_MEANING.get(flag, flag)}")
             print(f"rbencore-nav ablate: K-scaling fit of {report.fit['metric']} refused or degenerate: "
                   f"{', '.join(report.fit['degenerate'])} ({report.fit['note']}; see `rbencore-nav fit-scaling --help`)",
                   file=sys.stderr)

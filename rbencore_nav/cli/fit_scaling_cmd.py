@@ -125,21 +125,17 @@ def run(args: argparse.Namespace) -> int:
     ks, ys = read_k_y(args.csv, args.k_col, args.y_col, args.metric)
     fit = _fit(args, ks, ys)
     _print_fit(fit)
-    config = {"csv": str(args.csv), "k_col": args.k_col, "y_col": args.y_col, "metric": args.metric, "n_boot": args.n_boot,
-              "seed": args.seed, "ci": args.ci}
+    config = {"csv": str(args.csv), "k_col": args.k_col, "y_col": args.y_col, "metric": args.metric,
+              "n_boot": args.n_boot, "seed": args.seed, "ci": args.ci}
     if args.out:
         atomic_write_json(args.out, {"fit": fit.to_dict(), "config": config, "env": env_block(config)},
                           allow_nan=False)
         print(f"wrote {args.out}")
-    if args.plot and all(math.isfinite(v) for v in (fit.a, fit.b, fit.c)):
+    if args.plot and "no_convergence" not in fit.degenerate:  # a refused fit draws its points, no curve
         _plot(fit, ks, ys, args)
     if fit.degenerate:
-        from rbencore_nav.metrics.scaling import FLAG_MEANING
-
         print(f"rbencore-nav fit-scaling: degenerate fit of {args.csv}: {', '.join(fit.degenerate)} "
               "(see `rbencore-nav fit-scaling --help`)", file=sys.stderr)
-        for flag in fit.degenerate:
-            print(f"  {flag}: {FLAG_MEANING.get(flag, '')}", file=sys.stderr)
         return 1
     return 0
 

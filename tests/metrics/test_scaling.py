@@ -99,3 +99,47 @@ def test_constant_y_serialises_r2_as_null():
     assert d["r2"] is None and d["degenerate"] == ["zero_variance"]
     back = ScalingFit.from_dict(d)
     assert np.isnan(back.r2) and back.degenerate == ("zero_variance",)
+
+
+# --- each refusal pinned through fit_k_scaling itself --------------------------------------------------------
+
+
+def test_refusal_zero_variance_draws_nothing():
+    fit = fit_k_scaling([1, 2, 4, 8], [0.3] * 4)
+    assert fit.degenerate == ("zero_variance",) and not fit.ok
+    assert all(np.isnan(v) for v in (fit.a, fit.b, fit.c, fit.r2)) and fit.ci_method == "none: refused (zero variance)"
+    assert fit_k_scaling([1, 2, 4], [0.3] * 3).degenerate == ("zero_variance", "few_k")
+
+
+def test_refusal_few_k_three_points():
+    fit = fit_k_scaling([1, 2, 4], [4.5, 2.5, 1.5])  # exactly 4/K + 0.5: interpolated, R2 = 1, still flagged
+    assert fit.degenerate == ("few_k",) and fit.r2 == pytest.approx(1.0) and not fit.to_dict()["ok"]
+
+
+def test_refusal_fewer_than_three_k_is_an_input_error():
+    with pytest.raises(ValueError, match="need at least 3 distinct K values to fit 3 parameters, got 2"):
+        fit_k_scaling([1, 2, 1, 2], [1.0, 0.5, 1.1, 0.6])
+
+
+def test_refusal_at_bound_for_a_logarithmic_decline():
+    # y = -ln K is the b -> 0, a -> inf limit of (a/K)^b + c: a runs off beyond 1e6 x max K
+    k = np.array([1.0, 2.0, 4.0, 8.0, 16.0])
+    fit = fit_k_scaling(k, -np.log(k))
+    assert "at_bound" in fit.degenerate and not fit.ok
+
+
+def test_refusal_no_convergence(monkeypatch):
+    import rbencore_nav.metrics.scaling as scaling
+
+    def fail(*args):
+        raise RuntimeError("Optimal parameters not found")
+
+    monkeypatch.setattr(scaling, "_curve_fit", fail)
+    with pytest.raises(RuntimeError, match="did not converge"):
+        fit_k_scaling(K5, 1.0 / K5)
+    assert unfitted(K5).degenerate == ("no_convergence",) and not unfitted(K5).ok
+
+
+def test_sound_fit_is_ok():
+    fit = fit_k_scaling(K5, 4.0 / K5 + 0.5)
+    assert fit.ok and fit.to_dict()["ok"] is True and fit.degenerate == ()
