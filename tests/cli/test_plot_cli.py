@@ -136,3 +136,49 @@ def test_plot_navitrace_hand_scored(hand_navitrace, tmp_path, capsys, figures):
     assert main(["plot", "navitrace", "--gt", str(h.root), "--samples", "missing-id",
                  "--out", str(tmp_path / "o2")]) == 2
     assert f"samples not found in {h.root}: ['missing-id']" in capsys.readouterr().err
+
+
+def _study(tmp_path):
+    """A hand-built ablation.json of a K study (2 K x 2 seeds) and the refine/warmstart folders of one run."""
+    cells = []
+    for seed in (0, 1):
+        for k in (1, 2):
+            cells.append({"value": k, "seed": seed, "k": k, "d": 0.5, "cell": f"K{k}_s{seed}",
+                          "metrics": {"uniad.l2.avg": 1.0 + k, "uniad.collision.avg": 2.0 / k},
+                          "units": {"uniad.l2.avg": "m", "uniad.collision.avg": "percent"},
+                          "refined_freq": {"A": 0.5, "B": 0.2}, "candidate_freq": {"A": 0.5, "B": 0.5},
+                          "n_refined": 8, "n_candidates": 8 * k, "warm_keep_rate": {"A": 0.5, "B": 0.5},
+                          "n_warm_traces": 16})
+    study = {"param": "refine.k", "column": "K", "presets": ["uniad"], "cells": cells,
+             "baselines": {"No reasoning": {"metrics": {"uniad.l2.avg": 2.5, "uniad.collision.avg": 1.0}}},
+             "fit": None}
+    (tmp_path / "study").mkdir()
+    (tmp_path / "study" / "ablation.json").write_text(json.dumps(study))
+    run = tmp_path / "run"
+    (run / "refine").mkdir(parents=True)
+    (run / "warmstart").mkdir()
+    stats = {"n_demos": 8, "n_candidates": 32, "primitives": [{"name": "A", "freq_refined": 0.75,
+                                                               "freq_candidates": 0.5}]}
+    (run / "refine" / "stage.json").write_text(json.dumps({"stage": "refine", "k": 4, "warmstart_rate": 0.7,
+                                                           "primitive_stats": stats, "config": {}}))
+    (run / "warmstart" / "stage.json").write_text(json.dumps({"keep_rate": {"A": 0.69}, "n_traces": 32}))
+    return tmp_path / "study", run
+
+
+def test_plot_study_and_refined(tmp_path, cli):
+    study, run = _study(tmp_path)
+    res = cli("plot", "study", study, "--out", tmp_path / "figs")
+    assert res.rc == 0, res.err
+    assert sorted(p.name for p in (tmp_path / "figs").glob("*.png")) == [
+        "metrics_vs_K.png", "primitive_freq_vs_K.png", "refined_distribution.png"]  # no fit: no k_scaling.png
+    assert res.out.count("wrote ") == 3
+    res = cli("plot", "refined", "--run", f"highway={run}", "--run", f"again={run / 'refine'}",
+              "--out", tmp_path / "refined.png")
+    assert res.rc == 0 and (tmp_path / "refined.png").stat().st_size > 1000
+    from rbencore_nav.cli.plot_cmd import refined_run
+
+    r = refined_run("highway", run)
+    assert (r.k, r.d, r.n, r.freq, r.warm_rate, r.n_warm) == (4, 0.3, 8, {"A": 0.75}, {"A": 0.69}, 32)
+    assert refined_run("x", run / "refine") == r.__class__("x", *list(r.__dict__.values())[1:])  # same run
+    res = cli("plot", "study", tmp_path / "nothing")
+    assert res.rc == 2 and "ablation.json: not found" in res.err
