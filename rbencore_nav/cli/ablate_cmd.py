@@ -106,15 +106,15 @@ def run(args: argparse.Namespace) -> int:
         print(f"rbencore-nav ablate: error: {', '.join(missing)} required", file=sys.stderr)
         return 2
     from rbencore_nav.recipe.config import load_config
-    from rbencore_nav.recipe.study import run_study
+    from rbencore_nav.recipe.study import aggregate_metrics, run_study
 
     cfg = load_config(args.config, args.overrides)
     report = run_study(cfg, args.out, param=args.param, values=args.values, seeds=args.seeds,
                        data_root=args.data_root, fit_metric=args.fit_metric, n_boot=args.n_boot,
                        baselines=not args.no_baselines, warmstart_per_seed=args.warmstart_per_seed,
                        overwrite=not args.refuse_changed)
-    metrics = [f"{p}.{q}.avg" for p in cfg.eval.metrics for q in ("l2", "collision")]
-    print(format_table(report, [m for m in metrics if report.cells and m in report.cells[0]["metrics"]]))
+    presets = list(dict.fromkeys(m.split(".")[0] for c in report.cells[:1] for m in c["metrics"]))
+    print(format_table(report, aggregate_metrics(report.cells, presets)))
     print(f"{len(report.cells)} cells: {report.n_reused} reused, {len(report.cells) - report.n_reused} run")
     for f in report.files:
         print(f"wrote {f}")

@@ -2,6 +2,8 @@
 
 A study is a grid of **cells**, one per ``(value, seed)``; each cell is a run directory
 ``<out>/cells/<name><value>_s<seed>/`` holding ``refine/``, ``bootstrap/``, ``predict/`` and ``eval.json``.
+Driving recipes are scored with the planning presets of ``eval.metrics`` (UniAD / ST-P3 L2 and collision per
+horizon), navigation recipes with its NaviTrace presets (score overall and per embodiment, held-out samples).
 
 Protocol (the paper's): the **seed** of a cell is its refinement seed (posterior sampling, resampling and the
 bootstrap stage's training); the warm start is trained ONCE with the recipe's own seed and shared by every cell
@@ -191,21 +193,52 @@ def _check_seeds(seeds: Sequence[Any]) -> list[int]:
 
 
 def metric_values(ev: Mapping[str, Any], presets: Sequence[str]) -> tuple[dict[str, float | None], dict[str, str]]:
-    """``{"<preset>.<quantity>.<horizon>": value}`` and their units from :func:`evaluate_predictions` output.
+    """``{"<preset>.<quantity>.<group>": value}`` and their units from a cell's ``{preset: EvalReport dict}``.
 
-    The quantities are the summary's mappings that have a unit (``l2`` in m, ``collision`` in percent).
+    Planning: the summary's mappings that have a unit (``l2`` in m, ``collision`` in percent) per horizon
+    (``1s`` .. ``avg``). NaviTrace: ``score`` (0-100, 100 = the expert's path) ``overall`` and per embodiment.
     """
     values: dict[str, float | None] = {}
     units: dict[str, str] = {}
+
+    def put(key: str, v: Any, unit: str) -> None:
+        values[key] = None if v is None or not math.isfinite(float(v)) else float(v)
+        units[key] = unit
+
     for p in presets:
-        summary = ev[p]["summary"]
+        rep = ev[p]
+        summary = rep["summary"]
+        if rep.get("kind") == "navitrace":
+            put(f"{p}.score.overall", (summary.get("overall") or {}).get("mean"), "score")
+            for emb, st in (summary.get("per_embodiment") or {}).items():
+                put(f"{p}.score.{emb}", st.get("mean"), "score")
+            continue
         for q, unit in (summary.get("units") or {}).items():
-            if not isinstance(summary.get(q), Mapping):
-                continue
-            for h, v in summary[q].items():
-                values[f"{p}.{q}.{h}"] = None if v is None or not math.isfinite(float(v)) else float(v)
-                units[f"{p}.{q}.{h}"] = unit
+            if isinstance(summary.get(q), Mapping):
+                for h, v in summary[q].items():
+                    put(f"{p}.{q}.{h}", v, unit)
     return values, units
+
+
+def study_presets(cfg: RecipeConfig) -> tuple[str, ...]:
+    """The registered presets of ``cfg.eval.metrics`` that fit the domain (planning for driving, NaviTrace for
+    navigation); a navigation recipe whose ``eval.metrics`` names no NaviTrace preset is scored with
+    ``navitrace``."""
+    from rbencore_nav.metrics.registry import get_metric
+
+    kind = "planning" if cfg.data.domain == "driving" else "navitrace"
+    presets = tuple(m for m in cfg.eval.metrics if get_metric(m).kind == kind)
+    if presets:
+        return presets
+    if kind == "navitrace":
+        log.info("eval.metrics %s has no NaviTrace preset; the study scores with 'navitrace'", cfg.eval.metrics)
+        return ("navitrace",)
+    raise ValueError(f"eval.metrics {cfg.eval.metrics} has no planning preset for a driving recipe")
+
+
+def headline_metric(cfg: RecipeConfig, presets: Sequence[str]) -> str:
+    """The metric a study reports per cell (and fits for K): ``<preset>.collision.avg`` or ``.score.overall``."""
+    return f"{presets[0]}.collision.avg" if cfg.data.domain == "driving" else f"{presets[0]}.score.overall"
 
 
 def _counts(ev: Mapping[str, Any], preset: str) -> dict[str, int]:
@@ -238,12 +271,9 @@ class _Ctx:
     base: Path
     gt: Any
     overwrite: bool
+    presets: tuple[str, ...]
     warm_per_seed: bool = False
     shared_warm: bool = True
-
-    @property
-    def presets(self) -> tuple[str, ...]:
-        return tuple(self.cfg.eval.metrics)
 
     def eval_key(self, cfg: RecipeConfig, stage_hash: str, mode: str) -> dict[str, Any]:
         return {"stage": stage_hash, "mode": mode, "max_new_tokens": cfg.predict.max_new_tokens,
@@ -251,12 +281,24 @@ class _Ctx:
                 "eval_gt": self.data.eval_gt, "metrics": list(self.presets)}
 
     def predict_eval(self, run_dir: Path, pdir: Path, cfg: RecipeConfig, mode: str) -> dict[str, Any]:
-        from rbencore_nav.recipe.demo import evaluate_predictions
         from rbencore_nav.recipe.predict import predict_run
 
         pred = predict_run(run_dir, list(self.data.val), pdir, mode=mode, max_new_tokens=cfg.predict.max_new_tokens,
                            batch_size=cfg.predict.batch_size)
-        return {"predict": pred, "eval": evaluate_predictions(pdir / "predictions.jsonl", self.gt, self.presets)}
+        return {"predict": pred, "eval": self.evaluate(pdir / "predictions.jsonl")}
+
+    def evaluate(self, pred_file: Path) -> dict[str, Any]:
+        """``{preset: EvalReport dict}`` of one predictions file (planning: the demo's evaluation; NaviTrace: the
+        held-out samples only)."""
+        if self.cfg.data.domain == "driving":
+            from rbencore_nav.recipe.demo import evaluate_predictions
+
+            return evaluate_predictions(pred_file, self.gt, self.presets)
+        from rbencore_nav.evaluation.navitrace import evaluate_navitrace_files
+
+        ids = self.data.eval_samples or None
+        return {p: evaluate_navitrace_files(p, pred_file, self.data.eval_gt, sample_ids=ids).to_dict()
+                for p in self.presets}
 
 
 def _warm(ctx: _Ctx, cell: Cell, cell_cfg: RecipeConfig) -> tuple[Path, dict[str, Any]]:
@@ -336,11 +378,8 @@ def run_baselines(ctx: _Ctx) -> dict[str, dict[str, Any]]:
             key = {"zeroshot": str(ctx.base), **ctx.eval_key(ctx.cfg, "base", m.mode)}
 
             def make(pdir: Path = pdir) -> dict[str, Any]:
-                from rbencore_nav.recipe.demo import evaluate_predictions
-
                 pred = predict_zero_shot(ctx.cfg, ctx.base, ctx.data.types, list(ctx.data.val), pdir)
-                return {"predict": pred, "eval": evaluate_predictions(pdir / "predictions.jsonl", ctx.gt,
-                                                                       ctx.presets)}
+                return {"predict": pred, "eval": ctx.evaluate(pdir / "predictions.jsonl")}
         elif m.run in STAGES:
             # the random-primitives baseline IS the shared warm start when there is one (same config and seed)
             shared = ctx.out / "warmstart" / "shared"
@@ -356,7 +395,8 @@ def run_baselines(ctx: _Ctx) -> dict[str, dict[str, Any]]:
             continue
         ev, _ = _cached_eval(pdir / "eval.json", key, make)
         out[m.label] = _baseline_record(ctx, ev, str(pdir))
-    out["Constant velocity"] = _constant_velocity(ctx)
+    if ctx.cfg.data.domain == "driving":
+        out["Constant velocity"] = _constant_velocity(ctx)
     return out
 
 
@@ -369,13 +409,13 @@ def _constant_velocity(ctx: _Ctx) -> dict[str, Any]:
     import json
 
     from rbencore_nav.core.provenance import atomic_write_text
-    from rbencore_nav.recipe.demo import constant_velocity_predictions, evaluate_predictions
+    from rbencore_nav.recipe.demo import constant_velocity_predictions
 
     pdir = ctx.out / "baselines" / "predict" / "constant_velocity"
     rows = [{"token": t, "trajectory": traj, "parse_failed": False}
             for t, traj in constant_velocity_predictions(list(ctx.data.val)).items()]
     atomic_write_text(pdir / "predictions.jsonl", "".join(json.dumps(r) + "\n" for r in rows))
-    ev = {"eval": evaluate_predictions(pdir / "predictions.jsonl", ctx.gt, ctx.presets)}
+    ev = {"eval": ctx.evaluate(pdir / "predictions.jsonl")}
     return _baseline_record(ctx, ev, str(pdir))
 
 
@@ -488,7 +528,8 @@ def run_study(cfg: RecipeConfig, out_dir: str | Path, *, param: str, values: Seq
         values: Values of ``param`` (typed like the field); distinct.
         seeds: Refinement seeds; each (value, seed) is a cell.
         data_root: Where data and the tiny base are cached (default: ``out_dir``).
-        fit_metric: Metric of the K-scaling fit (``refine.k`` only; default: headline preset's ``collision.avg``).
+        fit_metric: Metric reported per cell and fitted for ``refine.k`` (default: the first preset's
+            ``collision.avg`` for driving, ``score.overall`` for navigation).
         n_boot: Bootstrap resamples of the fit's CI (effective with several seeds per K).
         baselines: Also train / evaluate the baseline methods (reference lines of the figures).
         warmstart_per_seed: Train one warm start per seed (and value) instead of sharing one.
@@ -499,7 +540,7 @@ def run_study(cfg: RecipeConfig, out_dir: str | Path, *, param: str, values: Seq
         The :class:`StudyReport` (the same content is in ``out_dir/ablation.json``).
 
     Raises:
-        ValueError: Bad field, values or seeds, a non-driving recipe, or no evaluation data.
+        ValueError: Bad field, values or seeds, no preset for the domain, or no evaluation data.
     """
     from rbencore_nav.core.progress import progress_bar
     from rbencore_nav.evaluation.reference_files import load_planning_gt
@@ -507,9 +548,7 @@ def run_study(cfg: RecipeConfig, out_dir: str | Path, *, param: str, values: Seq
     from rbencore_nav.recipe.data import prepare_data
 
     vals, seed_list = check_values(cfg, param, values), _check_seeds(seeds)
-    if cfg.data.domain != "driving":
-        raise ValueError(f"ablate evaluates open-loop planning ({', '.join(cfg.eval.metrics)}); data.domain "
-                         f"{cfg.data.domain!r} is not supported")
+    presets = study_presets(cfg)
     top = param.split(".")[0]
     cells = plan_cells(param, vals, seed_list, warm_per_value=top in WARM_SECTIONS, warm_per_seed=warmstart_per_seed)
     out = Path(out_dir)
@@ -519,10 +558,10 @@ def run_study(cfg: RecipeConfig, out_dir: str | Path, *, param: str, values: Seq
         raise ValueError(f"ablate needs evaluation data (data.val and data.eval_gt); source {data.source!r} has "
                          f"{len(data.val)} val demonstrations and eval_gt={data.eval_gt!r}")
     base = resolve_base(cfg, root, data.train, data.types)
-    gt = load_planning_gt(data.eval_gt).subset([d.id for d in data.val])
-    ctx = _Ctx(cfg, param, out, data, base, gt, overwrite, warmstart_per_seed,
+    gt = load_planning_gt(data.eval_gt).subset([d.id for d in data.val]) if cfg.data.domain == "driving" else None
+    ctx = _Ctx(cfg, param, out, data, base, gt, overwrite, presets, warmstart_per_seed,
                shared_warm=top not in WARM_SECTIONS and not warmstart_per_seed)
-    headline = fit_metric or f"{cfg.eval.metrics[0]}.collision.avg"
+    headline = fit_metric or headline_metric(cfg, presets)
     records, run_times = [], []
     with progress_bar(len(cells), desc=f"ablate {param}", unit="cell") as bar:
         for i, cell in enumerate(cells, 1):
@@ -538,6 +577,12 @@ def run_study(cfg: RecipeConfig, out_dir: str | Path, *, param: str, values: Seq
                                                  "warmstart_per_seed": warmstart_per_seed}, figures)
 
 
+def aggregate_metrics(cells: Sequence[Mapping[str, Any]], presets: Sequence[str]) -> list[str]:
+    """The per-preset aggregate metrics the figures show: ``*.avg`` (planning) and ``*.overall`` (NaviTrace)."""
+    keys = list(cells[0]["metrics"]) if cells else []
+    return [k for p in presets for k in keys if k.startswith(f"{p}.") and k.rsplit(".", 1)[-1] in ("avg", "overall")]
+
+
 def _write(ctx: _Ctx, cells: list[dict[str, Any]], baselines: dict[str, Any], fit: dict[str, Any] | None,
            spec: dict[str, Any], figures: bool) -> StudyReport:
     out = ctx.out
@@ -546,7 +591,7 @@ def _write(ctx: _Ctx, cells: list[dict[str, Any]], baselines: dict[str, Any], fi
     resolved = {"param": ctx.param, **spec, "recipe": ctx.cfg.to_dict()}
     study = strict({"param": ctx.param, "column": SHORT.get(ctx.param, ctx.param), **spec,
                     "protocol": "refinement seeds share the warm start unless it depends on the swept field",
-                    "presets": list(ctx.presets), "cells": cells, "baselines": baselines, "fit": fit,
+                    "presets": list(ctx.presets), "headline_metrics": aggregate_metrics(cells, ctx.presets), "cells": cells, "baselines": baselines, "fit": fit,
                     "counts": {"n_cells": len(cells), "n_reused": n_reused, "n_run": len(cells) - n_reused},
                     "config": ctx.cfg.to_dict(), "env": env_block(resolved)})
     if figures:

@@ -145,7 +145,9 @@ def plot_metric_vs_value(study: Mapping[str, Any], metric: str, *, ax: Any = Non
 
 
 def headline_metrics(study: Mapping[str, Any]) -> list[str]:
-    """The ``<preset>.<quantity>.avg`` metrics of the study, presets in order."""
+    """The study's ``headline_metrics`` (else its ``<preset>.<quantity>.avg`` metrics), presets in order."""
+    if study.get("headline_metrics"):
+        return list(study["headline_metrics"])
     keys = list(study["cells"][0]["metrics"]) if study.get("cells") else []
     return [k for p in study.get("presets", []) for k in keys if k.startswith(f"{p}.") and k.endswith(".avg")]
 

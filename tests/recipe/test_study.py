@@ -159,10 +159,22 @@ def test_bad_parameters_are_refused_before_any_work(tiny_cfg, tmp_path: Path, pa
     assert not any(tmp_path.iterdir())
 
 
-def test_non_driving_recipe_is_refused(tiny_cfg, tmp_path: Path) -> None:
-    nav = dataclasses.replace(tiny_cfg, data=dataclasses.replace(tiny_cfg.data, domain="navigation"))
-    with pytest.raises(ValueError, match="open-loop planning"):
-        run_study(nav, tmp_path, param="warmstart.d", values=[0.5])
+def test_navigation_refine_seed_study_shares_one_warm_start(tmp_path: Path) -> None:
+    """The paper's 32-seed study on NaviTrace in miniature: two refinement seeds, one warm start, scores."""
+    from rbencore_nav.recipe.config import load_config
+
+    cfg = load_config(REPO / "configs" / "tiny_navitrace.yaml",
+                      ["data.max_train=2", "train.max_steps=1", "train.batch_size=2",
+                       "train.time_budget_s=0", "refine.k=2", "refine.max_new_tokens=12", "predict.max_new_tokens=16",
+                       "predict.batch_size=8", "warmstart.m=2"])
+    rep = run_study(cfg, tmp_path, param="refine.seed", values=[0, 1], baselines=False, figures=True)
+    assert [(c["cell"], c["seed"]) for c in rep.cells] == [("refine_seed0_s0", 0), ("refine_seed1_s1", 1)]
+    assert sorted(p.name for p in (tmp_path / "warmstart").iterdir()) == ["shared"] and rep.fit is None
+    assert "navitrace.score.overall" in rep.cells[0]["metrics"]
+    assert rep.cells[0]["units"]["navitrace.score.overall"] == "score"
+    saved = _strict_load(tmp_path / "ablation.json")
+    assert saved["headline_metrics"] == ["navitrace.score.overall"] and saved["presets"] == ["navitrace"]
+    assert (tmp_path / "primitive_freq_vs_refine_seed.png").is_file()
 
 
 def _cell(k: int, seed: int, y: float | None) -> dict:
