@@ -250,7 +250,7 @@ def refined_run(label: str, folder: Path) -> Any:
         raise ValueError(f"{stage_file}: not a finished refine stage (no primitive_stats)")
     stats = stage["primitive_stats"]
     warm_file = ref.parent / "warmstart" / "stage.json"
-    warm = load_json(warm_file) if warm_file.is_file() else {}
+    warm = load_json(warm_file) if warm_file.is_file() else _study_warm(ref.parent)
     d = stage["config"]["recipe"].get("warmstart", {}).get("d") if "recipe" in stage.get("config", {}) else None
     if d is None and stage.get("warmstart_rate") is not None:
         d = round(1.0 - float(stage["warmstart_rate"]), 6)
@@ -258,6 +258,19 @@ def refined_run(label: str, folder: Path) -> Any:
     return RefinedRun(label, {p["name"]: p["freq_refined"] for p in prims}, int(stats["n_demos"]), d,
                       stage.get("k"), warm.get("keep_rate") or None, int(warm.get("n_traces", 0)),
                       {p["name"]: p["freq_candidates"] for p in prims}, int(stats["n_candidates"]))
+
+
+def _study_warm(cell: Path) -> dict[str, Any]:
+    """The warm-start facts of a study cell (``<study>/cells/<cell>``) from the study's ``ablation.json``."""
+    from rbencore_nav.core.strict_json import load_json
+
+    study = cell.parent.parent / "ablation.json"
+    if cell.parent.name != "cells" or not study.is_file():
+        return {}
+    for c in load_json(study).get("cells", []):
+        if Path(c.get("dir", "")).name == cell.name:
+            return {"keep_rate": c.get("warm_keep_rate"), "n_traces": c.get("n_warm_traces", 0)}
+    return {}
 
 
 def _run_refined(args: argparse.Namespace) -> list[Path]:
