@@ -168,7 +168,7 @@ def plan_cells(param: str, values: Sequence[Any], seeds: Sequence[int], *, warm_
                warm_per_seed: bool = False) -> list[Cell]:
     """The grid, seeds outer: cell and warm-start folder names (``K16_s0`` in ``warmstart/shared``, ...)."""
     short = SHORT.get(param, param.replace(".", "_"))
-    if param == REFINE_SEED:
+    if param in (REFINE_SEED, "seed"):  # the values are the seeds (``seed`` also re-trains the warm start)
         pairs = [(v, int(v)) for v in values]
     else:
         pairs = [(v, int(s)) for s in seeds for v in values]

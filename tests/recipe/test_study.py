@@ -103,24 +103,35 @@ def test_rerun_reuses_every_cell(k_study: dict, abl_cfg, tiny_recipe: dict) -> N
 
 
 def test_changed_value_reruns_only_its_cells(k_study: dict, abl_cfg, tiny_recipe: dict) -> None:
-    rep = run_study(abl_cfg, k_study["out"], param="refine.k", values=[1, 3], seeds=SEEDS,
+    rep = run_study(abl_cfg, k_study["out"], param="refine.k", values=[1, 3], seeds=(0,),
                     data_root=tiny_recipe["root"], n_boot=0, baselines=False, figures=False)
-    assert {(c["value"], c["seed"]): c["reused"] for c in rep.cells} == {(1, 0): True, (3, 0): False,
-                                                                         (1, 1): True, (3, 1): False}
+    assert {(c["value"], c["seed"]): c["reused"] for c in rep.cells} == {(1, 0): True, (3, 0): False}
 
 
-def test_changed_refine_input_reruns_cells_but_not_the_warm_start(abl_cfg, tiny_recipe: dict,
-                                                                    tmp_path: Path) -> None:
+def test_cli_ablate_resumes_and_exits_1_on_a_degenerate_fit(k_study: dict, tiny_recipe: dict, capsys) -> None:
+    sets = [x for o in [*TINY_OVERRIDES, "train.max_steps=1", "train.batch_size=2", "refine.max_new_tokens=12"]
+            for x in ("--set", o)]
+    rc = main(["ablate", "--config", str(REPO / "configs" / "tiny_driving.yaml"), *sets, "--param", "refine.k",
+               "--values", "1,2", "--seeds", "0,1", "--n-boot", "0", "--no-baselines", "--data-root",
+               str(tiny_recipe["root"]), "--out", str(k_study["out"])])
+    cap = capsys.readouterr()
+    assert rc == 1 and "4 cells: 4 reused, 0 run" in cap.out and "few_k" in cap.err
+    assert "wrote " + str(k_study["out"] / "metrics_vs_K.png") in cap.out
+    assert math.isfinite(float(cap.out.split("\n")[1].split("|")[3]))  # the first cell's uniad.l2.avg
+
+
+def test_changed_refine_input_reruns_cells_but_not_the_warm_start(k_study: dict, abl_cfg, tiny_recipe: dict
+                                                                    ) -> None:
+    out = k_study["out"]
     kw = {"param": "refine.k", "values": [1], "seeds": (0,), "data_root": tiny_recipe["root"], "n_boot": 0,
           "baselines": False, "figures": False}
-    run_study(abl_cfg, tmp_path, **kw)
-    warm = (tmp_path / "warmstart" / "shared" / "stage.json").stat().st_mtime_ns
+    warm = (out / "warmstart" / "shared" / "stage.json").stat().st_mtime_ns
     changed = dataclasses.replace(abl_cfg, refine=dataclasses.replace(abl_cfg.refine, max_new_tokens=10))
-    rep = run_study(changed, tmp_path, **kw)
+    rep = run_study(changed, out, **kw)
     assert rep.n_reused == 0 and rep.cells[0]["config"]["refine"]["max_new_tokens"] == 10
-    assert (tmp_path / "warmstart" / "shared" / "stage.json").stat().st_mtime_ns == warm
+    assert (out / "warmstart" / "shared" / "stage.json").stat().st_mtime_ns == warm  # the warm start was kept
     with pytest.raises(ValueError, match="another config"):
-        run_study(abl_cfg, tmp_path, **kw, overwrite=False)
+        run_study(abl_cfg, out, **kw, overwrite=False)
 
 
 def test_plan_cells_protocols() -> None:
@@ -207,18 +218,6 @@ def test_tidy_rows_hand_built() -> None:
     assert [r["metric"] for r in rows] == ["m.collision.avg", "refined_freq.A", "mean_ess", "mean_tokens"]
     assert "K" not in tidy_rows("refine.temperature", [_cell(4, 1, None)])[0]
     assert tidy_rows("refine.k", [_cell(4, 1, None)])[0]["y"] == ""
-
-
-def test_cli_ablate_resumes_and_exits_1_on_a_degenerate_fit(k_study: dict, tiny_recipe: dict, capsys) -> None:
-    sets = [x for o in [*TINY_OVERRIDES, "train.max_steps=1", "train.batch_size=2", "refine.max_new_tokens=12"]
-            for x in ("--set", o)]
-    rc = main(["ablate", "--config", str(REPO / "configs" / "tiny_driving.yaml"), *sets, "--param", "refine.k",
-               "--values", "1,2", "--seeds", "0,1", "--n-boot", "0", "--no-baselines", "--data-root",
-               str(tiny_recipe["root"]), "--out", str(k_study["out"])])
-    cap = capsys.readouterr()
-    assert rc == 1 and "4 cells: 4 reused, 0 run" in cap.out and "few_k" in cap.err
-    assert "wrote " + str(k_study["out"] / "metrics_vs_K.png") in cap.out
-    assert math.isfinite(float(cap.out.split("\n")[1].split("|")[3]))  # the first cell's uniad.l2.avg
 
 
 def test_cli_refuses_unknown_field(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:

@@ -144,3 +144,13 @@ def test_study_fit_and_write_all_figures(study: dict, tmp_path) -> None:
     assert [f.name for f in files] == ["metrics_vs_K.png", "primitive_freq_vs_K.png", "refined_distribution.png",
                                        "k_scaling.png"]
     assert all(f.stat().st_size > 1000 for f in files)
+
+
+def test_metric_vs_d_is_linear_and_names_d(study: dict) -> None:
+    d_study = {**study, "param": "warmstart.d", "column": "d",
+               "cells": [{**c, "value": v} for c, v in zip(study["cells"], [0.1, 0.5, 0.9] * 2, strict=True)]}
+    _, ax = plot_metric_vs_value(d_study, "uniad.l2.avg")
+    assert ax.get_xscale() == "linear" and ax.get_xlabel() == "reasoning dropout d"
+    assert ax.get_title() == "UniAD L2, avg vs warmstart.d"
+    assert _legend(ax) == ["No reasoning (baseline)", "Constant velocity (baseline)",
+                           "R&B-EnCoRe (mean, 95 % CI over 2 seeds)"]
