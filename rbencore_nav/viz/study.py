@@ -168,7 +168,7 @@ def plot_metrics_grid(study: Mapping[str, Any]) -> tuple[Any, np.ndarray]:
     for ax in axes.flat:
         if ax.get_legend() is not None:
             ax.get_legend().remove()
-    fig.tight_layout(rect=(0, 0.12, 1, 1))
+    fig.tight_layout(rect=(0, 0.1 / max(len(presets), 1) + 0.02, 1, 1))
     fig.legend(handles, labels, loc="lower center", ncol=min(3, len(labels)), fontsize=7)
     return fig, axes
 
