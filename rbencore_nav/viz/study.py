@@ -174,8 +174,10 @@ def plot_metrics_grid(study: Mapping[str, Any]) -> tuple[Any, np.ndarray]:
 
 
 def _freq_interval(values: Sequence[float], n: int) -> tuple[float, float, float]:
+    """``(mean, low, high)`` of a frequency: t over seeds (clipped to [0, 1]), or Wilson over ``n`` rows."""
     if len(values) > 1:
-        return t_interval(values)
+        m, lo, hi = t_interval(values)
+        return m, max(lo, 0.0), min(hi, 1.0)
     lo, hi = wilson_interval(values[0], n)
     return float(values[0]), float(lo), float(hi)
 
@@ -286,7 +288,7 @@ def refined_runs(study: Mapping[str, Any]) -> list[RefinedRun]:
 
 def write_study_figures(study: Mapping[str, Any], out_dir: str | Path) -> list[Path]:
     """Write ``metrics_vs_<col>.png``, ``primitive_freq_vs_<col>.png``, ``refined_distribution.png`` and, for a
-    K study with a fit, ``k_scaling.png`` into ``out_dir``; returns the paths."""
+    K study, ``k_scaling.png`` (a refused fit draws its points and says why) into ``out_dir``; returns the paths."""
     from rbencore_nav.viz.scaling import plot_study_fit
 
     out = Path(out_dir)
@@ -295,6 +297,6 @@ def write_study_figures(study: Mapping[str, Any], out_dir: str | Path) -> list[P
              save_figure(plot_frequency_vs_value(study)[0], out / f"primitive_freq_vs_{col}.png"),
              save_figure(plot_refined_distributions(refined_runs(study))[0], out / "refined_distribution.png")]
     fit = study.get("fit")
-    if fit is not None and fit.get("a") is not None:
+    if fit is not None:
         files.append(save_figure(plot_study_fit(study)[0], out / "k_scaling.png"))
     return files
