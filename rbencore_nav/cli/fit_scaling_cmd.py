@@ -40,6 +40,7 @@ HELP = "fit y = (a/K)^b + c to a CSV of K vs metric (with bootstrap CI over repe
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Options of ``rbencore-nav fit-scaling``."""
     parser.add_argument("csv", type=Path, metavar="FILE.csv", help="CSV with a header row")
     parser.add_argument("--k-col", default="K", help="column holding K (default: K)")
     parser.add_argument("--y-col", default="y", help="column holding the metric (default: y)")
@@ -116,6 +117,7 @@ def _print_fit(fit: ScalingFit) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    """Fit, print, write the JSON / plot; exit 1 on a degenerate fit (flags on stderr), 2 on bad input."""
     from rbencore_nav.core.provenance import atomic_write_json, env_block
     from rbencore_nav.core.staging import check_output_dir
 

@@ -30,6 +30,7 @@ HELP = "plot 'bev' / 'navitrace' overlays, an ablation 'study', or 'refined' pri
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """The ``bev``, ``navitrace``, ``study`` and ``refined`` subcommands of ``rbencore-nav plot``."""
     sub = parser.add_subparsers(dest="plot_kind", metavar="KIND", required=True)
     bev = sub.add_parser("bev", help="BEV plot of GT, predictions and colliding steps per token")
     bev.add_argument("--gt", type=Path, required=True, help="planning GT bundle or reference folder")
@@ -73,6 +74,7 @@ def _save(fig: Any, path: Path) -> Path:
 
 
 def run(args: argparse.Namespace) -> int:
+    """Draw the chosen plots and print each written file; bad input exits 2."""
     import matplotlib
 
     matplotlib.use("Agg")

@@ -276,11 +276,13 @@ class _Ctx:
     shared_warm: bool = True
 
     def eval_key(self, cfg: RecipeConfig, stage_hash: str, mode: str) -> dict[str, Any]:
+        """What an evaluation cache entry depends on: the trained stage, prediction settings, rows, presets."""
         return {"stage": stage_hash, "mode": mode, "max_new_tokens": cfg.predict.max_new_tokens,
                 "batch_size": cfg.predict.batch_size, "val": [d.id for d in self.data.val],
                 "eval_gt": self.data.eval_gt, "metrics": list(self.presets)}
 
     def predict_eval(self, run_dir: Path, pdir: Path, cfg: RecipeConfig, mode: str) -> dict[str, Any]:
+        """Predict the evaluation split with ``run_dir`` into ``pdir`` and evaluate it."""
         from rbencore_nav.recipe.predict import predict_run
 
         pred = predict_run(run_dir, list(self.data.val), pdir, mode=mode, max_new_tokens=cfg.predict.max_new_tokens,

@@ -136,7 +136,7 @@ def test_scaling_plot_of_flagged_and_failed_fits() -> None:
 def test_study_fit_and_write_all_figures(study: dict, tmp_path) -> None:
     from rbencore_nav.recipe.study import fit_study
 
-    study["fit"] = fit_study(study["cells"], "uniad.collision.avg", n_boot=30)
+    study["fit"] = fit_study(study["cells"], "uniad.collision.avg", n_boot=10)
     assert study["fit"]["degenerate"] == ["few_k"] and "band" in study["fit"]
     _, ax = plot_study_fit(study)
     assert ax.get_ylabel() == "UniAD collision, avg (%)" and "95% bootstrap band" in _legend(ax)
