@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import os
 import subprocess
@@ -11,6 +10,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+
+import dataclasses
 
 from rbencore_nav.recipe.config import load_config
 from rbencore_nav.recipe.stages import STAGE_FILE, adapter_digest, run_refine, run_train_stage
