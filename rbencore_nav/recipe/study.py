@@ -492,7 +492,9 @@ def fit_study(cells: Sequence[Mapping[str, Any]], metric: str, *, n_boot: int = 
 
 
 def strict(obj: Any) -> Any:
-    """``obj`` with every non-finite float replaced by None (for strict JSON)."""
+    """``obj`` with every non-finite float replaced by None (for strict JSON); numpy scalars become Python ones."""
+    if type(obj).__module__ == "numpy" and hasattr(obj, "item") and getattr(obj, "ndim", 1) == 0:
+        obj = obj.item()
     if isinstance(obj, float):
         return obj if math.isfinite(obj) else None
     if isinstance(obj, Mapping):

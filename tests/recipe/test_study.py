@@ -225,3 +225,12 @@ def test_cli_refuses_unknown_field(tmp_path: Path, capsys: pytest.CaptureFixture
     assert rc == 2 and "no config field 'nope'" in capsys.readouterr().err
     assert main(["ablate", "--param", "refine.k", "--values", "1,2,3"]) == 2
     assert "--out required" in capsys.readouterr().err
+
+
+def test_strict_replaces_non_finite_numbers() -> None:
+    import numpy as np
+
+    from rbencore_nav.recipe.study import strict
+
+    assert strict({"a": np.float32("nan"), "b": [np.int64(3), float("inf")], "c": (np.float64(1.5),)}) == \
+        {"a": None, "b": [3, None], "c": [1.5]}
