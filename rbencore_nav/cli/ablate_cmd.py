@@ -123,10 +123,12 @@ def run(args: argparse.Namespace) -> int:
         if not report.fit_ok:
             from rbencore_nav.metrics.scaling import FLAG_MEANING
 
+            flags = ", ".join(report.fit["degenerate"])
+            note = f": {report.fit['note']}" if report.fit["note"] != flags else ""
             for flag in report.fit["degenerate"]:
                 print(f"  {flag}: {FLAG_MEANING.get(flag, flag)}")
             print(f"rbencore-nav ablate: K-scaling fit of {report.fit['metric']} refused or degenerate: "
-                  f"{', '.join(report.fit['degenerate'])} ({report.fit['note']}; see `rbencore-nav fit-scaling --help`)",
+                  f"{flags}{note} (see `rbencore-nav fit-scaling --help`)",
                   file=sys.stderr)
             return EXIT_THRESHOLD
     return EXIT_OK
