@@ -31,7 +31,7 @@ def figures(monkeypatch: pytest.MonkeyPatch) -> list[dict]:
     def spy(fig, path):
         axes = []
         for ax in fig.axes:
-            if not ax.get_visible():
+            if not ax.get_visible() or ax.get_legend() is None:  # hidden panels, colour bars
                 continue
             legend = ax.get_legend()
             marks = [c.get_offsets().tolist() for c in ax.collections
@@ -80,7 +80,9 @@ def test_plot_bev_per_token_and_grid(tmp_path, capsys, figures):
     for fig, token in zip(figures, ("t0", "t1"), strict=True):
         assert _png_size(tmp_path / "out" / f"{token}.png") == (500, 500)
         (ax,) = fig["axes"]
-        assert ax["title"] == token and ax["legend"] == ["GT", "m"]
+        # m: x = 0 vs GT x = 10 at every step -> mean L2 10.00 m; 4 colliding steps
+        assert ax["title"] == f"{token}\nm: L2 10.00 m, collision 4/6 steps"
+        assert ax["legend"] == ["GT", "m", "collision: m", "obstacles (by time step)"]
         assert ax["marks"] == [[[0.0, 3.0], [0.0, 4.0], [0.0, 5.0], [0.0, 6.0]]]
         assert ax["lines"]["m"] == [[0.0, 0.0]] + [[0.0, y] for y in range(1, 7)]  # drawn from the origin
     assert capsys.readouterr().out.count("wrote ") == 2
@@ -89,7 +91,7 @@ def test_plot_bev_per_token_and_grid(tmp_path, capsys, figures):
                  "--grid", "--out", str(tmp_path / "grid")]) == 0
     assert _png_size(tmp_path / "grid" / "bev_grid.png") == (1500, 500)  # 3 columns x 1 row of 500 px panels
     (fig,) = figures
-    assert [a["title"] for a in fig["axes"]] == ["t2", "t0"]  # the unused third panel is hidden
+    assert [a["title"].split("\n")[0] for a in fig["axes"]] == ["t2", "t0"]  # the unused third panel is hidden
     assert all(a["marks"] == [[[0.0, 3.0], [0.0, 4.0], [0.0, 5.0], [0.0, 6.0]]] for a in fig["axes"])
     assert main(["plot", "bev", "--gt", str(gt), "--tokens", "nope", "--out", str(tmp_path / "x")]) == 2
     assert "tokens not in the GT: ['nope']" in capsys.readouterr().err
@@ -101,7 +103,8 @@ def test_plot_bev_without_collisions_has_no_marks(tmp_path, figures):
     assert main(["plot", "bev", "--gt", str(gt), "--pred", f"replay={tmp_path / 'replay.json'}", "--tokens", "t1",
                  "--out", str(tmp_path / "out")]) == 0
     (ax,) = figures[0]["axes"]
-    assert ax["legend"] == ["GT", "replay"] and ax["marks"] == []
+    assert ax["legend"] == ["GT", "replay", "obstacles (by time step)"] and ax["marks"] == []
+    assert ax["title"] == "t1\nreplay: L2 0.00 m, collision 0/6 steps"
 
 
 def test_plot_navitrace_hand_scored(hand_navitrace, tmp_path, capsys, figures):
@@ -111,7 +114,9 @@ def test_plot_navitrace_hand_scored(hand_navitrace, tmp_path, capsys, figures):
     assert rc == 0
     assert sorted(p.name for p in (tmp_path / "out").glob("*.png")) == ["hand_000_Bicycle.png", "hand_000_Human.png"]
     by_name = {f["name"]: f["axes"][0] for f in figures}
-    for emb, legend in (("Human", ["GT 0", "GT 1", "m", "txt"]), ("Bicycle", ["GT", "m", "txt"])):
+    mask_label = "penalty mask (shaded: off-path cost)"
+    for emb, legend in (("Human", ["GT 0", "GT 1", "start", "goal (end of GT 0)", "m", "txt", mask_label]),
+                        ("Bicycle", ["GT", "start", "goal", "m", "txt", mask_label])):
         # 100 x 80 image: 8 in x 100 dpi = 800 px wide, (8 * 80 / 100 + 0.4) in x 100 dpi = 680 px high
         assert _png_size(tmp_path / "out" / f"hand_000_{emb}.png") == (800, 680)
         ax = by_name[f"hand_000_{emb}.png"]
@@ -131,3 +136,49 @@ def test_plot_navitrace_hand_scored(hand_navitrace, tmp_path, capsys, figures):
     assert main(["plot", "navitrace", "--gt", str(h.root), "--samples", "missing-id",
                  "--out", str(tmp_path / "o2")]) == 2
     assert f"samples not found in {h.root}: ['missing-id']" in capsys.readouterr().err
+
+
+def _study(tmp_path):
+    """A hand-built ablation.json of a K study (2 K x 2 seeds) and the refine/warmstart folders of one run."""
+    cells = []
+    for seed in (0, 1):
+        for k in (1, 2):
+            cells.append({"value": k, "seed": seed, "k": k, "d": 0.5, "cell": f"K{k}_s{seed}",
+                          "metrics": {"uniad.l2.avg": 1.0 + k, "uniad.collision.avg": 2.0 / k},
+                          "units": {"uniad.l2.avg": "m", "uniad.collision.avg": "percent"},
+                          "refined_freq": {"A": 0.5, "B": 0.2}, "candidate_freq": {"A": 0.5, "B": 0.5},
+                          "n_refined": 8, "n_candidates": 8 * k, "warm_keep_rate": {"A": 0.5, "B": 0.5},
+                          "n_warm_traces": 16})
+    study = {"param": "refine.k", "column": "K", "presets": ["uniad"], "cells": cells,
+             "baselines": {"No reasoning": {"metrics": {"uniad.l2.avg": 2.5, "uniad.collision.avg": 1.0}}},
+             "fit": None}
+    (tmp_path / "study").mkdir()
+    (tmp_path / "study" / "ablation.json").write_text(json.dumps(study))
+    run = tmp_path / "run"
+    (run / "refine").mkdir(parents=True)
+    (run / "warmstart").mkdir()
+    stats = {"n_demos": 8, "n_candidates": 32, "primitives": [{"name": "A", "freq_refined": 0.75,
+                                                               "freq_candidates": 0.5}]}
+    (run / "refine" / "stage.json").write_text(json.dumps({"stage": "refine", "k": 4, "warmstart_rate": 0.7,
+                                                           "primitive_stats": stats, "config": {}}))
+    (run / "warmstart" / "stage.json").write_text(json.dumps({"keep_rate": {"A": 0.69}, "n_traces": 32}))
+    return tmp_path / "study", run
+
+
+def test_plot_study_and_refined(tmp_path, cli):
+    study, run = _study(tmp_path)
+    res = cli("plot", "study", study, "--out", tmp_path / "figs")
+    assert res.rc == 0, res.err
+    assert sorted(p.name for p in (tmp_path / "figs").glob("*.png")) == [
+        "metrics_vs_K.png", "primitive_freq_vs_K.png", "refined_distribution.png"]  # no fit: no k_scaling.png
+    assert res.out.count("wrote ") == 3
+    res = cli("plot", "refined", "--run", f"highway={run}", "--run", f"again={run / 'refine'}",
+              "--out", tmp_path / "refined.png")
+    assert res.rc == 0 and (tmp_path / "refined.png").stat().st_size > 1000
+    from rbencore_nav.cli.plot_cmd import refined_run
+
+    r = refined_run("highway", run)
+    assert (r.k, r.d, r.n, r.freq, r.warm_rate, r.n_warm) == (4, 0.3, 8, {"A": 0.75}, {"A": 0.69}, 32)
+    assert refined_run("x", run / "refine") == r.__class__("x", *list(r.__dict__.values())[1:])  # same run
+    res = cli("plot", "study", tmp_path / "nothing")
+    assert res.rc == 2 and "ablation.json: not found" in res.err
