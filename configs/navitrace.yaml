@@ -24,3 +24,7 @@ train: {epochs: 8, lr: 1.0e-4, batch_size: 4, grad_accum: 1}   # per GPU: 4 GPUs
 refine: {k: 4, temperature: 0.7, max_new_tokens: 1536}
 predict: {max_new_tokens: 2048, batch_size: 8, action_forcing: false}
 baselines: [noreason, all, random, all_noreason, zeroshot]
+
+# NaviTrace score presets the studies report (the first is the headline)
+eval:
+  metrics: [navitrace, navitrace-strict]

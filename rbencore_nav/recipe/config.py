@@ -138,7 +138,7 @@ class PredictConfig:
 
 @dataclass(frozen=True)
 class EvalConfig:
-    metrics: list = _f(["uniad", "stp3"], "planning presets the demo and studies report (the first is the headline)",
+    metrics: list = _f(["uniad", "stp3"], "registered presets the demo and studies report, the first is the headline (driving: uniad, stp3; navigation: navitrace, navitrace-strict)",
                        items="str", nonempty=True)
 
 
@@ -472,13 +472,14 @@ def _check_across(cfg: RecipeConfig, values: dict[str, tuple[Any, str]]) -> None
                 return values[k][1]
         return DEFAULT
 
-    from rbencore_nav.metrics.planning.conventions import PRESETS
+    from rbencore_nav.metrics.registry import list_metrics
 
-    planning = [p.name for p in PRESETS]
-    unknown = [name for name in cfg.eval.metrics if name not in planning]
-    if unknown:
-        raise ConfigError(f"{where('eval.metrics')}: eval.metrics: unknown planning presets {unknown}; valid: "
-                          f"{', '.join(planning)}")
+    kind = "planning" if cfg.data.domain == "driving" else "navitrace"
+    valid = [m.name for m in list_metrics() if m.kind == kind]
+    unknown = [name for name in cfg.eval.metrics if name not in valid]
+    if unknown and where("eval.metrics") != DEFAULT:  # the default (planning) list: navigation scores with navitrace
+        raise ConfigError(f"{where('eval.metrics')}: eval.metrics: unknown {kind} presets {unknown} for domain "
+                          f"{cfg.data.domain!r}; valid: {', '.join(valid)}")
     m = cfg.model
     if m.min_pixels > m.max_pixels:
         raise ConfigError(f"{where('model.min_pixels', 'model.max_pixels')}: model.min_pixels ({m.min_pixels}) "

@@ -354,7 +354,8 @@ def _plot(rows: list[dict[str, Any]], refine: dict[str, Any], warm: dict[str, An
                                       n_answers))
     title = (f"Primitive frequencies: d = {cfg.warmstart.d}, K = {cfg.refine.k}, T = {cfg.refine.temperature}, "
              f"{s['n_demos']} training demos, weights '{cfg.refine.weighting}'")
-    fig, _ = plot_primitive_frequencies(names, series, title=title, reference=1.0 - cfg.warmstart.d)
+    fig, _ = plot_primitive_frequencies(names, series, title=title, reference=1.0 - cfg.warmstart.d,
+                                        reference_label="nominal 1 - d")
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path)
     plt.close(fig)
