@@ -54,6 +54,7 @@ test: $(STAMP)
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/bench_metrics.py
+	$(BIN)/python benchmarks/bench_train.py
 	$(BIN)/python benchmarks/bench_refine.py
 
 # Style (ruff) and the package layer contract (pyproject [tool.importlinter], docs/architecture.md).
