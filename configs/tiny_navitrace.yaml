@@ -10,7 +10,3 @@ warmstart: {d: 0.5, m: 8, shuffle: true}
 train: {epochs: 100, max_steps: 150, lr: 3.0e-3, batch_size: 8, time_budget_s: 120}
 refine: {k: 4, temperature: 0.7, max_new_tokens: 400}
 predict: {max_new_tokens: 512, batch_size: 8}
-
-# NaviTrace score presets the studies report (the first is the headline)
-eval:
-  metrics: [navitrace, navitrace-strict]

@@ -60,7 +60,8 @@ class ConsoleHandler(logging.Handler):
     """A logging handler for the console: writes to the current ``sys.stderr`` (so captured streams work) and,
     while progress bars may be drawn, through ``tqdm.write`` so a log line never breaks a bar."""
 
-    def emit(self, record: logging.LogRecord) -> None:  # noqa: D102
+    def emit(self, record: logging.LogRecord) -> None:
+        """Write one formatted record (through ``tqdm.write`` while a bar may be drawn)."""
         try:
             msg = self.format(record)
             if progress_enabled():

@@ -233,7 +233,7 @@ def fit_k_scaling(k: Sequence[float] | np.ndarray, y: Sequence[float] | np.ndarr
         raise ValueError(f"ci must be in (0, 1), got {ci}")
     k, y = _validate(k, y)
     if float(np.ptp(y)) == 0.0:  # nothing to fit: refused, never a curve on a 1e-16 scale
-        logger.info("scaling fit refused: every y equals %g", float(y[0]))
+        logger.debug("scaling fit refused: every y equals %g", float(y[0]))
         nan = float("nan")
         flags = ("zero_variance", "few_k") if np.unique(k).size < MIN_RELIABLE_K else ("zero_variance",)
         return ScalingFit(a=nan, b=nan, c=nan, r2=nan, n_points=int(k.size), n_k=int(np.unique(k).size),

@@ -355,16 +355,9 @@ def run_cell(ctx: _Ctx, cell: Cell) -> dict[str, Any]:
 
 def _baseline_methods(cfg: RecipeConfig) -> list[Any]:
     """The demo's methods except the ablated stage (``bootstrap``), filtered as the demo filters them."""
-    from rbencore_nav.recipe.demo import METHODS
+    from rbencore_nav.recipe.demo import METHODS, method_enabled
 
-    out = []
-    for m in METHODS:
-        if m.run == "bootstrap" or (m.mode == "forced" and not cfg.predict.action_forcing):
-            continue
-        if m.run != "warmstart" and m.run not in cfg.baselines and m.mode not in cfg.baselines:
-            continue
-        out.append(m)
-    return out
+    return [m for m in METHODS if m.run != "bootstrap" and method_enabled(m, cfg)]
 
 
 def run_baselines(ctx: _Ctx) -> dict[str, dict[str, Any]]:
@@ -380,13 +373,18 @@ def run_baselines(ctx: _Ctx) -> dict[str, dict[str, Any]]:
             key = {"zeroshot": str(ctx.base), **ctx.eval_key(ctx.cfg, "base", m.mode)}
 
             def make(pdir: Path = pdir) -> dict[str, Any]:
-                pred = predict_zero_shot(ctx.cfg, ctx.base, ctx.data.types, list(ctx.data.val), pdir)
+                p, mcfg = ctx.cfg.predict, ctx.cfg.model
+                pred = predict_zero_shot(ctx.base, list(ctx.data.val), pdir, types=ctx.data.types,
+                                         max_new_tokens=p.max_new_tokens, batch_size=p.batch_size,
+                                         min_pixels=mcfg.min_pixels, max_pixels=mcfg.max_pixels)
                 return {"predict": pred, "eval": ctx.evaluate(pdir / "predictions.jsonl")}
         elif m.run in STAGES:
             # the random-primitives baseline IS the shared warm start when there is one (same config and seed)
             shared = ctx.out / "warmstart" / "shared"
             rdir = shared if m.run == "warmstart" and ctx.shared_warm else root / m.run
-            rec = run_train_stage(ctx.cfg, m.run, rdir, ctx.data, ctx.base, overwrite=ctx.overwrite)
+            parent = STAGES[m.run].parent  # all_noreason continues the all run (trained first: METHODS order)
+            rec = run_train_stage(ctx.cfg, m.run, rdir, ctx.data, ctx.base, overwrite=ctx.overwrite,
+                                  parent=None if parent is None else root / parent)
             key = ctx.eval_key(ctx.cfg, rec["config_hash"], m.mode)
 
             def make(rdir: Path = rdir, pdir: Path = pdir, mode: str = m.mode) -> dict[str, Any]:

@@ -174,12 +174,12 @@ def test_recipe_and_eval_use_the_split(shared, converted: Path, tmp_path: Path) 
 
 
 def test_predict_keeps_the_held_out_demonstrations(converted: Path, tmp_path: Path, monkeypatch) -> None:
-    import rbencore_nav.recipe.predict as predict
+    import rbencore_nav.cli.predict_cmd as predict_cmd
     from rbencore_nav.cli.main import main
 
-    seen = {}
-    monkeypatch.setattr(predict, "predict_run", lambda run_dir, demos, out, **kw: seen.setdefault("ids", [
-        d.meta["sample_id"] for d in demos]) and {"n_samples": len(demos)})
+    seen = {}  # the demonstrations the prediction step receives (no model is loaded)
+    monkeypatch.setattr(predict_cmd, "_predict", lambda args, demos: seen.setdefault("ids", [
+        d.meta["sample_id"] for d in demos]) and {"n_samples": len(demos), "n_parse_failed": 0})
     split = read_split(converted / "split.json")
     assert main(["predict", "--run-dir", str(tmp_path), "--demos", str(converted / "demos.jsonl"), "--out",
                  str(tmp_path / "p"), "--sample-ids", str(converted / "split.json")]) == 0
