@@ -70,6 +70,11 @@ def main(ckpt: Path, out: Path) -> None:
         (out / "fsdp_result.json").write_text(json.dumps({
             "param_types": sharded, "model_class": type(r.model).__name__, "steps": report.steps,
             "world_size": int(os.environ["WORLD_SIZE"]), "log_p": log_p.tolist()}))
+    import torch.distributed as dist
+
+    if dist.is_initialized():  # an orderly teardown: no process exits while the other still talks to it
+        dist.barrier()
+        dist.destroy_process_group()
 
 
 if __name__ == "__main__":
