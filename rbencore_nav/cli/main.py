@@ -19,6 +19,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import logging
+import os
 import sys
 from collections.abc import Sequence
 
@@ -139,6 +140,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     Usage errors exit through argparse (``SystemExit(2)``); everything else is a returned code
     (:mod:`rbencore_nav.cli.contract`).
     """
+    os.environ.setdefault("MPLBACKEND", "Agg")  # the one backend choice: files only, never a window
     parser = build_parser()
     args = parser.parse_args(list(argv) if argv is not None else None)
     verbose = verbosity(args)

@@ -75,9 +75,6 @@ def _save(fig: Any, path: Path) -> Path:
 
 def run(args: argparse.Namespace) -> int:
     """Draw the chosen plots and print each written file; bad input exits 2."""
-    import matplotlib
-
-    matplotlib.use("Agg")
     from rbencore_nav.cli.eval_cmd import named_paths
 
     try:

@@ -118,13 +118,14 @@ def constant_velocity_predictions(demos: list[Any]) -> dict[str, list[list[float
     heading at the current speed), else the context's ``Historical Trajectory`` (the last point is the position
     0.5 s ago, so the future is ``k * (-p_last)``). A demonstration with neither is an error.
     """
+    from rbencore_nav.core.records import DRIVING_DT, DRIVING_HORIZON
     from rbencore_nav.encore.parsing import bracketed_list, points_from_literal
 
-    out, steps = {}, np.arange(1, 7)
+    out, steps = {}, np.arange(1, DRIVING_HORIZON + 1)
     for d in demos:
         st = d.meta.get("ego_state")
         if st is not None:
-            t = 0.5 * steps
+            t = DRIVING_DT * steps
             v, yaw = float(st["speed"]), float(st["yaw"])
             traj = np.stack([v * t * np.sin(yaw), v * t * np.cos(yaw)], axis=1)
         else:
