@@ -77,26 +77,15 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _predict(args: argparse.Namespace, demos: list) -> dict[str, Any]:
-    """``predict_run`` with a progress bar over the demonstrations: the same batches (greedy decoding, so the
-    outputs do not depend on how the calls are split), one bar update per generate call."""
-    from rbencore_nav.core.progress import progress_bar
-    from rbencore_nav.models.reasoner import Qwen3VLReasoner
-    from rbencore_nav.recipe.predict import predict_demos, write_predictions
-
-    reasoner = Qwen3VLReasoner.load(args.run_dir, trainable=False)
-    preds: list = []
-    with progress_bar(len(demos), desc=f"predict ({args.mode})", unit="demo") as bar:
-        for s in range(0, len(demos), args.batch_size):
-            chunk = demos[s:s + args.batch_size]
-            preds += predict_demos(reasoner, chunk, mode=args.mode, max_new_tokens=args.max_new_tokens,
-                                   batch_size=args.batch_size)
-            bar.update(len(chunk))
+    """``recipe.predict.run_predictions``, its files written all or nothing, ``run_dir`` recorded relative to
+    ``--out`` (metadata that moves with the two folders)."""
     import os
 
-    # the run folder relative to the output folder (metadata that moves with the two)
-    run_dir = os.path.relpath(Path(args.run_dir).resolve(), Path(args.out).resolve())
-    meta = {"run_dir": run_dir, "mode": args.mode, "max_new_tokens": args.max_new_tokens,
-            "device": str(reasoner.device), "dtype": str(reasoner.dtype)}
+    from rbencore_nav.recipe.predict import run_predictions, write_predictions
+
+    preds, meta = run_predictions(args.run_dir, demos, mode=args.mode, max_new_tokens=args.max_new_tokens,
+                                  batch_size=args.batch_size)
+    meta["run_dir"] = os.path.relpath(Path(args.run_dir).resolve(), Path(args.out).resolve())
     return _write_all_or_nothing(args.out, lambda folder: write_predictions(preds, demos, folder, meta))
 
 

@@ -124,15 +124,33 @@ def write_predictions(preds: Sequence[Prediction], demos: Sequence[Demonstration
     return summary
 
 
-def predict_run(run_dir: str | Path, demos: Sequence[Demonstration], out_dir: str | Path, *, mode: str = "reason",
-                max_new_tokens: int | None = None, batch_size: int = 16) -> dict[str, Any]:
-    """Load the reasoner of ``run_dir``, predict ``demos`` and write the outputs to ``out_dir``."""
+def run_predictions(run_dir: str | Path, demos: Sequence[Demonstration], *, mode: str = "reason",
+                    max_new_tokens: int | None = None, batch_size: int = 16) -> tuple[list[Prediction], dict[str, Any]]:
+    """Load the reasoner of ``run_dir`` and predict ``demos`` (a progress bar per generate call when on a
+    terminal; greedy decoding, so the outputs do not depend on how the calls are split).
+
+    Returns:
+        ``(predictions, meta)``: the predictions in ``demos`` order and the metadata :func:`write_predictions` records.
+    """
+    from rbencore_nav.core.progress import progress_bar
     from rbencore_nav.models.reasoner import Qwen3VLReasoner
 
     reasoner = Qwen3VLReasoner.load(run_dir, trainable=False)
-    preds = predict_demos(reasoner, demos, mode=mode, max_new_tokens=max_new_tokens, batch_size=batch_size)
+    preds: list[Prediction] = []
+    with progress_bar(len(demos), desc=f"predict ({mode})", unit="demo") as bar:
+        for s in range(0, len(demos), batch_size):
+            chunk = demos[s:s + batch_size]
+            preds += predict_demos(reasoner, chunk, mode=mode, max_new_tokens=max_new_tokens, batch_size=batch_size)
+            bar.update(len(chunk))
     meta = {"run_dir": str(run_dir), "mode": mode, "max_new_tokens": max_new_tokens,
             "device": str(reasoner.device), "dtype": str(reasoner.dtype)}
+    return preds, meta
+
+
+def predict_run(run_dir: str | Path, demos: Sequence[Demonstration], out_dir: str | Path, *, mode: str = "reason",
+                max_new_tokens: int | None = None, batch_size: int = 16) -> dict[str, Any]:
+    """Load the reasoner of ``run_dir``, predict ``demos`` and write the outputs to ``out_dir``."""
+    preds, meta = run_predictions(run_dir, demos, mode=mode, max_new_tokens=max_new_tokens, batch_size=batch_size)
     return write_predictions(preds, demos, out_dir, meta)
 
 

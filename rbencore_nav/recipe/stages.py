@@ -197,11 +197,10 @@ def create_reasoner(cfg: RecipeConfig, base: Path, types: Sequence[PrimitiveType
 
 
 def continue_reasoner(parent: str | Path, base: Path) -> Any:
-    """The trained reasoner of run ``parent``, loaded trainable on ``base`` to train further."""
+    """The trained reasoner of run ``parent``, loaded trainable on ``base`` to train further (a missing adapter is
+    refused before, by :func:`adapter_digest` of the stage's identity)."""
     from rbencore_nav.models.reasoner import Qwen3VLReasoner
 
-    if not (Path(parent) / "adapter").is_dir():
-        raise FileNotFoundError(f"parent run {parent}: no adapter/ (train that stage first)")
     return Qwen3VLReasoner.load(parent, base_path=base, trainable=True)
 
 
