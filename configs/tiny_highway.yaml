@@ -10,7 +10,7 @@ data:
   source: highway
   highway_episodes: 24
   highway_steps: 20
-  highway_val_fraction: 0.25
+  highway_dev_fraction: 0.25
   max_train: 0
   max_val: 64
 model:

@@ -7,7 +7,7 @@ data:
   source: highway
   highway_episodes: 40
   highway_steps: 24
-  highway_val_fraction: 0.25
+  highway_dev_fraction: 0.25
   max_train: 480
   max_val: 160
 model:

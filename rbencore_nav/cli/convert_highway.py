@@ -4,7 +4,7 @@ Examples:
     rbencore-nav convert highway --out runs/highway --episodes 40 --steps 80 --seed 0 --workers 2
     rbencore-nav convert highway --out runs/hw_small --episodes 4 --steps 20 --env-id highway-fast-v0
 
-Writes ``demos.jsonl`` / ``train.jsonl`` / ``val.jsonl``, ``images/``, ``eval_bundle/`` (for
+Writes ``demos.jsonl`` / ``train.jsonl`` / ``dev.jsonl`` / ``test.jsonl``, ``images/``, ``eval_bundle/`` (for
 ``rbencore-nav eval --metric uniad --metric stp3 --gt DIR/eval_bundle --pred preds.json``) and ``report.json``.
 """
 
@@ -25,7 +25,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--workers", type=bounded_int(1), default=2, help="processes; output does not depend on it")
     parser.add_argument("--env-id", default="highway-fast-v0", help="highway-env id (default highway-fast-v0)")
     parser.add_argument("--env-config", default=None, help="JSON object of env config overrides")
-    parser.add_argument("--val-fraction", type=unit_fraction, default=0.2, help="fraction of episodes held out (default 0.2)")
+    parser.add_argument("--dev-fraction", type=unit_fraction, default=0.2,
+                        help="fraction of episodes held out as the dev split (default 0.2)")
+    parser.add_argument("--test-fraction", type=unit_fraction, default=0.0,
+                        help="fraction of episodes (the last ones) held out as the test split (default 0)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -36,11 +39,20 @@ def run(args: argparse.Namespace) -> int:
     config = loads(args.env_config, "--env-config", one_line=True) if args.env_config else None
     if config is not None and not isinstance(config, dict):
         raise SystemExit("--env-config must be a JSON object")
+    from rbencore_nav.sim.highway_data import split_episodes
+
+    try:
+        split_episodes(args.episodes, args.dev_fraction, args.test_fraction)
+    except ValueError as exc:
+        raise SystemExit(f"convert highway: {exc}") from None
+    if args.dev_fraction == 0 and args.test_fraction == 0:
+        raise SystemExit("convert highway: --dev-fraction and --test-fraction are both 0: no held-out episode, so no "
+                         "eval bundle; hold out at least one episode (e.g. --episodes 2 --dev-fraction 0.5)")
     check_output_dir(args.out)
     report = generate_highway_demos(args.out, n_episodes=args.episodes, steps_per_episode=args.steps, seed=args.seed,
                                     workers=args.workers, env_id=args.env_id, config=config,
-                                    val_fraction=args.val_fraction)
-    print(f"{report.n_demos} demonstrations ({report.n_train} train / {report.n_val} val) from "
+                                    dev_fraction=args.dev_fraction, test_fraction=args.test_fraction)
+    print(f"{report.n_demos} demonstrations ({report.n_train} train / {report.n_dev} dev / {report.n_test} test) from "
           f"{report.n_episodes} episodes in {report.timings['total']:.1f} s "
           f"({report.timings['demos_per_s']:.1f} demos/s); crashed episodes: {report.n_crashed_episodes}, "
           f"dropped steps: {report.n_dropped_steps}, without Experience: {report.n_no_experience}")

@@ -2,7 +2,8 @@
 
 Examples:
     rbencore-nav demo                       # <= 10 minutes on 2 cores; writes runs/demo/summary.{json,md}
-    rbencore-nav demo --long                # a stronger run (configs/tiny_highway_long.yaml)
+    rbencore-nav demo --long                # the full driving miniature, 3 seeds, <= 60 min (configs/miniature_highway.yaml)
+    rbencore-nav demo --long --set data.eval_split=test --out runs/miniature_test   # the test split, once
     rbencore-nav demo --set refine.k=8 --out runs/demo_k8
 
 Stages: highway-env expert data -> warmstart (reasoning dropout) -> refine (K posterior samples, SIR) ->
@@ -21,18 +22,54 @@ HELP = "run the whole recipe on embedded data with the tiny model"
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--out", type=Path, default=Path("runs/demo"), help="output folder (default: %(default)s)")
-    p.add_argument("--long", action="store_true", help="the bigger configuration configs/tiny_highway_long.yaml (estimated ~2 h on 2 cores)")
+    p.add_argument("--out", type=Path, default=None, help="output folder (default: runs/demo; runs/miniature with --long)")
+    p.add_argument("--long", action="store_true", help="the full driving miniature (configs/miniature_highway.yaml): "
+                   "every training seed of --seeds, paired bootstrap intervals, checks; default --out runs/miniature")
+    p.add_argument("--seeds", type=_seeds, default=(0, 1, 2), help="training seeds of --long, comma-separated "
+                   "(default 0,1,2)")
     p.add_argument("--config", type=Path, help="use this recipe YAML instead of configs/tiny_highway.yaml")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.KEY=VALUE",
                    help="override a config value (repeatable)")
     p.add_argument("--no-closed-loop", action="store_true", help="skip the closed-loop run")
 
 
+def _seeds(text: str) -> tuple[int, ...]:
+    try:
+        seeds = tuple(int(x) for x in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--seeds: comma-separated integers expected, got {text!r}") from None
+    if not seeds or min(seeds) < 0 or len(set(seeds)) != len(seeds):
+        raise argparse.ArgumentTypeError(f"--seeds: distinct non-negative integers expected, got {text!r}")
+    return seeds
+
+
+def _run_miniature(args: argparse.Namespace) -> int:
+    from rbencore_nav.recipe.miniature import run_miniature
+
+    out = args.out or Path("runs/miniature")
+    s = run_miniature(out, config=args.config, overrides=args.overrides, seeds=args.seeds)
+    t = s["tables_markdown"]
+    print(f"\nR&B-EnCoRe driving miniature: {s['n_train']} training scenes; {s['eval_split']} split "
+          f"{s['n_eval']} scenes from {s['n_eval_episodes']} episodes; seeds {s['seeds']} (UniAD: L2 in m, collision "
+          "in %)\n")
+    print(t["methods"])
+    print("\nR&B-EnCoRe minus each baseline (paired over scenes, seeds averaged; 95 % bootstrap CI):\n")
+    print(t["differences"])
+    print("\nPrimitives (refined frequency pooled over seeds, 95 % Wilson CI):\n")
+    print(t["frequencies"])
+    print("\nChecks:\n")
+    print(t["checks"])
+    print(f"\nWall time: {s['timings_s']['total'] / 60:.1f} min. Outputs: {out}/miniature.json, miniature.md, "
+          f"{Path(s['plot']).name}")
+    return 0
+
+
 def run(args: argparse.Namespace) -> int:
     from rbencore_nav.recipe.demo import run_demo
 
-    s = run_demo(args.out, long=args.long, config=args.config, overrides=args.overrides,
+    if args.long:
+        return _run_miniature(args)
+    s = run_demo(args.out or Path("runs/demo"), long=args.long, config=args.config, overrides=args.overrides,
                  closed_loop=not args.no_closed_loop)
     print(f"\nR&B-EnCoRe demo: {s['n_train']} train / {s['n_val']} val demonstrations (UniAD metric, L2 in m, "
           "collision in %)\n")
@@ -40,5 +77,5 @@ def run(args: argparse.Namespace) -> int:
     print("\nRefined primitive frequencies (warmstart rate 1 - d):\n")
     print(s["frequency_markdown"])
     print(f"\nWall time per stage (s): {json.dumps(s['timings_s'])}")
-    print(f"\n{s['caveat']}\nOutputs: {args.out}/summary.json, summary.md, {Path(s['plot']).name}")
+    print(f"\n{s['caveat']}\nOutputs: {args.out or Path('runs/demo')}/summary.json, summary.md, {Path(s['plot']).name}")
     return 0

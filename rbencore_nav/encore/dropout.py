@@ -67,15 +67,16 @@ class WarmstartSet:
     keep_rate: Mapping[str, float]
     available: Mapping[str, int]
 
-    def to_sequences(self, demos: Sequence[Demonstration]) -> list[RenderedSequence]:
-        """Render prior items as kind ``"prior"`` and posterior items as ``"posterior"`` (prior first)."""
+    def to_sequences(self, demos: Sequence[Demonstration], action_format: str = "metres") -> list[RenderedSequence]:
+        """Render prior items as kind ``"prior"`` and posterior items as ``"posterior"`` (prior first), actions
+        written in ``action_format``."""
         by_id = _index(demos)
         out = []
         for kind, items in (("prior", self.prior), ("posterior", self.posterior)):
             for demo_id, trace in items:
                 if demo_id not in by_id:
                     raise KeyError(f"warm-start item refers to demonstration {demo_id!r}, which was not given")
-                out.append(render(by_id[demo_id], trace, kind, self.types))
+                out.append(render(by_id[demo_id], trace, kind, self.types, action_format=action_format))
         return out
 
     def to_dict(self) -> dict[str, Any]:
@@ -175,13 +176,14 @@ def all_primitives_traces(demos: Sequence[Demonstration], types: Sequence[Primit
 
 
 def all_primitives_sequences(demos: Sequence[Demonstration], types: Sequence[PrimitiveType],
-                             kind: str = "prior") -> list[RenderedSequence]:
+                             kind: str = "prior", action_format: str = "metres") -> list[RenderedSequence]:
     """:func:`all_primitives_traces` rendered as ``kind`` sequences (``"prior"`` trains the all-reasoning policy)."""
     by_id = _index(demos)
-    return [render(by_id[i], trace, kind, types) for i, trace in all_primitives_traces(demos, types)]
+    return [render(by_id[i], trace, kind, types, action_format=action_format)
+            for i, trace in all_primitives_traces(demos, types)]
 
 
-def no_reasoning(demos: Sequence[Demonstration]) -> list[RenderedSequence]:
+def no_reasoning(demos: Sequence[Demonstration], action_format: str = "metres") -> list[RenderedSequence]:
     """The no-reasoning baseline: one ``"noreason"`` sequence ``prompt(C) -> A`` per demonstration (id order)."""
     by_id = _index(demos)
-    return [render(by_id[i], None, "noreason", ()) for i in sorted(by_id)]
+    return [render(by_id[i], None, "noreason", (), action_format=action_format) for i in sorted(by_id)]

@@ -43,6 +43,8 @@ REASONING_ACTION_SEPARATOR = "\n\n"
 
 _INSTRUCTION = {
     "driving": "Plan 6 ego waypoints, one per 0.5 s (x right, y forward, metres).",
+    "driving_cv_offset": ("Plan 6 ego waypoints, one per 0.5 s (x right, y forward, metres), each written as its "
+                          "offset from constant velocity (k x the current velocity)."),
     "navigation": ("Plan the path in the first-person image for the embodiment and task, as normalised image "
                    "coordinates [[x, y], ...] ([0,0] top-left, [1,1] bottom-right), starting near [0.5, 0.95]."),
 }
@@ -116,14 +118,21 @@ def format_action(action: np.ndarray, domain: str, decimals: int = 2) -> str:
     return f"{ACTION_HEADER[domain]}\n{body}"
 
 
+def action_text(demo: Demonstration, action_format: str = "metres", decimals: int = 2) -> str:
+    """``demo``'s action in the answer format (header + list) with its numbers written in ``action_format``."""
+    from rbencore_nav.encore.action_format import encode_action
+
+    return format_action(encode_action(demo.action, demo, action_format), demo.domain, decimals)
+
+
 def action_list_text(action: np.ndarray, domain: str, decimals: int = 2) -> str:
     """The action's list alone (no header), e.g. ``[(0.10,4.55), ...]``: how a trajectory reads as plain text."""
     return format_action(action, domain, decimals).split("\n", 1)[1]
 
 
-def context_prompt(demo: Demonstration) -> str:
-    """The context part of every prompt: instruction, embodiment/task, text context."""
-    parts = [_INSTRUCTION[demo.domain]]
+def context_prompt(demo: Demonstration, action_format: str = "metres") -> str:
+    """The context part of every prompt: instruction (it names the action format), embodiment/task, text context."""
+    parts = [_INSTRUCTION[demo.domain if action_format == "metres" else f"{demo.domain}_{action_format}"]]
     if demo.context.embodiment:
         parts.append(f"Embodiment: {demo.context.embodiment}")
     if demo.context.task:
@@ -134,7 +143,7 @@ def context_prompt(demo: Demonstration) -> str:
 
 
 def render(demo: Demonstration, trace: ReasoningTrace | None, kind: str, types: Seq[PrimitiveType],
-           decimals: int = 2, reasoning_text: str | None = None) -> Sequence:
+           decimals: int = 2, reasoning_text: str | None = None, action_format: str = "metres") -> Sequence:
     """Render ``demo`` (+ ``trace``) in format ``kind``.
 
     Args:
@@ -145,15 +154,16 @@ def render(demo: Demonstration, trace: ReasoningTrace | None, kind: str, types: 
         decimals: Action digits.
         reasoning_text: Use this reasoning text as is instead of rendering ``trace`` (e.g. a sampled candidate
             that is not well formed, trained as sampled).
+        action_format: How the action's numbers are written (:mod:`rbencore_nav.encore.action_format`).
 
     Returns:
         The rendered :class:`Sequence`.
     """
     if kind not in KINDS:
         raise KeyError(f"unknown sequence kind {kind!r}; valid: {', '.join(KINDS)}")
-    ctx = context_prompt(demo)
+    ctx = context_prompt(demo, action_format)
     what = _WHAT[demo.domain]
-    action = format_action(demo.action, demo.domain, decimals)
+    action = action_text(demo, action_format, decimals)
     if reasoning_text is not None:
         reasoning = reasoning_text
     else:

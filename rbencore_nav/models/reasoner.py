@@ -62,7 +62,7 @@ import torch
 from rbencore_nav.core.provenance import atomic_write_json, env_block
 from rbencore_nav.core.records import Demonstration, PrimitiveType, ReasoningTrace
 from rbencore_nav.encore.refine import Candidate, Proposal
-from rbencore_nav.encore.sequences import KINDS, Sequence, action_segments, format_action, render
+from rbencore_nav.encore.sequences import KINDS, Sequence, action_segments, action_text, render
 from rbencore_nav.models.loading import DEFAULT_MAX_PIXELS, DEFAULT_MIN_PIXELS, load_base
 from rbencore_nav.models.records import REASONER_FILE, TARGET_REGEX, Generation, ReasonerConfig
 from rbencore_nav.models.training import IGNORE_INDEX, TrainingMixin, target_mask
@@ -225,7 +225,7 @@ class Qwen3VLReasoner(TrainingMixin):
     # ------------------------------------------------------------------ construction / persistence
     @classmethod
     def create(cls, base_path: str | Path, *, primitive_types: Seq[PrimitiveType], domain: str,
-               lora_r: int = 8, lora_alpha: int = 16, lora_dropout: float = 0.0, target_regex: str = TARGET_REGEX,
+               action_format: str = "metres", lora_r: int = 8, lora_alpha: int = 16, lora_dropout: float = 0.0, target_regex: str = TARGET_REGEX,
                device: str | torch.device | None = None, dtype: str | torch.dtype | None = None,
                image_root: str | Path | None = None, max_new_tokens: int = 256,
                min_pixels: int = DEFAULT_MIN_PIXELS, max_pixels: int = DEFAULT_MAX_PIXELS,
@@ -237,6 +237,7 @@ class Qwen3VLReasoner(TrainingMixin):
             base_path: Local Qwen3-VL checkpoint folder (real, tiny or pretrained tiny).
             primitive_types: Primitive types used to render and parse traces (all of ``domain``).
             domain: ``"driving"`` or ``"navigation"``.
+            action_format: How actions are written in the answers (:mod:`rbencore_nav.encore.action_format`).
             lora_r, lora_alpha, lora_dropout, target_regex: LoRA settings (language-model projections only).
             device, dtype: See :func:`rbencore_nav.models.loading.load_base`.
             image_root: Folder for relative image paths.
@@ -250,6 +251,9 @@ class Qwen3VLReasoner(TrainingMixin):
         """
         from peft import LoraConfig, get_peft_model
 
+        from rbencore_nav.encore.action_format import check_action_format
+
+        check_action_format(action_format, domain)
         types = tuple(primitive_types)
         bad = [t.name for t in types if t.domain != domain]
         if bad:
@@ -260,7 +264,7 @@ class Qwen3VLReasoner(TrainingMixin):
                           bias="none", task_type="CAUSAL_LM", modules_to_save=list(modules_to_save) or None)
         with _seeded(seed, model.device):
             pm = get_peft_model(model, lora)
-        cfg = ReasonerConfig(base_path=str(base_path), domain=domain,
+        cfg = ReasonerConfig(base_path=str(base_path), domain=domain, action_format=action_format,
                              primitive_types=tuple(t.to_dict() for t in types), lora_r=lora_r, lora_alpha=lora_alpha,
                              lora_dropout=lora_dropout, target_regex=target_regex,
                              modules_to_save=tuple(modules_to_save), max_new_tokens=max_new_tokens,
@@ -417,6 +421,10 @@ class Qwen3VLReasoner(TrainingMixin):
             out += self._text_ids(segment)
         return out + list(self._end_ids)
 
+    def _render(self, demo: Demonstration, trace: ReasoningTrace | None, kind: str) -> Sequence:
+        """:func:`~rbencore_nav.encore.sequences.render` with this reasoner's primitive types and action format."""
+        return render(demo, trace, kind, self.types, action_format=self.config.action_format)
+
     def _head(self, seq: Sequence) -> _Prompt:
         """The prompt encoding of ``seq`` followed by its (given, untrained) prefix."""
         return self._encode_prompt(seq).extended(self._text_ids(seq.prefix))
@@ -537,7 +545,7 @@ class Qwen3VLReasoner(TrainingMixin):
         """
         if not targets:
             return np.zeros(0, dtype=np.float64)
-        head = self._head(render(demo, None, kind, self.types))
+        head = self._head(self._render(demo, None, kind))
         return self.score_rows([head] * len(targets), targets, temperature=temperature)[0]
 
     def log_joint(self, demo: Demonstration, traces: Seq[ReasoningTrace]) -> np.ndarray:
@@ -551,7 +559,7 @@ class Qwen3VLReasoner(TrainingMixin):
     def _joint_and_action(self, demo: Demonstration, traces: Seq[ReasoningTrace]) -> tuple[np.ndarray, np.ndarray]:
         if not traces:
             return np.zeros(0), np.zeros(0)
-        seqs = [render(demo, t, "prior", self.types) for t in traces]
+        seqs = [self._render(demo, t, "prior") for t in traces]
         targets = [self.completion_ids(s) for s in seqs]
         splits = [sum(len(self._text_ids(g)) for g in s.segments[:s.action_start]) for s in seqs]
         head = self._head(seqs[0])
@@ -560,7 +568,7 @@ class Qwen3VLReasoner(TrainingMixin):
     def log_posterior(self, demo: Demonstration, traces: Seq[ReasoningTrace], *, temperature: float = 1.0
                       ) -> np.ndarray:
         """log q(Z | C, A) of each canonically rendered trace (+ <|im_end|>) at ``temperature``."""
-        return self.score_ids(demo, "posterior", [self.completion_ids(render(demo, t, "posterior", self.types))
+        return self.score_ids(demo, "posterior", [self.completion_ids(self._render(demo, t, "posterior"))
                                                   for t in traces], temperature=temperature)
 
     # ------------------------------------------------------------------ refinement proposals
@@ -597,7 +605,7 @@ class Qwen3VLReasoner(TrainingMixin):
         """K raw posterior samples per demonstration: ``(token ids through the end token, ended, log q)``, with
         log q of exactly those ids at ``temperature`` as the sampler computed it (all K x B rows in one decode
         loop; deterministic given ``seed`` and the batch)."""
-        post = [self._head(render(d, None, "posterior", self.types)) for d in demos]
+        post = [self._head(self._render(d, None, "posterior")) for d in demos]
         flat = self._sample(post, k, temperature, seed, max_new_tokens)
         return [flat[i * k:(i + 1) * k] for i in range(len(demos))]
 
@@ -624,8 +632,8 @@ class Qwen3VLReasoner(TrainingMixin):
     def _score_proposal(self, demo: Demonstration, samples: list[tuple[list[int], bool, float]]) -> Proposal:
         """log p and the action term of the sampled ids under the prior (module docstring); log q was recorded
         by the sampler."""
-        prior_head = self._head(render(demo, None, "prior", self.types))
-        action = format_action(demo.action, demo.domain)
+        prior_head = self._head(self._render(demo, None, "prior"))
+        action = action_text(demo, self.config.action_format)
         leads = {after: self._text_ids(action_segments(action, after)[0]) for after in (False, True)}
         tail = self._text_ids(action_segments(action, False)[1]) + list(self._end_ids)
         bodies = [ids[:-1] if ended else ids for ids, ended, _ in samples]
@@ -753,7 +761,7 @@ class Qwen3VLReasoner(TrainingMixin):
         return results
 
     def _generate_batch(self, demos: list[Demonstration], kind: str, gc: Any, seed: int) -> list[Generation]:
-        seqs = [render(d, None, kind, self.types) for d in demos]
+        seqs = [self._render(d, None, kind) for d in demos]
         heads = [self._head(s) for s in seqs]
         batch, _ = self._batch(heads, [[]] * len(heads), "left")
         self.model.eval()

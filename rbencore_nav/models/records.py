@@ -25,6 +25,7 @@ class ReasonerConfig:
         base_path: The base checkpoint folder (saved relative to the adapter folder; resolved on load).
         domain: ``"driving"`` or ``"navigation"``.
         primitive_types: The primitive types as dicts (``PrimitiveType.to_dict``), canonical order.
+        action_format: How actions are written in the answers (``rbencore_nav.encore.action_format``).
         lora_r, lora_alpha, lora_dropout, target_regex: The LoRA configuration.
         modules_to_save: Extra language-model modules trained in full next to LoRA (peft ``modules_to_save``), e.g.
             ``("embed_tokens", "lm_head")`` for a tiny random-init base, whose random embeddings and head LoRA alone
@@ -41,6 +42,7 @@ class ReasonerConfig:
     base_path: str
     domain: str
     primitive_types: tuple[Mapping[str, Any], ...]
+    action_format: str = "metres"
     lora_r: int = 8
     lora_alpha: int = 16
     lora_dropout: float = 0.0

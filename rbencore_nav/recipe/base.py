@@ -28,15 +28,17 @@ log = logging.getLogger(__name__)
 STAMP = "rbencore_base.json"
 
 
-def tokenizer_corpus(demos: Sequence[Demonstration], types: Sequence[PrimitiveType], limit: int = 400) -> list[str]:
-    """Texts that the tiny tokenizer is trained on: our format corpus plus rendered training sequences."""
+def tokenizer_corpus(demos: Sequence[Demonstration], types: Sequence[PrimitiveType], limit: int = 400,
+                     action_format: str = "metres") -> list[str]:
+    """Texts that the tiny tokenizer is trained on: our format corpus plus rendered training sequences (actions
+    written in ``action_format``)."""
     from rbencore_nav.encore.dropout import all_primitives_sequences
     from rbencore_nav.models.tiny import default_corpus
 
     corpus = list(default_corpus())
     subset = list(demos)[:limit]
     for kind in ("prior", "posterior"):
-        corpus += [s.prompt + "\n" + s.completion for s in all_primitives_sequences(subset, types, kind)]
+        corpus += [s.prompt + "\n" + s.completion for s in all_primitives_sequences(subset, types, kind, action_format)]
     return corpus
 
 
@@ -48,13 +50,15 @@ def tag_tokens(types: Sequence[PrimitiveType]) -> list[str]:
     return out
 
 
-def domain_texts(demos: Sequence[Demonstration], types: Sequence[PrimitiveType], paired: Sequence[str] = ()
-                 ) -> list[str]:
+def domain_texts(demos: Sequence[Demonstration], types: Sequence[PrimitiveType], paired: Sequence[str] = (),
+                 action_format: str = "metres") -> list[str]:
     """The plain-text pretraining documents of ``demos``: each context text, task, primitive text and action
     list on its own (no prompts, tags or headers; see :mod:`rbencore_nav.models.pretrain`), plus, for each primitive
     named in ``paired`` that describes the motion (e.g. the driving plan), its text followed by the demonstration's
     action list: what "change lane left" looks like as a trajectory, the kind of knowledge a pretrained VLM brings
-    and a random tiny model lacks. The context is never paired with the action."""
+    and a random tiny model lacks. The context is never paired with the action. Action lists are written in
+    ``action_format`` (the form the recipe's answers use)."""
+    from rbencore_nav.encore.action_format import encode_action
     from rbencore_nav.encore.sequences import action_list_text
 
     names = [t.name for t in types]
@@ -63,7 +67,7 @@ def domain_texts(demos: Sequence[Demonstration], types: Sequence[PrimitiveType],
         raise KeyError(f"config pretrain.paired_primitives: unknown primitives {unknown}; valid: {names}")
     texts: list[str] = []
     for d in demos:
-        action = action_list_text(d.action, d.domain)
+        action = action_list_text(encode_action(d.action, d, action_format), d.domain)
         texts += [t for t in (d.context.text, d.context.task) if t]
         texts += [d.primitives[n] for n in names if d.primitives.get(n)]
         texts.append(action)
@@ -106,7 +110,7 @@ def resolve_base(cfg: RecipeConfig, root: str | Path, demos: Sequence[Demonstrat
     from rbencore_nav.models.tiny import build_tiny_checkpoint
 
     root = Path(root)
-    corpus = tokenizer_corpus(demos, types)
+    corpus = tokenizer_corpus(demos, types, action_format=cfg.data.action_format)
     whole = tag_tokens(types) if cfg.model.tiny_tag_tokens else []
     spec = {"hidden": cfg.model.tiny_hidden, "layers": cfg.model.tiny_layers, "heads": cfg.model.tiny_heads,
             "vocab": cfg.model.tiny_vocab, "seed": cfg.seed, "corpus": config_hash(corpus),
@@ -123,7 +127,7 @@ def resolve_base(cfg: RecipeConfig, root: str | Path, demos: Sequence[Demonstrat
     p = cfg.pretrain
     if p.steps <= 0:
         return tiny
-    texts = domain_texts(demos, types, p.paired_primitives)
+    texts = domain_texts(demos, types, p.paired_primitives, cfg.data.action_format)
     pspec = {"tiny": tiny.name, "steps": p.steps, "batch_size": p.batch_size, "lr": p.lr,
              "block_size": p.block_size, "seed": cfg.seed, "texts": config_hash(texts)}
 

@@ -59,7 +59,17 @@ class DataConfig:
     extra_primitives: list = _f([], "user primitives: list of {name, tag, style, description}", items="primitive")
     highway_episodes: int = _f(24, "highway: number of episodes to simulate", ge=1)
     highway_steps: int = _f(40, "highway: 2 Hz steps recorded per episode", ge=1)
-    highway_val_fraction: float = _f(0.25, "highway: fraction of episodes held out for evaluation", ge=0.0, le=1.0)
+    highway_seed: int = _f(0, "highway: world seed (which episodes are simulated); independent of the training seed, "
+                           "so training seeds compare on one world", ge=0)
+    highway_dev_fraction: float = _f(0.25, "highway: fraction of episodes held out as the dev split (iterate on it)",
+                                     ge=0.0, le=1.0)
+    highway_test_fraction: float = _f(0.0, "highway: fraction of episodes (the last ones) held out as the test split "
+                                      "(score it once per final configuration)", ge=0.0, le=1.0)
+    eval_split: str = _f("dev", "highway: the held-out split the recipe evaluates ('dev' while iterating, 'test' "
+                         "once per final configuration)", choices=("dev", "test"))
+    action_format: str = _f("metres", "how the model writes a driving action: 'metres' (the paper's AV format) or "
+                            "'cv_offset' (each waypoint minus the constant-velocity extrapolation of the context's "
+                            "velocity; parsed back to metres)", choices=("metres", "cv_offset"))
     max_train: int = _f(0, "cap on training demonstrations (0 = all)", ge=0)
     max_val: int = _f(0, "cap on evaluation demonstrations (0 = all)", ge=0)
 

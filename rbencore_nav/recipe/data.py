@@ -80,23 +80,30 @@ def _cap(demos: list[Demonstration], n: int) -> tuple[Demonstration, ...]:
 
 
 def _highway(cfg: RecipeConfig, root: Path) -> DataBundle:
-    from rbencore_nav.sim.highway_data import generate_highway_demos
+    from rbencore_nav.sim.highway_data import GENERATOR_VERSION, generate_highway_demos
     from rbencore_nav.sim.texts import WEATHER
 
     out = root / "data" / "highway"
     want = {"n_episodes": cfg.data.highway_episodes, "steps_per_episode": cfg.data.highway_steps,
-            "seed": cfg.seed, "val_fraction": cfg.data.highway_val_fraction}
+            "seed": cfg.data.highway_seed, "dev_fraction": cfg.data.highway_dev_fraction,
+            "test_fraction": cfg.data.highway_test_fraction, "generator": GENERATOR_VERSION}
     report = out / "report.json"
     have = json.loads(report.read_text())["config"] if report.is_file() else {}
     if any(have.get(k) != v for k, v in want.items()):
         generate_highway_demos(out, n_episodes=want["n_episodes"], steps_per_episode=want["steps_per_episode"],
-                               seed=cfg.seed, val_fraction=want["val_fraction"])
+                               seed=want["seed"], dev_fraction=want["dev_fraction"],
+                               test_fraction=want["test_fraction"])
     else:
         log.info("reusing highway data in %s", out)
     types = _types(cfg, primitive_set("driving", extra=[WEATHER, *cfg.data.extra_primitives]))
+    held = out / f"{cfg.data.eval_split}.jsonl"
+    val = load_demos_jsonl(held)
+    if not val:
+        raise ValueError(f"{held}: the {cfg.data.eval_split} split is empty (config data.highway_"
+                         f"{cfg.data.eval_split}_fraction is 0 or too small for data.highway_episodes)")
+    log.info("highway: evaluating the %s split (%d scenes)", cfg.data.eval_split, min(len(val), cfg.data.max_val or len(val)))
     return DataBundle(_cap(load_demos_jsonl(out / "train.jsonl"), cfg.data.max_train),
-                      _cap(load_demos_jsonl(out / "val.jsonl"), cfg.data.max_val), types,
-                      str(out / "eval_bundle"), "highway")
+                      _cap(val, cfg.data.max_val), types, str(out / "eval_bundle"), "highway")
 
 
 def _nuscenes_sample(cfg: RecipeConfig, root: Path) -> DataBundle:

@@ -75,8 +75,9 @@ RBE = "R&B-EnCoRe"
 
 
 def demo_config(long: bool = False, path: str | Path | None = None, overrides: list[str] | None = None) -> RecipeConfig:
-    """The demo's recipe config (``configs/tiny_highway[_long].yaml`` unless ``path`` is given)."""
-    cfg_path = Path(path) if path else CONFIG_DIR / ("tiny_highway_long.yaml" if long else "tiny_highway.yaml")
+    """The demo's recipe config (``configs/tiny_highway.yaml``, or ``configs/miniature_highway.yaml`` with ``long``,
+    unless ``path`` is given)."""
+    cfg_path = Path(path) if path else CONFIG_DIR / ("miniature_highway.yaml" if long else "tiny_highway.yaml")
     if not cfg_path.is_file():
         raise FileNotFoundError(f"demo config {cfg_path} not found (run from a source checkout or pass --config)")
     return load_config(cfg_path, overrides)
@@ -111,34 +112,6 @@ def method_enabled(m: Method, cfg: RecipeConfig) -> bool:
     return m.run in listed
 
 
-def constant_velocity_predictions(demos: list[Any]) -> dict[str, list[list[float]]]:
-    """Open-loop constant velocity for each demonstration.
-
-    Uses the simulator ego state when the demonstration has one (``meta.ego_state``: straight along the ego
-    heading at the current speed), else the context's ``Historical Trajectory`` (the last point is the position
-    0.5 s ago, so the future is ``k * (-p_last)``). A demonstration with neither is an error.
-    """
-    from rbencore_nav.core.records import DRIVING_DT, DRIVING_HORIZON
-    from rbencore_nav.encore.parsing import bracketed_list, points_from_literal
-
-    out, steps = {}, np.arange(1, DRIVING_HORIZON + 1)
-    for d in demos:
-        st = d.meta.get("ego_state")
-        if st is not None:
-            t = DRIVING_DT * steps
-            v, yaw = float(st["speed"]), float(st["yaw"])
-            traj = np.stack([v * t * np.sin(yaw), v * t * np.cos(yaw)], axis=1)
-        else:
-            try:
-                hist = points_from_literal(bracketed_list(d.context.text, "Historical Trajectory"), 4)
-            except ValueError as exc:
-                raise ValueError(f"demonstration {d.id!r}: no ego state or historical trajectory for the "
-                                 f"constant-velocity planner ({exc})") from None
-            traj = steps[:, None] * -hist[-1][None, :]
-        out[d.id] = traj.round(4).tolist()
-    return out
-
-
 def _answer_primitives(pred_dir: Path, names: list[str]) -> dict[str, float]:
     """Fraction of a method's generated answers that contain each primitive (from ``per_sample.jsonl``)."""
     rows = [json.loads(line) for line in (pred_dir / "per_sample.jsonl").read_text().splitlines() if line.strip()]
@@ -166,12 +139,25 @@ def _predict_all(cfg: RecipeConfig, out: Path, data: Any, base: Path, timer: Sta
                                   batch_size=p.batch_size)
         results[m.label] = {**res, "dir": str(pdir), "trained": m.run != "zeroshot",
                             "answer_primitives": _answer_primitives(pdir, names)}
-    cv_dir = out / "predict" / "constant_velocity"
-    rows = [{"token": t, "trajectory": traj, "parse_failed": False}
-            for t, traj in constant_velocity_predictions(list(data.val)).items()]
-    atomic_write_text(cv_dir / "predictions.jsonl", "".join(json.dumps(r) + "\n" for r in rows))
-    results["Constant velocity"] = {"dir": str(cv_dir), "n_parse_failed": 0, "n_hit_cap": 0, "mean_tokens": None,
-                                    "trained": False}
+    results.update(reference_predictions(data, out / "predict"))
+    return results
+
+
+def reference_predictions(data: Any, out: Path) -> dict[str, dict[str, Any]]:
+    """The non-neural reference rows of a driving table: constant velocity and the ridge regression on the
+    context's numbers (fitted on ``data.train``), written as ``predictions.jsonl`` under ``out/<name>/``."""
+    from rbencore_nav.recipe.references import RidgePlanner, constant_velocity_predictions
+
+    ridge = RidgePlanner.fit(list(data.train))
+    results = {}
+    for label, folder, preds in (("Constant velocity", "constant_velocity", constant_velocity_predictions(data.val)),
+                                 ("Ridge on the context", "ridge", ridge.predict(list(data.val)))):
+        rows = [{"token": t, "trajectory": traj, "parse_failed": False} for t, traj in preds.items()]
+        atomic_write_text(out / folder / "predictions.jsonl", "".join(json.dumps(r) + "\n" for r in rows))
+        results[label] = {"dir": str(out / folder), "n_parse_failed": 0, "n_hit_cap": 0, "mean_tokens": None,
+                          "trained": False}
+    results["Ridge on the context"]["params"] = {"lambda": ridge.lam, "features": ridge.featurizer.dim,
+                                                 "n_train": ridge.n_train}
     return results
 
 
@@ -364,8 +350,18 @@ def _plot(rows: list[dict[str, Any]], refine: dict[str, Any], warm: dict[str, An
 
 
 def run_demo(out_dir: str | Path = "runs/demo", *, long: bool = False, config: str | Path | None = None,
-             overrides: list[str] | None = None, closed_loop: bool = True) -> dict[str, Any]:
-    """Run the whole recipe; returns the summary (also written to ``out_dir/summary.json``)."""
+             overrides: list[str] | None = None, closed_loop: bool = True, data_root: str | Path | None = None
+             ) -> dict[str, Any]:
+    """Run the whole recipe; returns the summary (also written to ``out_dir/summary.json``).
+
+    Args:
+        out_dir: The demo's folder (stage folders, predictions, summary).
+        long: Use the miniature's config (``configs/miniature_highway.yaml``) instead of the demo's.
+        config: Another recipe config file.
+        overrides: ``section.key=value`` overrides.
+        closed_loop: Run the short closed loop (highway data only).
+        data_root: Where the data is generated / cached (default ``out_dir``; the miniature's seeds share one).
+    """
     from rbencore_nav.evaluation.reference_files import load_planning_gt
     from rbencore_nav.recipe.base import base_report, resolve_base
     from rbencore_nav.recipe.data import prepare_data
@@ -375,7 +371,7 @@ def run_demo(out_dir: str | Path = "runs/demo", *, long: bool = False, config: s
     timer = StageTimer()
     t0 = time.perf_counter()
     with timer("data"):
-        data = prepare_data(cfg, out)
+        data = prepare_data(cfg, Path(data_root) if data_root is not None else out)
     with timer("base model"):
         base = resolve_base(cfg, out, data.train, data.types)
     records = _train_all(cfg, out, data, base, timer)

@@ -63,14 +63,20 @@ class Prediction:
                 "hit_cap": self.hit_cap}
 
 
-def _parse(text: str, domain: str, types: Sequence[Any]) -> tuple[np.ndarray | None, bool, str, tuple[str, ...]]:
+def _parse(text: str, demo: Demonstration, types: Sequence[Any], action_format: str = "metres"
+           ) -> tuple[np.ndarray | None, bool, str, tuple[str, ...]]:
+    """``(action, parse_failed, reason, primitive names)`` of one answer; a driving action is decoded from
+    ``action_format`` to metres (a parse failure stays the stationary fallback, zeros, in metres)."""
+    from rbencore_nav.encore.action_format import decode_action
     from rbencore_nav.encore.parsing import parse_reasoning, parse_trajectory
     from rbencore_nav.encore.sequences import split_output
 
+    domain = demo.domain
     names = parse_reasoning(text, types, domain).names
     if domain == "driving":
         p = parse_trajectory(text, 6, domain)
-        return p.traj, p.parse_failed, p.reason, names
+        traj = p.traj if p.parse_failed else decode_action(p.traj, demo, action_format)
+        return traj, p.parse_failed, p.reason, names
     from rbencore_nav.metrics.navitrace.parse import parse_trace
 
     _, action = split_output(text, domain)
@@ -94,7 +100,7 @@ def predict_demos(reasoner: Any, demos: Sequence[Demonstration], *, mode: str = 
     gens = reasoner.generate(list(demos), MODES[mode], max_new_tokens=max_new_tokens, batch_size=batch_size)
     out = []
     for demo, g in zip(demos, gens, strict=True):
-        action, failed, reason, names = _parse(g.text, demo.domain, reasoner.types)
+        action, failed, reason, names = _parse(g.text, demo, reasoner.types, reasoner.config.action_format)
         out.append(Prediction(demo.id, action, failed, reason, g.text, g.n_new_tokens, g.latency_s, names, g.hit_cap))
     return out
 

@@ -54,20 +54,20 @@ def _warmstart_sequences(cfg: RecipeConfig, data: DataBundle, _refined: str | No
                          shuffle=cfg.warmstart.shuffle)
     log.info("warmstart keep rates: %s", {k: round(v, 3) for k, v in ws.keep_rate.items()})
     n_traces = len(ws.prior) + len(ws.posterior)
-    return ws.to_sequences(data.train), {"keep_rate": dict(ws.keep_rate), "n_traces": n_traces,
+    return ws.to_sequences(data.train, cfg.data.action_format), {"keep_rate": dict(ws.keep_rate), "n_traces": n_traces,
                                          "n_prior": len(ws.prior), "n_posterior": len(ws.posterior)}
 
 
 def _all_sequences(cfg: RecipeConfig, data: DataBundle, _refined: str | None) -> tuple[list, dict[str, Any]]:
     from rbencore_nav.encore.dropout import all_primitives_sequences
 
-    return all_primitives_sequences(data.train, data.types, "prior"), {}
+    return all_primitives_sequences(data.train, data.types, "prior", cfg.data.action_format), {}
 
 
 def _noreason_sequences(cfg: RecipeConfig, data: DataBundle, _refined: str | None) -> tuple[list, dict[str, Any]]:
     from rbencore_nav.encore.dropout import no_reasoning
 
-    return no_reasoning(data.train), {}
+    return no_reasoning(data.train, cfg.data.action_format), {}
 
 
 def _bootstrap_sequences(cfg: RecipeConfig, data: DataBundle, refined: str | None) -> tuple[list, dict[str, Any]]:
@@ -86,7 +86,8 @@ def _bootstrap_sequences(cfg: RecipeConfig, data: DataBundle, refined: str | Non
         drawn = rec.drawn
         text = None if drawn.well_formed or drawn.text is None else drawn.text
         n_malformed += text is not None
-        seqs.append(render(by_id[rec.demo_id], drawn.trace, "prior", data.types, reasoning_text=text))
+        seqs.append(render(by_id[rec.demo_id], drawn.trace, "prior", data.types, reasoning_text=text,
+                           action_format=cfg.data.action_format))
     if n_malformed:
         log.warning("bootstrap: %d of %d refined traces are not well formed and are trained as sampled text",
                     n_malformed, len(seqs))
@@ -190,7 +191,8 @@ def create_reasoner(cfg: RecipeConfig, base: Path, types: Sequence[PrimitiveType
     """A fresh LoRA reasoner on ``base`` configured from ``cfg``."""
     from rbencore_nav.models.reasoner import Qwen3VLReasoner
 
-    return Qwen3VLReasoner.create(base, primitive_types=types, domain=cfg.data.domain, lora_r=cfg.model.lora_r,
+    return Qwen3VLReasoner.create(base, primitive_types=types, domain=cfg.data.domain,
+                                  action_format=cfg.data.action_format, lora_r=cfg.model.lora_r,
                                   lora_alpha=cfg.model.lora_alpha, max_new_tokens=cfg.predict.max_new_tokens,
                                   min_pixels=cfg.model.min_pixels, max_pixels=cfg.model.max_pixels, seed=cfg.seed,
                                   modules_to_save=("embed_tokens", "lm_head") if cfg.model.train_embeddings else ())

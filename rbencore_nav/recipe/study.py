@@ -409,7 +409,7 @@ def _constant_velocity(ctx: _Ctx) -> dict[str, Any]:
     import json
 
     from rbencore_nav.core.provenance import atomic_write_text
-    from rbencore_nav.recipe.demo import constant_velocity_predictions
+    from rbencore_nav.recipe.references import constant_velocity_predictions
 
     pdir = ctx.out / "baselines" / "predict" / "constant_velocity"
     rows = [{"token": t, "trajectory": traj, "parse_failed": False}

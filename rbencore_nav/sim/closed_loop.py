@@ -24,7 +24,7 @@ import numpy as np
 
 from rbencore_nav.core.provenance import env_block
 from rbencore_nav.sim import env as henv
-from rbencore_nav.sim.demo_builder import ego_state
+from rbencore_nav.sim.demo_builder import ego_state, scene_view
 from rbencore_nav.sim.frames import DT_PLAN, constant_velocity_plan, ego_to_world, history_points
 from rbencore_nav.sim.planners import Planner, PlannerObservation, PlanOutput
 from rbencore_nav.sim.tracking import TrackerConfig, track_action
@@ -118,7 +118,7 @@ class _Episode:
         state = ego_state(v.speed, v.heading, rh, v.action.get("acceleration", 0.0), v.action.get("steering", 0.0),
                           v.LENGTH)
         return PlannerObservation(self.index, tick, state, hist, image, np.array(v.position, dtype=np.float64), rh,
-                                  self.env)
+                                  self.env, scene_view(self.env, rh))
 
     def accept(self, obs: PlannerObservation, out: PlanOutput) -> None:
         self.n_plans += 1

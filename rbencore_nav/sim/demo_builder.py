@@ -50,9 +50,11 @@ def ego_state(speed: float, heading: float, road_heading: float, accel: float, s
                           yaw_rate=yaw_rate(speed, steering, length), accel=float(accel), steering=float(steering))
 
 
-def build_context(state: texts.EgoState, history: np.ndarray, image: str | None) -> Context:
-    """The model input: ego state + 2 s history text (no mission goal) and the frame path."""
-    return Context(images=(image,) if image else (), text=texts.context_text(state, history))
+def build_context(state: texts.EgoState, history: np.ndarray, image: str | None,
+                  scene: texts.SceneView | None = None) -> Context:
+    """The model input: ego state + 2 s history text (no mission goal), the perception block when ``scene`` is
+    given, and the frame path."""
+    return Context(images=(image,) if image else (), text=texts.context_text(state, history, scene))
 
 
 def _state_at(rec: EpisodeRecord, t: int) -> texts.EgoState:
@@ -61,17 +63,23 @@ def _state_at(rec: EpisodeRecord, t: int) -> texts.EgoState:
                      rec.ego_length)
 
 
-def _shoulders(rec: EpisodeRecord, t: int) -> tuple[int, float, float]:
-    e = rec.ego[t]
-    lane, lat, w = int(e[EGO_COL["lane"]]), float(e[EGO_COL["lat"]]), float(e[EGO_COL["lane_width"]])
-    return lane, lane * w + w / 2 + lat, (rec.n_lanes - 1 - lane) * w + w / 2 - lat
-
-
 def others_now(rec: EpisodeRecord, t: int) -> np.ndarray:
     """``(M, 4)`` other cars now: ego-frame ``x, y``, speed, lane."""
     origin, rh = frame_at(rec, t)
     o = rec.others[t]
     return np.column_stack([world_to_ego(o[:, :2], origin, rh), o[:, 5], o[:, 6]])
+
+
+def scene_view(env: Any, road_heading: float) -> texts.SceneView:
+    """The :class:`~rbencore_nav.sim.texts.SceneView` of a live highway-env environment (closed loop), built as the
+    recorder builds it for the demonstrations."""
+    from rbencore_nav.sim.recorder import others_array
+
+    ego = env.vehicle
+    o = others_array(env)
+    cars = np.column_stack([world_to_ego(o[:, :2], np.asarray(ego.position, dtype=np.float64), road_heading),
+                            o[:, 5], o[:, 6]])
+    return texts.SceneView(int(ego.lane_index[2]), int(env.config["lanes_count"]), cars)
 
 
 def leader(rec: EpisodeRecord, t: int) -> tuple[float, float, float, float] | None:
@@ -113,18 +121,17 @@ def demo_part(rec: EpisodeRecord, t: int, *, seed: int, split: str, weather: str
     future, history, state = ego_future(rec, t), ego_history(rec, t), _state_at(rec, t)
     goal = texts.mission_goal(future)
     speed_lbl = texts.speed_label(state.speed, float(rec.ego[t + N_FUTURE, EGO_COL["speed"]]))
-    lane, left, right = _shoulders(rec, t)
-    cars = others_now(rec, t)
+    scene = texts.SceneView(int(rec.ego[t, EGO_COL["lane"]]), rec.n_lanes, others_now(rec, t))
     prims = {
         "Mission Goal": goal,
-        "Perception": texts.perception_text(lane, rec.n_lanes, left, right, cars[:, :3], cars[:, 3]),
+        "Perception": texts.perception_text(scene),
         "Notable Objects": texts.notable_text(leader(rec, t), state.speed),
         "Collidable Objects": texts.collidable_text(collidable_hits(rec, t)),
         "Driving Plan": texts.driving_plan(goal, speed_lbl),
         "Weather": weather,
     }
     image = f"images/ep{rec.episode:05d}_t{t:03d}.png"
-    ctx = build_context(state, history, image)
+    ctx = build_context(state, history, image, scene)
     meta = {"source": "highway-env", "seed": int(seed), "episode": rec.episode, "step": t, "split": split,
             "speed_label": speed_lbl, "ego_state": state.to_dict()}
     record = {"id": f"hw{seed}-e{rec.episode:05d}-t{t:03d}", "domain": "driving", "context": ctx.to_dict(),

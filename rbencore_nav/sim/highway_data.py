@@ -5,10 +5,12 @@ Example:
     >>> report = generate_highway_demos("runs/highway", n_episodes=40, steps_per_episode=80, seed=0)
 
 Output folder:
-    * ``demos.jsonl`` (all demonstrations, ``meta.split`` = ``train``/``val``), ``train.jsonl``, ``val.jsonl``;
+    * ``demos.jsonl`` (all demonstrations, ``meta.split`` = ``train`` / ``dev`` / ``test``), ``train.jsonl``,
+      ``dev.jsonl``, ``test.jsonl`` (splits by episode: the last episodes are test, the ones before them dev, so
+      no episode is on two sides);
     * ``images/ep{episode:05d}_t{step:03d}.png`` (top-down frames, paths relative to the JSONL folder);
-    * ``eval_bundle/`` planning GT bundle of the val demonstrations (``rbencore-nav eval --gt``), occupancy
-      rasterised from the other vehicles' future boxes in the ego frame of each demonstration;
+    * ``eval_bundle/`` planning GT bundle of the dev and test demonstrations (``rbencore-nav eval --gt``),
+      occupancy rasterised from the other vehicles' future boxes in the ego frame of each demonstration;
     * ``report.json`` (counts, label distribution, timings, resolved config, ``env`` block).
 
 Episode ``e`` is seeded from ``(seed, e)``, so the output is byte-identical for any number of workers
@@ -41,6 +43,8 @@ from rbencore_nav.sim.recorder import EGO_COLUMNS, record_episode, valid_steps
 
 logger = logging.getLogger(__name__)
 
+GENERATOR_VERSION = 2
+"""Bumped whenever the generated texts or splits change (cached data made by another version is regenerated)."""
 EXPERIENCE_WEIGHTS = (0.25, 1.0, 0.05)
 """Squared-distance weights of speed [1/(m/s)^2], acceleration [1/(m/s^2)^2] and history [1/m^2] terms."""
 
@@ -52,9 +56,11 @@ class HighwayReport:
     Attributes:
         out_dir: Output folder.
         n_episodes: Episodes recorded.
-        n_demos: Demonstrations written (train + val).
+        n_demos: Demonstrations written (train + dev + test).
         n_train: Training demonstrations.
-        n_val: Validation demonstrations (also the eval-bundle tokens).
+        n_dev: Development demonstrations (iterate on these).
+        n_test: Test demonstrations (score once per final configuration).
+        split_episodes: ``{"train": n, "dev": n, "test": n}`` episodes per split.
         n_crashed_episodes: Episodes in which the expert crashed (demos whose future contains the crash are
             not written).
         n_dropped_steps: Requested steps without a complete crash-free 3 s future.
@@ -71,7 +77,9 @@ class HighwayReport:
     n_episodes: int
     n_demos: int
     n_train: int
-    n_val: int
+    n_dev: int
+    n_test: int
+    split_episodes: Mapping[str, int]
     n_crashed_episodes: int
     n_dropped_steps: int
     n_no_experience: int
@@ -90,21 +98,36 @@ class HighwayReport:
         return cls(**{k: v for k, v in d.items() if k in names})
 
 
-def val_episodes(n_episodes: int, val_fraction: float) -> set[int]:
-    """The last ``round(val_fraction * n)`` episodes (at least 1 when ``n >= 2`` and the fraction > 0)."""
-    n_val = int(round(val_fraction * n_episodes))
-    if val_fraction > 0 and n_episodes >= 2:
-        n_val = max(1, n_val)
-    return set(range(n_episodes - min(n_val, n_episodes - 1 if n_episodes >= 2 else 0), n_episodes))
+SPLITS = ("train", "dev", "test")
+
+
+def split_episodes(n_episodes: int, dev_fraction: float, test_fraction: float = 0.0) -> dict[int, str]:
+    """Episode -> split: the last ``round(test_fraction * n)`` episodes are ``test``, the
+    ``round(dev_fraction * n)`` before them ``dev``, the rest ``train``.
+
+    A positive fraction gets at least one episode; at least one episode stays ``train``.
+
+    Raises:
+        ValueError: The fractions leave no training episode (the message says how many episodes are needed).
+    """
+    def count(f: float) -> int:
+        return max(1, int(round(f * n_episodes))) if f > 0 else 0
+
+    n_test, n_dev = count(test_fraction), count(dev_fraction)
+    if n_test + n_dev >= n_episodes:
+        raise ValueError(f"{n_episodes} episodes cannot hold {n_dev} dev + {n_test} test episodes and a training "
+                         f"one: record at least {n_dev + n_test + 1} episodes or lower the held-out fractions")
+    n_train = n_episodes - n_dev - n_test
+    return {e: "train" if e < n_train else "dev" if e < n_train + n_dev else "test" for e in range(n_episodes)}
 
 
 def _episode_worker(episode: int, *, seed: int, steps: int, env_id: str, config: Mapping[str, Any],
-                    diversity: henv.DiversityConfig, image_dir: str, val: frozenset[int]
+                    diversity: henv.DiversityConfig, image_dir: str, splits: Mapping[int, str]
                     ) -> tuple[int, list[DemoPart], bool, int]:
     rec = record_episode(episode, seed=seed, steps=steps, env_id=env_id, config=config, diversity=diversity,
                          image_dir=Path(image_dir))
     wrng = np.random.default_rng([int(seed), int(episode), 2])
-    split = "val" if episode in val else "train"
+    split = splits[episode]
     ok = valid_steps(rec, steps)
     parts = []
     for t in range(steps):
@@ -194,8 +217,9 @@ def label_distribution(records: Sequence[Mapping[str, Any]]) -> dict[str, dict[s
 
 def generate_highway_demos(out_dir: str | Path, *, n_episodes: int, steps_per_episode: int, seed: int,
                            workers: int = 2, env_id: str = henv.DEFAULT_ENV_ID,
-                           config: Mapping[str, Any] | None = None, val_fraction: float = 0.2,
-                           diversity: henv.DiversityConfig | None = None) -> HighwayReport:
+                           config: Mapping[str, Any] | None = None, dev_fraction: float = 0.2,
+                           test_fraction: float = 0.0, diversity: henv.DiversityConfig | None = None
+                           ) -> HighwayReport:
     """Record expert episodes and write demonstrations, frames, an eval bundle and a report.
 
     Args:
@@ -206,7 +230,8 @@ def generate_highway_demos(out_dir: str | Path, *, n_episodes: int, steps_per_ep
         workers: Processes (output does not depend on it).
         env_id: Gymnasium id of the highway-env environment.
         config: Overrides of :data:`~rbencore_nav.sim.env.DATA_CONFIG`.
-        val_fraction: Fraction of episodes (the last ones) held out as ``val``.
+        dev_fraction: Fraction of episodes held out as ``dev`` (before the test episodes).
+        test_fraction: Fraction of episodes (the last ones) held out as ``test``.
         diversity: Expert randomisation (defaults: :class:`~rbencore_nav.sim.env.DiversityConfig`).
 
     Returns:
@@ -219,9 +244,9 @@ def generate_highway_demos(out_dir: str | Path, *, n_episodes: int, steps_per_ep
     (out / "images").mkdir(parents=True, exist_ok=True)
     cfg = henv.resolve_config(henv.DATA_CONFIG, config)
     div = diversity or henv.DiversityConfig()
-    val = frozenset(val_episodes(n_episodes, val_fraction))
+    splits = split_episodes(n_episodes, dev_fraction, test_fraction)
     worker = partial(_episode_worker, seed=seed, steps=steps_per_episode, env_id=env_id, config=cfg,
-                     diversity=div, image_dir=str(out / "images"), val=val)
+                     diversity=div, image_dir=str(out / "images"), splits=splits)
     results = _simulate(range(n_episodes), max(1, min(workers, n_episodes)), worker)
     t_sim = time.perf_counter()
     parts = [p for _, ps, _, _ in results for p in ps]
@@ -230,32 +255,36 @@ def generate_highway_demos(out_dir: str | Path, *, n_episodes: int, steps_per_ep
     t_ret = time.perf_counter()
     records = [p.record for p in parts]
     write_jsonl(out / "demos.jsonl", records)
-    write_jsonl(out / "train.jsonl", [r for r in records if r["meta"]["split"] == "train"])
-    write_jsonl(out / "val.jsonl", [r for r in records if r["meta"]["split"] == "val"])
-    val_parts = [p for p in parts if p.record["meta"]["split"] == "val"]
-    bundle, note = write_eval_bundle(out / "eval_bundle", val_parts, meta={"source": "highway-env", "seed": seed,
-                                                                          "env_id": env_id})
+    for name in SPLITS:
+        write_jsonl(out / f"{name}.jsonl", [r for r in records if r["meta"]["split"] == name])
+    held = [p for p in parts if p.record["meta"]["split"] != "train"]
+    bundle, note = write_eval_bundle(out / "eval_bundle", held, meta={"source": "highway-env", "seed": seed,
+                                                                      "env_id": env_id})
     t_end = time.perf_counter()
     run_cfg = {"n_episodes": n_episodes, "steps_per_episode": steps_per_episode, "seed": seed, "env_id": env_id,
-               "env_config": cfg, "val_fraction": val_fraction, "diversity": div.to_dict()}
+               "generator": GENERATOR_VERSION,
+               "env_config": cfg, "dev_fraction": dev_fraction, "test_fraction": test_fraction,
+               "diversity": div.to_dict()}
+    n_split = Counter(r["meta"]["split"] for r in records)
     report = HighwayReport(
-        out_dir=str(out), n_episodes=n_episodes, n_demos=len(records), n_train=len(records) - len(val_parts),
-        n_val=len(val_parts), n_crashed_episodes=sum(r[2] for r in results),
+        out_dir=str(out), n_episodes=n_episodes, n_demos=len(records), n_train=n_split["train"],
+        n_dev=n_split["dev"], n_test=n_split["test"],
+        split_episodes={s: sum(v == s for v in splits.values()) for s in SPLITS}, n_crashed_episodes=sum(r[2] for r in results),
         n_dropped_steps=sum(r[3] for r in results), n_no_experience=n_no_exp,
         label_distribution=label_distribution(records),
         timings={"simulate": t_sim - t0, "retrieve": t_ret - t_sim, "write": t_end - t_ret, "total": t_end - t0,
                  "demos_per_s": len(records) / max(t_end - t0, 1e-9), "workers": workers},
         bundle=None if bundle is None else str(bundle), bundle_note=note, config=run_cfg)
     atomic_write_json(out / "report.json", {**report.to_dict(), "env": env_block(run_cfg)})
-    logger.info("highway: %d demos (%d train / %d val) in %.1f s", len(records), report.n_train, report.n_val,
-                t_end - t0)
+    logger.info("highway: %d demos (%d train / %d dev / %d test) in %.1f s", len(records), report.n_train,
+                report.n_dev, report.n_test, t_end - t0)
     return report
 
 
 def write_eval_bundle(path: Path, parts: Sequence[DemoPart], meta: Mapping[str, Any]) -> tuple[Path | None, str]:
     """The planning GT bundle of ``parts``; returns ``(folder, "")`` or ``(None, reason)``."""
     if not parts:
-        return None, "no val demonstrations"
+        return None, "no dev or test demonstrations"
     try:
         from rbencore_nav.evaluation.gt_bundle import save_planning_bundle
         from rbencore_nav.metrics.planning.occupancy import occupancy_from_boxes  # noqa: F401

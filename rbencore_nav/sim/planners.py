@@ -20,7 +20,7 @@ from rbencore_nav.core.records import Demonstration
 from rbencore_nav.core.registry import Registry
 from rbencore_nav.sim.demo_builder import build_context
 from rbencore_nav.sim.frames import DT_PLAN, N_FUTURE, constant_velocity_plan, world_to_ego
-from rbencore_nav.sim.texts import EgoState
+from rbencore_nav.sim.texts import EgoState, SceneView
 
 
 @dataclass(frozen=True)
@@ -37,6 +37,8 @@ class PlannerObservation:
         position: ``(2,)`` ego world position [m] (origin of the ego frame).
         road_heading: Road direction at the ego [rad] (world convention).
         sim: The live highway-env environment (read-only use; planners must not step it).
+        scene: What perception reports (lanes and the other cars in the ego frame), as in the demonstrations'
+            context; None leaves the perception block out.
     """
 
     episode: int
@@ -47,6 +49,7 @@ class PlannerObservation:
     position: np.ndarray = field(default_factory=lambda: np.zeros(2))
     road_heading: float = 0.0
     sim: Any = field(default=None, repr=False, compare=False)
+    scene: SceneView | None = field(default=None, repr=False, compare=False)
 
     def to_dict(self) -> dict[str, Any]:
         return {"episode": self.episode, "tick": self.tick, "state": self.state.to_dict(),
@@ -58,7 +61,7 @@ class PlannerObservation:
 
         The action is a placeholder (zeros) because the future is unknown; ``meta["closed_loop"]`` is True.
         """
-        ctx = build_context(self.state, self.history, self.image)
+        ctx = build_context(self.state, self.history, self.image, self.scene)
         return Demonstration(id=f"closed-loop-e{self.episode:05d}-k{self.tick:04d}", domain="driving", context=ctx,
                              action=np.zeros((N_FUTURE, 2)), meta={"closed_loop": True, "episode": self.episode,
                                                                   "tick": self.tick})

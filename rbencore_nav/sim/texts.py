@@ -25,6 +25,21 @@ WEATHER = PrimitiveType("Weather", "<What is the weather like?>", "driving", "qu
                         "Distractor: random weather text unrelated to the driving decision.")
 HIGHWAY_PRIMITIVES: tuple[PrimitiveType, ...] = primitive_set("driving", extra=[WEATHER])
 
+PRIMITIVE_ROLES: dict[str, str] = {
+    "Mission Goal": "informative", "Driving Plan": "informative", "Notable Objects": "informative",
+    "Collidable Objects": "informative", "Perception": "redundant", "Experience": "noisy", "Weather": "distractor",
+}
+"""The designed role of each highway primitive, fixed before any test-split evaluation:
+
+* informative -- Mission Goal and Driving Plan come from the expert's future, and the expert (IDM/MOBIL) is a
+  function of the state the context lists, so they are predictable from C in principle; Notable Objects (the
+  ego-lane leader, its gap and closing speed) and Collidable Objects (cars whose future boxes meet the
+  headway-inflated ego path) are computations over the listed cars;
+* redundant -- Perception restates the context's perception block;
+* noisy -- Experience is the future of the nearest training scene of another episode (similar, not the same);
+* distractor -- Weather is random text, independent of everything else.
+"""
+
 GOAL_THRESHOLD_M = 1.5
 """|lateral offset at 3 s| above this is a lane change [m]."""
 SPEED_THRESHOLD_MS = 1.5
@@ -64,17 +79,72 @@ def _pts(points: np.ndarray) -> str:
     return "[" + ", ".join(f"({x:.2f},{y:.2f})" for x, y in np.asarray(points, dtype=np.float64)) + "]"
 
 
-def context_text(state: EgoState, history: np.ndarray) -> str:
+@dataclass(frozen=True)
+class SceneView:
+    """What a perception stack tells the planner about the road and the other cars (ego frame).
+
+    Attributes:
+        lane: Ego lane index (0 = leftmost).
+        n_lanes: Lanes of the road.
+        cars: ``(M, 4)`` other cars ``x, y`` [m], speed [m/s], lane index.
+    """
+
+    lane: int
+    n_lanes: int
+    cars: np.ndarray
+
+
+PERCEPTION_SLOTS = (("same lane", "ahead", 0, 1), ("left lane", "ahead", -1, 1), ("left lane", "behind", -1, -1),
+                    ("right lane", "ahead", 1, 1), ("right lane", "behind", 1, -1))
+"""``(lane words, side words, lane offset, sign of y)`` of the listed cars, in the order they are listed: the car
+ahead in the ego lane and the nearest car ahead of and behind the ego in each adjacent lane."""
+AHEAD_RANGE_M = 80.0
+"""Cars ahead are listed up to this distance [m]."""
+BEHIND_RANGE_M = 30.0
+"""Cars behind are listed up to this distance [m]."""
+
+
+def perception_slots(scene: SceneView) -> list[tuple[str, str, float, float, float]]:
+    """The listed cars: ``(lane words, side words, x, y, speed)`` per :data:`PERCEPTION_SLOTS` entry that has one."""
+    cars = np.asarray(scene.cars, dtype=np.float64).reshape(-1, 4)
+    out = []
+    for lane_words, side_words, dl, sign in PERCEPTION_SLOTS:
+        lane = scene.lane + dl
+        if not 0 <= lane < scene.n_lanes:
+            continue
+        limit = AHEAD_RANGE_M if sign > 0 else BEHIND_RANGE_M
+        d = cars[:, 1] * sign
+        idx = np.flatnonzero((cars[:, 3] == lane) & (d > 0) & (d <= limit))
+        if idx.size:
+            i = idx[np.argsort(d[idx], kind="stable")[0]]
+            out.append((lane_words, side_words, float(cars[i, 0]), float(cars[i, 1]), float(cars[i, 2])))
+    return out
+
+
+def perception_context_text(scene: SceneView) -> str:
+    """The perception block of the context (GPT-Driver's "Perception and Prediction" role, kept short): the ego
+    lane and the listed cars' ego-frame positions (whole metres) and speeds (m/s, whole)."""
+    lines = ["*****Perception:*****", f"Lane {scene.lane + 1} of {scene.n_lanes}"]
+    for lane_words, side_words, x, y, v in perception_slots(scene):
+        lines.append(f" - {lane_words} {side_words}: ({x:.0f},{y:.0f}), {v:.0f} m/s")
+    if len(lines) == 2:
+        lines.append(" - no car nearby")
+    return "\n".join(lines)
+
+
+def context_text(state: EgoState, history: np.ndarray, scene: SceneView | None = None) -> str:
     """The model's text context: Agent-Driver ego block without the Mission Goal line.
 
     Velocity is in metres per 0.5 s and the (ax, ay) acceleration is the difference of the last two history
     displacements, as in GPT-Driver / Agent-Driver; Can Bus is (lateral, longitudinal) acceleration in m/s^2.
     Agent-Driver's "Current State:" header, Heading Speed (= vy here) and Steering (a function of the heading rate)
-    lines are left out and the history has one decimal.
+    lines are left out and the history has one decimal. With ``scene``, the perception block
+    (:func:`perception_context_text`) follows.
 
     Args:
         state: The current ego state.
         history: ``(4, 2)`` ego-frame positions at -2.0 ... -0.5 s [m].
+        scene: What perception reports about the lanes and other cars (None: ego state only).
     """
     h = np.asarray(history, dtype=np.float64)
     steps = np.diff(np.vstack([h, np.zeros((1, 2))]), axis=0)
@@ -88,6 +158,7 @@ def context_text(state: EgoState, history: np.ndarray) -> str:
         f" - Acceleration (ax,ay): ({ax:.2f},{ay:.2f})",
         f" - Can Bus: ({state.speed * state.yaw_rate:.2f},{state.accel:.2f})",
         f"Historical Trajectory (last 2 seconds): {hist}",
+        *([perception_context_text(scene)] if scene is not None else []),
     ])
 
 
@@ -116,35 +187,15 @@ def driving_plan(goal: str, speed: str) -> str:
     return f"{goal} WITH {speed}"
 
 
-def _relative_lane(d: int) -> str:
-    if d == 0:
-        return "the same lane"
-    side = "right" if d > 0 else "left"
-    return f"the {side} lane" if abs(d) == 1 else f"{abs(d)} lanes to the {side}"
-
-
-def perception_text(lane: int, n_lanes: int, left_m: float, right_m: float, cars: np.ndarray,
-                    car_lanes: np.ndarray, max_cars: int = 1, radius: float = 40.0) -> str:
-    """Lane, shoulder distances and the (at most ``max_cars``) nearest cars (positions rounded to whole metres).
-
-    Args:
-        lane: Ego lane index (0 = leftmost).
-        n_lanes: Number of lanes.
-        left_m: Distance to the left shoulder [m].
-        right_m: Distance to the right shoulder [m].
-        cars: ``(M, 3)`` other cars ``(x, y, speed)`` in the ego frame [m, m/s].
-        car_lanes: ``(M,)`` lane indices of the other cars.
-        max_cars: Cars listed at most.
-        radius: Only cars closer than this are listed [m].
-    """
-    lines = [f"Lane {lane + 1} of {n_lanes}; shoulders {left_m:.0f}m left, {right_m:.0f}m right"]
-    cars = np.asarray(cars, dtype=np.float64).reshape(-1, 3)
-    dist = np.hypot(cars[:, 0], cars[:, 1])
-    order = [i for i in np.argsort(dist, kind="stable") if dist[i] < radius][:max_cars]
-    for i in order:
-        x, y, _v = cars[i]
-        lines.append(f" - car in {_relative_lane(int(car_lanes[i]) - lane)} at ({x:.0f},{y:.0f})")
-    return "\n".join(lines)
+def perception_text(scene: SceneView) -> str:
+    """The Perception primitive: a restatement of the context's perception block (the redundant primitive of the
+    miniature): the ego lane, how many cars are listed and the nearest of them."""
+    slots = perception_slots(scene)
+    head = f"Lane {scene.lane + 1} of {scene.n_lanes}; {len(slots)} cars listed"
+    if not slots:
+        return head
+    lane_words, side_words, x, y, _v = min(slots, key=lambda s: np.hypot(s[2], s[3]))
+    return f"{head}; nearest: {lane_words} {side_words} at ({x:.0f},{y:.0f})"
 
 
 def _objects_block(obj: str | None, effect: str | None) -> str:

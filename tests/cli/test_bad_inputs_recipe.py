@@ -49,7 +49,7 @@ YAML_CASES = [
     ("predict-tokens-text", "predict: {max_new_tokens: many}\n", "predict.max_new_tokens", 2),
     ("forcing-quoted", "predict: {action_forcing: 'true'}\n", "predict.action_forcing", 2),
     ("domain-choice", "model: {}\ndata: {domain: flying}\n", "data.domain", 3),
-    ("val-fraction", "data: {highway_val_fraction: 1.2}\n", "data.highway_val_fraction", 2),
+    ("dev-fraction", "data: {highway_dev_fraction: 1.2}\n", "data.highway_dev_fraction", 2),
     ("max-train-negative", "data: {max_train: -1}\n", "data.max_train", 2),
     ("heads-zero", "model: {tiny_heads: 0}\n", "model.tiny_heads", 2),
     ("pixels-order", "model: {min_pixels: 8192, max_pixels: 4096}\n", "model.min_pixels", 2),

@@ -68,12 +68,13 @@ def test_convert_highway_module(tmp_path, capsys):
                               "--workers", "1"])
     assert convert_highway.run(args) == 0
     report = json.loads((tmp_path / "report.json").read_text())
-    # 2 episodes x 3 steps; --val-fraction 0.2 of 2 episodes rounds to 0, raised to 1: the last episode is val
-    assert (report["n_demos"], report["n_train"], report["n_val"], report["n_episodes"]) == (6, 3, 3, 2)
+    # 2 episodes x 3 steps; --dev-fraction 0.2 of 2 episodes rounds to 0, raised to 1: the last episode is dev
+    assert (report["n_demos"], report["n_train"], report["n_dev"], report["n_test"], report["n_episodes"]) == \
+        (6, 3, 3, 0, 2)
     assert "mission_goal" in capsys.readouterr().out
     rows = [json.loads(x) for x in (tmp_path / "demos.jsonl").read_text().splitlines()]
     assert [(r["meta"]["episode"], r["meta"]["step"], r["meta"]["split"]) for r in rows] == [
-        (0, 0, "train"), (0, 1, "train"), (0, 2, "train"), (1, 0, "val"), (1, 1, "val"), (1, 2, "val")]
+        (0, 0, "train"), (0, 1, "train"), (0, 2, "train"), (1, 0, "dev"), (1, 1, "dev"), (1, 2, "dev")]
     assert [r["id"] for r in rows] == [f"hw1-e{e:05d}-t{t:03d}" for e in (0, 1) for t in range(3)]
     # Step 0 of an episode: highway-env starts the ego at 25 m/s on a straight lane and the history before t = 0
     # is the constant-velocity back-extrapolation: 25 m/s x 0.5 s = 12.5 m per 0.5 s step (prompt units).
@@ -82,18 +83,25 @@ def test_convert_highway_module(tmp_path, capsys):
         assert " - Velocity (vx,vy): (0.00,12.50)" in r["context"]["text"]
         assert ("Historical Trajectory (last 2 seconds): [(0.0,-50.0), (0.0,-37.5), (0.0,-25.0), "
                 "(0.0,-12.5)]") in r["context"]["text"]
-    # the eval bundle holds the val demonstrations, read with plain numpy
+    # the eval bundle holds the held-out (dev + test) demonstrations, read with plain numpy
     with np.load(tmp_path / "eval_bundle" / "planning_gt.npz") as z:
         assert z["tokens"].tolist() == [r["id"] for r in rows[3:]]
         np.testing.assert_array_equal(z["traj"], np.array([r["action"] for r in rows[3:]]))
         assert z["occ"].shape == (3, 6, 200, 200) and set(np.unique(z["occ"]).tolist()) <= {0, 1}
 
 
-def test_convert_highway_via_dispatcher(tmp_path):
-    rc = main(["convert", "highway", "--out", str(tmp_path), "--episodes", "1", "--steps", "2", "--workers", "1"])
+def test_convert_highway_via_dispatcher(tmp_path, capsys):
+    rc = main(["convert", "highway", "--out", str(tmp_path / "a"), "--episodes", "3", "--steps", "2", "--workers", "1", "--seed", "1",
+               "--dev-fraction", "0.34", "--test-fraction", "0.34"])
     assert rc == 0
-    rows = [json.loads(x) for x in (tmp_path / "demos.jsonl").read_text().splitlines()]
-    # a single episode is never held out: both steps are train, so there is no eval bundle
-    assert [(r["meta"]["step"], r["meta"]["split"]) for r in rows] == [(0, "train"), (1, "train")]
-    report = json.loads((tmp_path / "report.json").read_text())
-    assert (report["n_demos"], report["n_val"], report["bundle"]) == (2, 0, None)
+    rows = [json.loads(x) for x in (tmp_path / "a" / "demos.jsonl").read_text().splitlines()]
+    # episodes by split: the last one is test, the one before dev, the first train
+    assert [(r["meta"]["episode"], r["meta"]["split"]) for r in rows] == [
+        (0, "train"), (0, "train"), (1, "dev"), (1, "dev"), (2, "test"), (2, "test")]
+    report = json.loads((tmp_path / "a" / "report.json").read_text())
+    assert (report["n_demos"], report["n_dev"], report["n_test"]) == (6, 2, 2) and report["bundle"]
+    # a single episode cannot hold a held-out episode and a training one: refused before any work (exit 2)
+    capsys.readouterr()
+    rc = main(["convert", "highway", "--out", str(tmp_path / "b"), "--episodes", "1", "--steps", "2", "--workers", "1"])
+    assert rc == 2 and not (tmp_path / "b").exists()
+    assert "record at least 2 episodes" in capsys.readouterr().err

@@ -9,7 +9,7 @@ import pytest
 
 from rbencore_nav.cli.main import main
 
-SMOKE = ["data.highway_episodes=2", "data.highway_steps=3", "data.highway_val_fraction=0.5", "data.max_train=3",
+SMOKE = ["data.highway_episodes=2", "data.highway_steps=3", "data.highway_dev_fraction=0.5", "data.max_train=3",
          "data.max_val=2", "warmstart.m=2", "train.max_steps=2", "train.batch_size=2", "refine.k=2",
          "refine.max_new_tokens=12", "predict.max_new_tokens=24", "predict.batch_size=2",
          "closed_loop.episodes=1", "closed_loop.duration_s=1"]
@@ -115,7 +115,7 @@ def test_constant_velocity_from_ego_state_or_history() -> None:
     import numpy as np
 
     from rbencore_nav.core.records import Context, Demonstration
-    from rbencore_nav.recipe.demo import constant_velocity_predictions
+    from rbencore_nav.recipe.references import constant_velocity_predictions
 
     action = np.zeros((6, 2))
     sim = Demonstration("a", "driving", Context(), action, meta={"ego_state": {"speed": 10.0, "yaw": 0.0}})

@@ -12,7 +12,7 @@ import pytest
 from rbencore_nav.core.records import Demonstration, read_jsonl
 from rbencore_nav.sim import texts
 from rbencore_nav.sim.frames import ego_to_world, history_points, world_to_ego
-from rbencore_nav.sim.highway_data import generate_highway_demos, retrieve_experience, val_episodes
+from rbencore_nav.sim.highway_data import generate_highway_demos, retrieve_experience, split_episodes
 
 pytest.importorskip("highway_env")
 
@@ -66,7 +66,8 @@ def test_retrieve_experience_excludes_same_episode_and_breaks_ties_first():
     np.testing.assert_allclose(d2, [0.25, 0.25, 0.0, 0.0])
     idx, _ = retrieve_experience(feats, episodes, pool=np.array([0, 1]))
     assert idx.tolist() == [-1, -1, 0, 0]
-    assert val_episodes(5, 0.2) == {4} and val_episodes(1, 0.2) == set() and val_episodes(3, 0.5) == {1, 2}
+    assert [e for e, v in split_episodes(5, 0.2).items() if v == 'dev'] == [4]
+    assert [e for e, v in split_episodes(3, 0.5).items() if v == 'dev'] == [1, 2]
 
 
 def test_lane_change_right_shows_positive_x():
@@ -110,10 +111,11 @@ def runs(tmp_path_factory):
 def test_byte_identical_for_1_and_2_workers(runs):
     base, reports = runs
     d1, d2 = _digest(base / "w1"), _digest(base / "w2")
-    assert len(d1) == 3 + 18 and d1 == d2
+    assert len(d1) == 4 + 18 and d1 == d2
     assert reports[1].label_distribution == reports[2].label_distribution
-    # 3 episodes at --val-fraction 0.2: round(0.6) = 1 held-out episode, so both runs write an eval bundle
-    assert reports[1].n_val == reports[2].n_val == 6 and reports[1].bundle and reports[2].bundle
+    # 3 episodes at dev fraction 0.2: round(0.6) = 1 dev episode (no test), so both runs write an eval bundle
+    assert reports[1].n_dev == reports[2].n_dev == 6 and reports[1].n_test == 0
+    assert reports[1].split_episodes == {"train": 2, "dev": 1, "test": 0} and reports[1].bundle and reports[2].bundle
     with np.load(Path(reports[1].bundle) / "planning_gt.npz") as z1, \
             np.load(Path(reports[2].bundle) / "planning_gt.npz") as z2:
         assert z1.files == z2.files and len(z1["tokens"]) == 6
@@ -124,7 +126,7 @@ def test_byte_identical_for_1_and_2_workers(runs):
 def test_demos_content(runs):
     base, report = runs[0], runs[1][1]
     rows = list(read_jsonl(base / "w1" / "demos.jsonl"))
-    assert len(rows) == report.n_demos == report.n_train + report.n_val and report.n_val == 6
+    assert len(rows) == report.n_demos == report.n_train + report.n_dev + report.n_test and report.n_dev == 6
     names = {p.name for p in texts.HIGHWAY_PRIMITIVES}
     for row in rows:
         demo = Demonstration.from_dict(row)
@@ -132,6 +134,8 @@ def test_demos_content(runs):
         assert set(demo.primitives) == names and all(demo.primitives[n].strip() for n in names)
         ctx = demo.context.text
         assert "Mission Goal" not in ctx and "KEEP LANE" not in ctx and "CHANGE LANE" not in ctx
+        # the context carries the perception block the primitives about other cars are computed from
+        assert "*****Perception:*****" in ctx and "\nLane " in ctx
         assert demo.primitives["Mission Goal"] in texts.GOALS
         assert (base / "w1" / demo.context.images[0]).is_file()
         assert demo.meta["episode"] != int(demo.meta["experience_from"].split("-e")[1][:5])
@@ -145,7 +149,7 @@ def test_eval_bundle_loads_and_gt_replay_is_perfect(runs, tmp_path):
 
     base, report = runs[0], runs[1][1]
     gt = load_planning_gt(report.bundle)
-    val = [Demonstration.from_dict(r) for r in read_jsonl(base / "w1" / "val.jsonl")]
+    val = [Demonstration.from_dict(r) for r in read_jsonl(base / "w1" / "dev.jsonl")]
     assert list(gt.tokens) == [d.id for d in val]
     np.testing.assert_allclose(gt.traj, np.stack([d.action for d in val]))
     assert gt.occ.any() and gt.occ.max() == 1  # other cars rasterised, no 255 frames
@@ -159,3 +163,26 @@ def test_eval_bundle_loads_and_gt_replay_is_perfect(runs, tmp_path):
     for r in results:
         assert r["counts"]["n_valid"] == len(val) and r["counts"]["n_gt_collision"] == 0
         assert r["summary"]["l2"]["avg"] == 0.0 and r["summary"]["collision"]["avg"] == 0.0
+
+
+def test_split_episodes_by_fraction():
+    s = split_episodes(10, 0.2, 0.3)
+    assert [s[e] for e in range(10)] == ["train"] * 5 + ["dev"] * 2 + ["test"] * 3
+    assert set(split_episodes(3, 0.1, 0.0).values()) == {"train", "dev"}  # a positive fraction gets one episode
+    with pytest.raises(ValueError, match="record at least 3 episodes"):
+        split_episodes(2, 0.5, 0.5)
+
+
+def test_perception_block_and_restatement():
+    scene = texts.SceneView(lane=1, n_lanes=3, cars=np.array([
+        [0.2, 23.4, 21.0, 1], [0.0, 50.0, 30.0, 1],   # ego lane: the nearer one ahead is listed
+        [-4.0, 12.0, 25.4, 0], [-4.1, -9.0, 27.0, 0],  # left lane ahead and behind
+        [4.0, -40.0, 20.0, 2],                         # right lane, behind but beyond 30 m: not listed
+        [0.0, -5.0, 20.0, 1]]))                        # ego lane behind: never listed
+    block = texts.perception_context_text(scene)
+    assert block.splitlines() == ["*****Perception:*****", "Lane 2 of 3", " - same lane ahead: (0,23), 21 m/s",
+                                  " - left lane ahead: (-4,12), 25 m/s", " - left lane behind: (-4,-9), 27 m/s"]
+    assert texts.perception_text(scene) == "Lane 2 of 3; 3 cars listed; nearest: left lane behind at (-4,-9)"
+    empty = texts.SceneView(lane=0, n_lanes=2, cars=np.zeros((0, 4)))
+    assert texts.perception_context_text(empty).endswith(" - no car nearby")
+    assert set(texts.PRIMITIVE_ROLES) == {p.name for p in texts.HIGHWAY_PRIMITIVES}

@@ -1,0 +1,36 @@
+# The driving miniature (`rbencore-nav demo --long`, `make miniature`): highway-env expert data whose context holds
+# what the reasoning is about (ego state + history + a perception block listing the nearby cars), a tiny Qwen3-VL
+# on CPU, three training seeds on one world, evaluated on a dev split while iterating and on the test split once
+# per final configuration. Actions are written as offsets from constant velocity (data.action_format).
+name: miniature_highway
+seed: 0
+data:
+  domain: driving
+  source: highway
+  highway_episodes: 170
+  highway_steps: 20
+  highway_seed: 0
+  highway_dev_fraction: 0.18
+  highway_test_fraction: 0.18
+  eval_split: dev
+  action_format: cv_offset
+  max_train: 0
+  max_val: 0
+model:
+  tiny_hidden: 64
+  tiny_layers: 2
+  tiny_heads: 2
+  tiny_vocab: 1024
+  tiny_tag_tokens: true
+  lora_r: 32
+  lora_alpha: 64
+  train_embeddings: true
+  min_pixels: 1024
+  max_pixels: 4096
+pretrain: {steps: 500, batch_size: 16, lr: 3.0e-3, block_size: 256, paired_primitives: [Mission Goal, Driving Plan]}
+warmstart: {d: 0.5, m: 4, shuffle: false, steps: 1500}
+train: {epochs: 100, max_steps: 600, lr: 5.0e-3, batch_size: 8, warmup_steps: 0.05, group_by_length: false, time_budget_s: 0}
+refine: {k: 16, temperature: 1.0, max_new_tokens: 192, batch_size: 32, weighting: joint, malformed: keep}
+predict: {max_new_tokens: 320, batch_size: 32, action_forcing: true}
+closed_loop: {episodes: 3, duration_s: 8}
+baselines: [noreason, all, random, all_noreason, zeroshot]

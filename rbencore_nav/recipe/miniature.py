@@ -1,0 +1,368 @@
+"""The driving miniature: the demo's recipe on one highway world, several training seeds, every baseline, paired
+bootstrap intervals of R&B-EnCoRe minus each baseline, and the acceptance checks of the method.
+
+``run_miniature`` runs :func:`rbencore_nav.recipe.demo.run_demo` once per training seed into ``out/seed<s>/``
+(one world for all seeds: ``data.highway_seed`` fixes it, the data is generated once under ``out/``), then pools:
+
+* the method table: every metric averaged over seeds (the reference rows, constant velocity and the ridge on the
+  context, do not depend on the seed);
+* paired differences R&B-EnCoRe minus each baseline, per held-out scene averaged over the seeds, with a 95 %
+  percentile bootstrap interval over scenes (``scipy.stats.bootstrap``, scenes resampled as units, so a scene's
+  seeds stay together), for L2 avg [m] and collision avg [%];
+* the refined frequency of each primitive pooled over seeds with a 95 % Wilson interval, next to its designed
+  role (:data:`rbencore_nav.sim.texts.PRIMITIVE_ROLES`), the Proposition 1 ΔI estimate and the action /
+  reasoning terms of log w;
+* the checks, each measured against its bar, pass or FAIL.
+
+``miniature.md`` holds only numbers that the config and seeds determine (no wall times), so a re-run writes the
+same bytes; wall times go to ``miniature.json``.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from rbencore_nav.core.provenance import atomic_write_json, atomic_write_text, env_block
+from rbencore_nav.recipe.demo import RBE, Check, checks_table, demo_config
+
+log = logging.getLogger(__name__)
+SEEDS = (0, 1, 2)
+N_BOOT = 2000
+BOOT_SEED = 0
+REFERENCE_ROWS = ("Constant velocity", "Ridge on the context")
+BASELINES = ("All primitives", "Random primitives", "No reasoning",
+             "All primitives + no-reasoning post-training, forced", "Zero-shot (base, native CoT)",
+             "Constant velocity", "Ridge on the context")
+"""The rows R&B-EnCoRe is compared with, in the order of the interval table."""
+
+
+@dataclass(frozen=True)
+class PairedDifference:
+    """R&B-EnCoRe minus one baseline on one metric, over the held-out scenes.
+
+    Attributes:
+        baseline: The baseline's row label.
+        metric: ``"l2_avg"`` [m] or ``"col_avg"`` [%].
+        mean: Mean difference over scenes (each scene's difference averaged over the seeds).
+        low, high: 95 % percentile bootstrap interval of the mean.
+        baseline_mean: The baseline's own mean on the same scenes.
+        n_scenes: Scenes paired.
+    """
+
+    baseline: str
+    metric: str
+    mean: float
+    low: float
+    high: float
+    baseline_mean: float
+    n_scenes: int
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"baseline": self.baseline, "metric": self.metric, "mean": self.mean, "low": self.low,
+                "high": self.high, "baseline_mean": self.baseline_mean, "n_scenes": self.n_scenes}
+
+
+def per_scene(eval_rows: Sequence[Mapping[str, Any]]) -> dict[str, tuple[float, float]]:
+    """``{scene: (L2 avg [m], collision avg [%])}`` from an evaluation's per-sample rows (UniAD columns
+    ``l2_1s..3s`` / ``col_1s..3s``); rows that were not scored are left out."""
+    out = {}
+    for r in eval_rows:
+        if not r["valid"]:
+            continue
+        l2 = [float(r[f"l2_{k}"]) for k in ("1s", "2s", "3s")]
+        col = [float(r[f"col_{k}"]) for k in ("1s", "2s", "3s")]
+        out[str(r["sample_id"])] = (float(np.mean(l2)), 100.0 * float(np.mean(col)))
+    return out
+
+
+def paired_difference(a: Mapping[str, Sequence[tuple[float, float]]], b: Mapping[str, Sequence[tuple[float, float]]],
+                      metric: str, baseline: str, n_boot: int = N_BOOT, seed: int = BOOT_SEED) -> PairedDifference:
+    """Bootstrap the mean of ``a - b`` over the scenes both have.
+
+    Args:
+        a, b: ``{scene: [(l2_avg, col_avg) per seed]}`` of R&B-EnCoRe and of the baseline (a reference row has one
+            entry per scene, used against every seed).
+        metric: ``"l2_avg"`` or ``"col_avg"``.
+        baseline: The baseline's label.
+        n_boot: Bootstrap resamples.
+        seed: Seed of the resampling.
+
+    Raises:
+        ValueError: No scene in common.
+    """
+    from scipy.stats import bootstrap
+
+    j = 0 if metric == "l2_avg" else 1
+    scenes = sorted(set(a) & set(b))
+    if not scenes:
+        raise ValueError(f"paired difference vs {baseline!r}: no scene in common")
+    diff = np.array([np.mean([x[j] for x in a[s]]) - np.mean([x[j] for x in b[s]]) for s in scenes])
+    base = float(np.mean([np.mean([x[j] for x in b[s]]) for s in scenes]))
+    if np.ptp(diff) == 0:
+        lo = hi = float(diff[0])
+    else:
+        res = bootstrap((diff,), np.mean, n_resamples=n_boot, confidence_level=0.95, method="percentile",
+                        random_state=np.random.default_rng(seed), vectorized=True)
+        lo, hi = float(res.confidence_interval.low), float(res.confidence_interval.high)
+    return PairedDifference(baseline, metric, float(diff.mean()), lo, hi, base, len(scenes))
+
+
+def _scene_metrics(seed_summaries: Sequence[Mapping[str, Any]], gt: Any, metric: str
+                   ) -> dict[str, dict[str, list[tuple[float, float]]]]:
+    """``{method: {scene: [(l2_avg, col_avg) per seed]}}`` re-scored from each seed's predictions."""
+    from rbencore_nav.evaluation.planning import evaluate_planning_data
+    from rbencore_nav.evaluation.predictions import load_planning_predictions
+
+    out: dict[str, dict[str, list[tuple[float, float]]]] = {}
+    for summary in seed_summaries:
+        for label, m in summary["methods"].items():
+            if label in REFERENCE_ROWS and label in out:
+                continue
+            preds = load_planning_predictions(Path(m["dir"]) / "predictions.jsonl")
+            rows = evaluate_planning_data(metric, preds, gt, name=label).rows
+            for scene, v in per_scene(rows).items():
+                out.setdefault(label, {}).setdefault(scene, []).append(v)
+    return out
+
+
+def _mean(values: Sequence[float | None]) -> float | None:
+    vals = [v for v in values if v is not None]
+    return float(np.mean(vals)) if vals else None
+
+
+def method_table_rows(seed_summaries: Sequence[Mapping[str, Any]], metric: str) -> list[dict[str, Any]]:
+    """One row per method: metrics averaged over the seeds, fallbacks and parse rates pooled."""
+    labels = list(seed_summaries[0]["methods"])
+    rows = []
+    for label in labels:
+        ms = [s["methods"][label] for s in seed_summaries if label in s["methods"]]
+        evs = [m["eval"][metric] for m in ms]
+        row: dict[str, Any] = {"method": label, "n_seeds": len(ms)}
+        for q in ("l2", "collision"):
+            for k in ("1s", "2s", "3s", "avg"):
+                row[f"{q}_{k}"] = _mean([(e["summary"][q] or {}).get(k) for e in evs])
+        row["l2_avg_sd"] = float(np.std([(e["summary"]["l2"] or {}).get("avg", np.nan) for e in evs], ddof=1)) \
+            if len(evs) > 1 and label not in REFERENCE_ROWS else None
+        row["l2_avg_parsed"] = _mean([(m["eval"]["parsed"]["summary"]["l2"] or {}).get("avg") for m in ms])
+        row["n_fallback"] = sum(int(e["counts"]["n_fallback"]) for e in evs)
+        row["n_rows"] = sum(int(e["counts"]["n_samples"]) for e in evs)
+        row["tokens"] = _mean([m.get("mean_tokens") for m in ms])
+        row["trained"] = bool(ms[0].get("trained"))
+        rows.append(row)
+    return rows
+
+
+def frequency_rows(seed_summaries: Sequence[Mapping[str, Any]], roles: Mapping[str, str], d: float
+                   ) -> list[dict[str, Any]]:
+    """One row per primitive: designed role, candidate and refined frequency pooled over seeds with the 95 % Wilson
+    interval of the refined one, per-seed refined frequencies, ΔI and the two log-w terms (means over seeds), and
+    how often R&B-EnCoRe's answers hold the primitive."""
+    from rbencore_nav.viz.primitives import wilson_interval
+
+    names = [p["primitive"] for p in seed_summaries[0]["primitive_frequency"]]
+    n_demos = [int(s["refine_diagnostics"]["n_demos"]) for s in seed_summaries]
+    rows = []
+    for i, name in enumerate(names):
+        per = [s["primitive_frequency"][i] for s in seed_summaries]
+        kept = sum(round(p["refined_freq"] * n) for p, n in zip(per, n_demos, strict=True))
+        n = sum(n_demos)
+        freq = kept / n
+        lo, hi = wilson_interval(freq, n)
+        rows.append({"primitive": name, "role": roles.get(name, "user"), "candidate_freq": _mean([p["candidate_freq"] for p in per]),
+                     "refined_freq": freq, "refined_low": float(lo), "refined_high": float(hi), "n": n,
+                     "refined_per_seed": [p["refined_freq"] for p in per],
+                     "delta_I": _mean([p["delta_I"] for p in per]), "action_term": _mean([p["action_term"] for p in per]),
+                     "reasoning_term": _mean([p["reasoning_term"] for p in per]),
+                     "answer_freq": _mean([p["answer_freq"] for p in per]), "above_1_minus_d": bool(lo > 1 - d),
+                     "below_1_minus_d": bool(freq < 1 - d)})
+    return rows
+
+
+def _fmt(v: Any, nd: int = 2) -> str:
+    return "-" if v is None or (isinstance(v, float) and not np.isfinite(v)) else f"{v:.{nd}f}"
+
+
+def method_table(rows: Sequence[Mapping[str, Any]], metric: str, n_seeds: int) -> str:
+    """Markdown: the method table (means over ``n_seeds`` seeds)."""
+    head = (f"| Method ({metric}, mean of {n_seeds} seeds) | L2 1s | L2 2s | L2 3s | L2 Avg | sd (seeds) | "
+            "L2 Avg (parsed) | Col 1s | Col 2s | Col 3s | Col Avg | parse fail | tokens |")
+    lines = [head, "|" + "---|" * 13]
+    for r in rows:
+        lines.append("| " + " | ".join([r["method"], *(_fmt(r[f"l2_{k}"]) for k in ("1s", "2s", "3s", "avg")),
+                                         _fmt(r["l2_avg_sd"]), _fmt(r["l2_avg_parsed"]),
+                                         *(_fmt(r[f"collision_{k}"]) for k in ("1s", "2s", "3s", "avg")),
+                                         f"{r['n_fallback']}/{r['n_rows']}", _fmt(r["tokens"], 0)]) + " |")
+    return "\n".join(lines)
+
+
+def difference_table(diffs: Sequence[PairedDifference]) -> str:
+    """Markdown: R&B-EnCoRe minus each baseline with 95 % paired bootstrap intervals."""
+    lines = ["| R&B-EnCoRe minus | L2 avg diff [m] | 95 % CI | baseline L2 avg | Col avg diff [%] | 95 % CI | scenes |",
+             "|---|---|---|---|---|---|---|"]
+    by = {}
+    for d in diffs:
+        by.setdefault(d.baseline, {})[d.metric] = d
+    for name, m in by.items():
+        l2, col = m["l2_avg"], m["col_avg"]
+        lines.append(f"| {name} | {l2.mean:+.3f} | [{l2.low:+.3f}, {l2.high:+.3f}] | {l2.baseline_mean:.3f} | "
+                     f"{col.mean:+.2f} | [{col.low:+.2f}, {col.high:+.2f}] | {l2.n_scenes} |")
+    return "\n".join(lines)
+
+
+def frequency_table(rows: Sequence[Mapping[str, Any]]) -> str:
+    """Markdown: the per-primitive refinement table."""
+    lines = ["| Primitive | role | candidates | refined (pooled) | 95 % CI | per seed | ΔI | action term | "
+             "reasoning term | R&B answers |", "|---|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        seeds = " / ".join(_fmt(v) for v in r["refined_per_seed"])
+        lines.append(f"| {r['primitive']} | {r['role']} | {_fmt(r['candidate_freq'])} | {_fmt(r['refined_freq'], 3)} | "
+                     f"[{_fmt(r['refined_low'], 3)}, {_fmt(r['refined_high'], 3)}] | {seeds} | {_fmt(r['delta_I'], 3)} | "
+                     f"{_fmt(r['action_term'])} | {_fmt(r['reasoning_term'])} | {_fmt(r['answer_freq'])} |")
+    return "\n".join(lines)
+
+
+def miniature_checks(rows: Sequence[Mapping[str, Any]], diffs: Sequence[PairedDifference],
+                     freq: Sequence[Mapping[str, Any]], seed_summaries: Sequence[Mapping[str, Any]], d: float,
+                     spearman: float | None) -> list[Check]:
+    """The miniature's acceptance checks (see the README), each measured on the pooled numbers."""
+    by = {r["method"]: r for r in rows}
+    checks = []
+    for r in rows:
+        if r["trained"] and r["method"] != "No reasoning" and "forced" not in r["method"]:
+            rate = 1 - r["n_fallback"] / max(r["n_rows"], 1)
+            checks.append(Check(f"{r['method']}: answers parsed", f"{rate:.1%}", ">= 97 %", rate >= 0.97))
+    n_c = sum(int(s["refine_diagnostics"]["n_candidates"]) for s in seed_summaries)
+    wf = sum(s["refine_diagnostics"]["well_formed_frac"] * s["refine_diagnostics"]["n_candidates"]
+             for s in seed_summaries) / max(n_c, 1)
+    checks.append(Check("refine: well-formed posterior candidates", f"{wf:.1%}", ">= 95 %", wf >= 0.95))
+    cv = by["Constant velocity"]["l2_avg"]
+    for name in ("All primitives", RBE):
+        if name in by:
+            gain = 1 - by[name]["l2_avg"] / cv
+            checks.append(Check(f"{name} L2 avg vs constant velocity", f"{by[name]['l2_avg']:.2f} vs {cv:.2f} "
+                                f"({gain:+.0%})", "at least 25 % lower", gain >= 0.25))
+    dd = {(x.baseline, x.metric): x for x in diffs}
+    if ("All primitives", "l2_avg") in dd:
+        x = dd[("All primitives", "l2_avg")]
+        bar = 0.02 * x.baseline_mean
+        checks.append(Check("R&B - All primitives, L2 avg: upper 95 % bound", f"{x.high:+.3f} m",
+                            f"<= +{bar:.3f} m (2 % of All)", x.high <= bar))
+    if ("Random primitives", "l2_avg") in dd:
+        x = dd[("Random primitives", "l2_avg")]
+        checks.append(Check("R&B - Random primitives, L2 avg: 95 % CI", f"[{x.low:+.3f}, {x.high:+.3f}] m", "below 0",
+                            x.high < 0))
+    if RBE in by and "All primitives" in by and by["All primitives"]["tokens"]:
+        ratio = by[RBE]["tokens"] / by["All primitives"]["tokens"]
+        checks.append(Check("R&B-EnCoRe tokens / All-primitives tokens", f"{ratio:.0%}", "<= 60 %", ratio <= 0.60))
+    for r in freq:
+        if r["role"] == "informative":
+            checks.append(Check(f"refined {r['primitive']} (informative)", f"{r['refined_freq']:.3f} "
+                                f"[{r['refined_low']:.3f}, {r['refined_high']:.3f}]", f"CI above {1 - d:.2f}",
+                                r["above_1_minus_d"]))
+        elif r["role"] in ("noisy", "distractor"):
+            checks.append(Check(f"refined {r['primitive']} ({r['role']})", f"{r['refined_freq']:.3f}",
+                                f"below {1 - d:.2f}", r["below_1_minus_d"]))
+    order = sorted(freq, key=lambda r: r["refined_freq"])
+    ranks = [r["primitive"] for r in order]
+    if "Weather" in ranks:
+        pos = ranks.index("Weather") + 1
+        checks.append(Check("refined Weather: rank from the lowest", f"{pos} of {len(ranks)}", "1 or 2", pos <= 2))
+    checks.append(Check("Spearman(ΔI, refined frequency)", _fmt(spearman), ">= 0.80",
+                        spearman is not None and spearman >= 0.8))
+    return checks
+
+
+def _spearman(freq: Sequence[Mapping[str, Any]]) -> float | None:
+    from scipy.stats import spearmanr
+
+    x = [r["delta_I"] for r in freq]
+    y = [r["refined_freq"] for r in freq]
+    if any(v is None for v in x) or len(x) < 3 or np.ptp(x) == 0 or np.ptp(y) == 0:
+        return None
+    return float(spearmanr(x, y).statistic)
+
+
+def _plot(freq: Sequence[Mapping[str, Any]], seed_summaries: Sequence[Mapping[str, Any]], d: float, k: int,
+          split: str, path: Path) -> Path:
+    import matplotlib.pyplot as plt
+
+    from rbencore_nav.viz.primitives import FrequencySeries, plot_primitive_frequencies
+
+    names = [r["primitive"] for r in freq]
+    n_cand = sum(int(s["refine_diagnostics"]["n_candidates"]) for s in seed_summaries)
+    n_ans = sum(int(s["n_val"]) for s in seed_summaries)
+    series = [FrequencySeries("posterior candidates", {r["primitive"]: r["candidate_freq"] for r in freq}, n_cand),
+              FrequencySeries("refined (SIR)", {r["primitive"]: r["refined_freq"] for r in freq}, freq[0]["n"]),
+              FrequencySeries(f"{RBE} answers ({split})", {r["primitive"]: r["answer_freq"] or 0.0 for r in freq},
+                              n_ans)]
+    title = (f"Primitive frequency, pooled over {len(seed_summaries)} seeds (d = {d}, K = {k}); "
+             "95 % Wilson intervals")
+    fig, _ = plot_primitive_frequencies(names, series, title=title, reference=1 - d, reference_label="1 - d")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
+def run_miniature(out_dir: str | Path = "runs/miniature", *, config: str | Path | None = None,
+                  overrides: Sequence[str] | None = None, seeds: Sequence[int] = SEEDS) -> dict[str, Any]:
+    """Run the miniature (module docstring); returns the summary (also ``out_dir/miniature.json``).
+
+    Args:
+        out_dir: Output folder (``seed<s>/`` per training seed, the shared data, ``miniature.{json,md}``,
+            ``primitive_frequency.png``).
+        config: Recipe config (default ``configs/miniature_highway.yaml``).
+        overrides: ``section.key=value`` overrides (``data.eval_split=test`` scores the test split).
+        seeds: Training seeds.
+    """
+    from rbencore_nav.evaluation.reference_files import load_planning_gt
+    from rbencore_nav.recipe.data import prepare_data
+    from rbencore_nav.recipe.demo import run_demo
+    from rbencore_nav.sim.texts import PRIMITIVE_ROLES
+
+    if len(seeds) < 1:
+        raise ValueError("miniature: no seeds")
+    out = Path(out_dir)
+    base_over = list(overrides or [])
+    cfg = demo_config(True, config, base_over)
+    t0 = time.perf_counter()
+    summaries, walls = [], {}
+    for s in seeds:
+        log.info("miniature: seed %d of %s", s, list(seeds))
+        ts = time.perf_counter()
+        summaries.append(run_demo(out / f"seed{s}", long=True, config=config, overrides=[*base_over, f"seed={s}"],
+                                  closed_loop=False, data_root=out))
+        walls[f"seed{s}"] = round(time.perf_counter() - ts, 1)
+    data = prepare_data(cfg, out)
+    metric = cfg.eval.metrics[0]
+    gt = load_planning_gt(data.eval_gt).subset([d.id for d in data.val])
+    scenes = _scene_metrics(summaries, gt, metric)
+    diffs = [paired_difference(scenes[RBE], scenes[b], m, b) for b in BASELINES if b in scenes
+             for m in ("l2_avg", "col_avg")]
+    rows = method_table_rows(summaries, metric)
+    freq = frequency_rows(summaries, PRIMITIVE_ROLES, cfg.warmstart.d)
+    rho = _spearman(freq)
+    checks = miniature_checks(rows, diffs, freq, summaries, cfg.warmstart.d, rho)
+    plot = _plot(freq, summaries, cfg.warmstart.d, cfg.refine.k, cfg.data.eval_split, out / "primitive_frequency.png")
+    tables = {"methods": method_table(rows, metric, len(seeds)), "differences": difference_table(diffs),
+              "frequencies": frequency_table(freq), "checks": checks_table(checks)}
+    summary = {"config": cfg.to_dict(), "seeds": list(seeds), "eval_split": cfg.data.eval_split,
+               "n_train": len(data.train), "n_eval": len(data.val),
+               "n_eval_episodes": len({d.meta.get("episode") for d in data.val}),
+               "methods": rows, "differences": [x.to_dict() for x in diffs], "primitives": freq, "spearman": rho,
+               "checks": [c.to_dict() for c in checks], "n_boot": N_BOOT, "boot_seed": BOOT_SEED,
+               "timings_s": {**walls, "total": round(time.perf_counter() - t0, 1)}, "plot": str(plot),
+               "tables_markdown": tables, "env": env_block(cfg.to_dict())}
+    atomic_write_json(out / "miniature.json", summary)
+    md = (f"# R&B-EnCoRe driving miniature ({cfg.data.eval_split} split: {len(data.val)} scenes from "
+          f"{summary['n_eval_episodes']} episodes; {len(data.train)} training scenes; seeds {list(seeds)})\n\n"
+          + "\n\n".join(tables.values()) + "\n")
+    atomic_write_text(out / "miniature.md", md)
+    return summary
