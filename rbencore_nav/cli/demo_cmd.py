@@ -15,7 +15,6 @@ command is re-run with the same config (delete the output folder to start over).
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 
 HELP = "run the whole recipe on embedded data with the tiny model"
@@ -25,8 +24,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", type=Path, default=None, help="output folder (default: runs/demo; runs/miniature with --long)")
     p.add_argument("--long", action="store_true", help="the full driving miniature (configs/miniature_highway.yaml): "
                    "every training seed of --seeds, paired bootstrap intervals, checks; default --out runs/miniature")
-    p.add_argument("--seeds", type=_seeds, default=(0, 1, 2), help="training seeds of --long, comma-separated "
-                   "(default 0,1,2)")
+    p.add_argument("--seeds", type=_seeds, default=None, help="training seeds, comma-separated (default 0 for the "
+                   "demo, 0,1,2 with --long)")
     p.add_argument("--config", type=Path, help="use this recipe YAML instead of configs/tiny_highway.yaml")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.KEY=VALUE",
                    help="override a config value (repeatable)")
@@ -43,11 +42,13 @@ def _seeds(text: str) -> tuple[int, ...]:
     return seeds
 
 
-def _run_miniature(args: argparse.Namespace) -> int:
+def run(args: argparse.Namespace) -> int:
     from rbencore_nav.recipe.miniature import run_miniature
 
-    out = args.out or Path("runs/miniature")
-    s = run_miniature(out, config=args.config, overrides=args.overrides, seeds=args.seeds)
+    out = args.out or Path("runs/miniature" if args.long else "runs/demo")
+    seeds = args.seeds if args.seeds is not None else ((0, 1, 2) if args.long else (0,))
+    s = run_miniature(out, long=args.long, config=args.config, overrides=args.overrides, seeds=seeds,
+                      closed_loop=not args.no_closed_loop and not args.long)
     t = s["tables_markdown"]
     print(f"\nR&B-EnCoRe driving miniature: {s['n_train']} training scenes; {s['eval_split']} split "
           f"{s['n_eval']} scenes from {s['n_eval_episodes']} episodes; seeds {s['seeds']} (UniAD: L2 in m, collision "
@@ -59,23 +60,19 @@ def _run_miniature(args: argparse.Namespace) -> int:
     print(t["frequencies"])
     print("\nChecks:\n")
     print(t["checks"])
+    if s["closed_loop"]:
+        print("\nClosed loop (first seed; a harness check, not a result):\n")
+        print(closed_loop_table(s["closed_loop"]))
     print(f"\nWall time: {s['timings_s']['total'] / 60:.1f} min. Outputs: {out}/miniature.json, miniature.md, "
-          f"{Path(s['plot']).name}")
+          f"{Path(s['plot']).name}, seed<s>/ (each seed's stages)")
     return 0
 
 
-def run(args: argparse.Namespace) -> int:
-    from rbencore_nav.recipe.demo import run_demo
-
-    if args.long:
-        return _run_miniature(args)
-    s = run_demo(args.out or Path("runs/demo"), long=args.long, config=args.config, overrides=args.overrides,
-                 closed_loop=not args.no_closed_loop)
-    print(f"\nR&B-EnCoRe demo: {s['n_train']} train / {s['n_val']} val demonstrations (UniAD metric, L2 in m, "
-          "collision in %)\n")
-    print(s["table_markdown"])
-    print("\nRefined primitive frequencies (warmstart rate 1 - d):\n")
-    print(s["frequency_markdown"])
-    print(f"\nWall time per stage (s): {json.dumps(s['timings_s'])}")
-    print(f"\n{s['caveat']}\nOutputs: {args.out or Path('runs/demo')}/summary.json, summary.md, {Path(s['plot']).name}")
-    return 0
+def closed_loop_table(closed: dict) -> str:
+    """Markdown: crash and off-road rates [%] and progress per closed-loop planner."""
+    lines = ["| Planner | episodes | crash % | off-road % | progress m | fallback plans |", "|---|---|---|---|---|---|"]
+    for name, rep in closed.items():
+        s, c = rep["summary"], rep["counts"]
+        lines.append(f"| {name} | {c['n_episodes']} | {100 * s['crash_rate']:.1f} | {100 * s['offroad_rate']:.1f} | "
+                     f"{s['progress_m']:.1f} | {c.get('n_fallback', 0)}/{c['n_plans']} |")
+    return "\n".join(lines)

@@ -113,13 +113,13 @@ def resolve_base(cfg: RecipeConfig, root: str | Path, demos: Sequence[Demonstrat
     corpus = tokenizer_corpus(demos, types, action_format=cfg.data.action_format)
     whole = tag_tokens(types) if cfg.model.tiny_tag_tokens else []
     spec = {"hidden": cfg.model.tiny_hidden, "layers": cfg.model.tiny_layers, "heads": cfg.model.tiny_heads,
-            "vocab": cfg.model.tiny_vocab, "seed": cfg.seed, "corpus": config_hash(corpus),
+            "vocab": cfg.model.tiny_vocab, "seed": cfg.model.tiny_seed, "corpus": config_hash(corpus),
             "max_pixels": cfg.model.max_pixels, "whole_tokens": whole}
     edge = int(round(cfg.model.max_pixels ** 0.5))
 
     def build_tiny(tmp: Path) -> dict[str, Any]:
         build_tiny_checkpoint(tmp, corpus_texts=corpus, hidden=cfg.model.tiny_hidden, layers=cfg.model.tiny_layers,
-                              vocab_size=cfg.model.tiny_vocab, image_edge=edge, seed=cfg.seed,
+                              vocab_size=cfg.model.tiny_vocab, image_edge=edge, seed=cfg.model.tiny_seed,
                               heads=cfg.model.tiny_heads, whole_tokens=whole)
         return {}
 
@@ -129,13 +129,13 @@ def resolve_base(cfg: RecipeConfig, root: str | Path, demos: Sequence[Demonstrat
         return tiny
     texts = domain_texts(demos, types, p.paired_primitives, cfg.data.action_format)
     pspec = {"tiny": tiny.name, "steps": p.steps, "batch_size": p.batch_size, "lr": p.lr,
-             "block_size": p.block_size, "seed": cfg.seed, "texts": config_hash(texts)}
+             "block_size": p.block_size, "seed": cfg.model.tiny_seed, "texts": config_hash(texts)}
 
     def build_pretrained(tmp: Path) -> dict[str, Any]:
         from rbencore_nav.models.pretrain import pretrain_checkpoint
 
         rep = pretrain_checkpoint(tiny, tmp, texts, steps=p.steps, batch_size=p.batch_size, lr=p.lr,
-                                  block_size=p.block_size, seed=cfg.seed)
+                                  block_size=p.block_size, seed=cfg.model.tiny_seed)
         return rep.to_dict()
 
     return _cached(root, "pretrained", pspec, build_pretrained)

@@ -81,6 +81,8 @@ class ModelConfig:
     tiny_layers: int = _f(2, "tiny model: text layers", ge=1)
     tiny_vocab: int = _f(512, "tiny model: BPE vocabulary size", ge=1)
     tiny_heads: int = _f(4, "tiny model: attention heads (hidden / heads dims each; 2 is faster on CPU)", ge=1)
+    tiny_seed: int = _f(0, "tiny model: seed of its random initialisation and language pretraining (independent of the "
+                        "training seed: one base serves every seed, as one pretrained checkpoint would)", ge=0)
     tiny_tag_tokens: bool = _f(False, "tiny model: each primitive tag is one token (a trace's structure is then one "
                                "decision per primitive)")
     lora_r: int = _f(8, "LoRA rank", ge=1)

@@ -8,9 +8,9 @@ ST-P3 evaluation on the held-out episodes -> a short closed-loop run -> ``summar
 ``primitive_frequency.png``. The output folder belongs to the demo: a stage finished with the same config and
 inputs is skipped, one whose config or inputs changed runs again in place.
 
-The summary states what the run shows and what it cannot: it evaluates the demo's acceptance checks (parse rates,
-well-formed candidates, candidate frequencies at 1 - d, R&B-EnCoRe against its baselines, answer length, the
-Weather distractor) on the numbers of the run, and the per-primitive weight decomposition that explains them.
+This is one training seed; :mod:`rbencore_nav.recipe.miniature` pools one or more seeds into the tables with
+intervals and the checks (``rbencore-nav demo`` runs it with one seed on a small world, ``demo --long`` with three
+on the full miniature).
 """
 
 from __future__ import annotations
@@ -31,11 +31,10 @@ from rbencore_nav.recipe.config import RecipeConfig, load_config
 
 log = logging.getLogger(__name__)
 CONFIG_DIR = Path(__file__).resolve().parents[2] / "configs"
-CAVEAT = ("A tiny model (a few hundred thousand parameters, language-pretrained for a minute on the training texts, "
-          "then trained for minutes per stage on CPU) exercises the whole method, but its numbers are not driving "
-          "results: constant velocity out-drives every model here, and the refined frequencies reflect what such a "
-          "small prior can and cannot predict (see the action / reasoning terms). Real results need real Qwen3-VL "
-          "weights (configs/nuscenes_av.yaml).")
+CAVEAT = ("A tiny model (a few hundred thousand parameters, language-pretrained for minutes on the training texts, "
+          "then trained for minutes per stage on CPU) in a simulator with perfect perception exercises the whole "
+          "method; its numbers are a miniature of the paper's question, not driving results. Real results need real "
+          "Qwen3-VL weights (configs/nuscenes_av.yaml).")
 
 
 @dataclass
@@ -276,46 +275,6 @@ class Check:
         return {"name": self.name, "value": self.value, "bar": self.bar, "passed": self.passed}
 
 
-def acceptance_checks(methods: dict[str, dict[str, Any]], rows: list[dict[str, Any]], diag: dict[str, Any],
-                      d: float, n_val: int, metric: str) -> list[Check]:
-    """The demo's definition of "the method shows": parse rates, well-formed candidates, candidate frequencies at
-    1 - d, R&B-EnCoRe's L2 against All / Random primitives, its answer length, the Weather distractor."""
-    checks = [Check("held-out scenes", str(n_val), ">= 64", n_val >= 64)]
-    for label, m in methods.items():
-        if not m.get("trained"):
-            continue
-        n = m["eval"][metric]["counts"]["n_samples"]
-        rate = 1.0 - m["n_parse_failed"] / max(n, 1)
-        checks.append(Check(f"{label}: answers parsed", f"{rate:.1%}", ">= 97 %", rate >= 0.97))
-    wf = diag["well_formed_frac"]
-    checks.append(Check("refine: well-formed candidates", f"{wf:.1%}", ">= 95 %", wf >= 0.95))
-    worst = max(rows, key=lambda r: abs(r["candidate_freq"] - (1 - d)))
-    dev = abs(worst["candidate_freq"] - (1 - d))
-    checks.append(Check("refine: candidate frequency vs 1 - d", f"{worst['primitive']} {worst['candidate_freq']:.2f}",
-                        f"every primitive within 0.15 of {1 - d:.2f}", dev <= 0.15))
-
-    def l2(label: str) -> float | None:
-        return (methods[label]["eval"][metric]["summary"]["l2"] or {}).get("avg") if label in methods else None
-
-    rbe, allp, rnd = l2(RBE), l2("All primitives"), l2("Random primitives")
-    if None not in (rbe, allp, rnd):
-        checks.append(Check(f"R&B-EnCoRe L2 avg ({metric}) < All and < Random", f"{rbe:.2f} vs {allp:.2f} / {rnd:.2f}",
-                            "lower than both", rbe < allp and rbe < rnd))
-    if RBE in methods and "All primitives" in methods:
-        ratio = methods[RBE]["mean_tokens"] / max(methods["All primitives"]["mean_tokens"], 1e-9)
-        checks.append(Check("R&B-EnCoRe tokens / All-primitives tokens", f"{ratio:.0%}", "<= 35 %", ratio <= 0.35))
-    by = {r["primitive"]: r for r in rows}
-    if "Weather" in by and RBE in methods:
-        w = methods[RBE]["answer_primitives"].get("Weather", 0.0)
-        checks.append(Check("Weather in R&B-EnCoRe answers", f"{w:.0%}", "<= 10 %", w <= 0.10))
-        ref = {n: by[n]["refined_freq"] for n in ("Weather", "Mission Goal", "Driving Plan") if n in by}
-        if len(ref) == 3:
-            checks.append(Check("refined Weather < Mission Goal and < Driving Plan",
-                                " / ".join(f"{k} {v:.2f}" for k, v in ref.items()), "Weather lowest of the three",
-                                ref["Weather"] < ref["Mission Goal"] and ref["Weather"] < ref["Driving Plan"]))
-    return checks
-
-
 def checks_table(checks: list[Check]) -> str:
     """Markdown table of the acceptance checks."""
     lines = ["| Check | measured | bar | |", "|---|---|---|---|"]
@@ -373,7 +332,7 @@ def run_demo(out_dir: str | Path = "runs/demo", *, long: bool = False, config: s
     with timer("data"):
         data = prepare_data(cfg, Path(data_root) if data_root is not None else out)
     with timer("base model"):
-        base = resolve_base(cfg, out, data.train, data.types)
+        base = resolve_base(cfg, Path(data_root) if data_root is not None else out, data.train, data.types)
     records = _train_all(cfg, out, data, base, timer)
     methods = _predict_all(cfg, out, data, base, timer)
     metrics = tuple(cfg.eval.metrics)
@@ -386,15 +345,14 @@ def run_demo(out_dir: str | Path = "runs/demo", *, long: bool = False, config: s
     answers = methods.get(RBE, {}).get("answer_primitives")
     rows = primitive_table(refine, warm.get("keep_rate", {}), answers)
     diag = refine_diagnostics(refine)
-    checks = acceptance_checks(methods, rows, diag, cfg.warmstart.d, len(data.val), metrics[0])
     plot = _plot(rows, refine, warm, len(data.val), cfg, out / "primitive_frequency.png")
-    table, freq, chk = summary_table(methods, closed, metrics[0]), frequency_table(rows), checks_table(checks)
+    table, freq = summary_table(methods, closed, metrics[0]), frequency_table(rows)
     total = round(time.perf_counter() - t0, 1)
     summary = {"config": cfg.to_dict(), "n_train": len(data.train), "n_val": len(data.val),
                "timings_s": {**timer.times, "total": total}, "methods": methods, "closed_loop": closed,
-               "primitive_frequency": rows, "refine_diagnostics": diag, "checks": [c.to_dict() for c in checks],
+               "primitive_frequency": rows, "refine_diagnostics": diag, "eval_split": cfg.data.eval_split,
                "base": base_report(base), "plot": str(plot), "caveat": CAVEAT, "table_markdown": table,
-               "frequency_markdown": freq, "checks_markdown": chk, "env": env_block(cfg.to_dict())}
+               "frequency_markdown": freq, "env": env_block(cfg.to_dict())}
     atomic_write_json(out / "summary.json", summary)
-    atomic_write_text(out / "summary.md", f"# R&B-EnCoRe demo\n\n{table}\n\n{freq}\n\n{chk}\n\n{CAVEAT}\n")
+    atomic_write_text(out / "summary.md", f"# R&B-EnCoRe demo, seed {cfg.seed}\n\n{table}\n\n{freq}\n\n{CAVEAT}\n")
     return summary

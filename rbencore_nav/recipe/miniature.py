@@ -311,16 +311,20 @@ def _plot(freq: Sequence[Mapping[str, Any]], seed_summaries: Sequence[Mapping[st
     return path
 
 
-def run_miniature(out_dir: str | Path = "runs/miniature", *, config: str | Path | None = None,
-                  overrides: Sequence[str] | None = None, seeds: Sequence[int] = SEEDS) -> dict[str, Any]:
+def run_miniature(out_dir: str | Path = "runs/miniature", *, long: bool = True, config: str | Path | None = None,
+                  overrides: Sequence[str] | None = None, seeds: Sequence[int] = SEEDS,
+                  closed_loop: bool = False) -> dict[str, Any]:
     """Run the miniature (module docstring); returns the summary (also ``out_dir/miniature.json``).
 
     Args:
         out_dir: Output folder (``seed<s>/`` per training seed, the shared data, ``miniature.{json,md}``,
             ``primitive_frequency.png``).
-        config: Recipe config (default ``configs/miniature_highway.yaml``).
+        long: The full miniature's config (``configs/miniature_highway.yaml``); False: the demo's small world
+            (``configs/tiny_highway.yaml``).
+        config: Another recipe config file.
         overrides: ``section.key=value`` overrides (``data.eval_split=test`` scores the test split).
         seeds: Training seeds.
+        closed_loop: Also run the short closed loop (first seed only; its table is printed, not pooled).
     """
     from rbencore_nav.evaluation.reference_files import load_planning_gt
     from rbencore_nav.recipe.data import prepare_data
@@ -331,14 +335,14 @@ def run_miniature(out_dir: str | Path = "runs/miniature", *, config: str | Path 
         raise ValueError("miniature: no seeds")
     out = Path(out_dir)
     base_over = list(overrides or [])
-    cfg = demo_config(True, config, base_over)
+    cfg = demo_config(long, config, base_over)
     t0 = time.perf_counter()
     summaries, walls = [], {}
-    for s in seeds:
+    for i, s in enumerate(seeds):
         log.info("miniature: seed %d of %s", s, list(seeds))
         ts = time.perf_counter()
-        summaries.append(run_demo(out / f"seed{s}", long=True, config=config, overrides=[*base_over, f"seed={s}"],
-                                  closed_loop=False, data_root=out))
+        summaries.append(run_demo(out / f"seed{s}", long=long, config=config, overrides=[*base_over, f"seed={s}"],
+                                  closed_loop=closed_loop and i == 0, data_root=out))
         walls[f"seed{s}"] = round(time.perf_counter() - ts, 1)
     data = prepare_data(cfg, out)
     metric = cfg.eval.metrics[0]
@@ -353,13 +357,14 @@ def run_miniature(out_dir: str | Path = "runs/miniature", *, config: str | Path 
     plot = _plot(freq, summaries, cfg.warmstart.d, cfg.refine.k, cfg.data.eval_split, out / "primitive_frequency.png")
     tables = {"methods": method_table(rows, metric, len(seeds)), "differences": difference_table(diffs),
               "frequencies": frequency_table(freq), "checks": checks_table(checks)}
+    closed = summaries[0].get("closed_loop") or {}
     summary = {"config": cfg.to_dict(), "seeds": list(seeds), "eval_split": cfg.data.eval_split,
                "n_train": len(data.train), "n_eval": len(data.val),
                "n_eval_episodes": len({d.meta.get("episode") for d in data.val}),
                "methods": rows, "differences": [x.to_dict() for x in diffs], "primitives": freq, "spearman": rho,
                "checks": [c.to_dict() for c in checks], "n_boot": N_BOOT, "boot_seed": BOOT_SEED,
                "timings_s": {**walls, "total": round(time.perf_counter() - t0, 1)}, "plot": str(plot),
-               "tables_markdown": tables, "env": env_block(cfg.to_dict())}
+               "closed_loop": closed, "tables_markdown": tables, "env": env_block(cfg.to_dict())}
     atomic_write_json(out / "miniature.json", summary)
     md = (f"# R&B-EnCoRe driving miniature ({cfg.data.eval_split} split: {len(data.val)} scenes from "
           f"{summary['n_eval_episodes']} episodes; {len(data.train)} training scenes; seeds {list(seeds)})\n\n"

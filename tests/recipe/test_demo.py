@@ -17,17 +17,19 @@ SMOKE = ["data.highway_episodes=2", "data.highway_steps=3", "data.highway_dev_fr
 
 @pytest.mark.slow
 def test_demo_runs_every_stage_and_writes_the_summary(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    out = tmp_path / "demo"
-    argv = ["demo", "--out", str(out), *[x for o in SMOKE for x in ("--set", o)]]
+    root = tmp_path / "demo"
+    out = root / "seed0"
+    argv = ["demo", "--out", str(root), *[x for o in SMOKE for x in ("--set", o)]]
     assert main(argv) == 0
     text = capsys.readouterr().out
     for name in ("No reasoning", "All primitives", "Random primitives", "R&B-EnCoRe", "Constant velocity",
-                 "Weather", "warm start", "constant velocity out-drives every model"):
+                 "Ridge on the context", "Weather", "distractor", "Checks:", "Closed loop"):
         assert name in text
     s = json.loads((out / "summary.json").read_text())
     assert set(s["methods"]) == {"Zero-shot (base, native CoT)", "No reasoning", "All primitives",
                                  "All primitives + no-reasoning post-training, forced", "Random primitives",
-                                 "R&B-EnCoRe", "R&B-EnCoRe, action forcing", "Constant velocity"}
+                                 "R&B-EnCoRe", "R&B-EnCoRe, action forcing", "Constant velocity",
+                                 "Ridge on the context"}
     post = json.loads((out / "all_noreason" / "stage.json").read_text())
     assert post["config"]["parent"] and post["sequence_kinds"] == {"noreason": 3}  # continues `all`, no reasoning
     assert post["train"]["steps"] == 2  # the same step budget as every trained baseline
@@ -39,8 +41,8 @@ def test_demo_runs_every_stage_and_writes_the_summary(tmp_path: Path, capsys: py
         assert uniad["counts"]["n_fallback"] == m["n_parse_failed"]  # every parse failure is counted as a fallback
         assert m["eval"]["parsed"]["counts"]["n_valid"] == 2 - m["n_parse_failed"]
     cv = s["methods"]["Constant velocity"]["eval"]["uniad"]["summary"]
-    assert cv["l2_float64"]["avg"] == pytest.approx(_cv_l2(out), abs=1e-9)  # = an independent numpy L2
-    assert cv["l2"]["avg"] == pytest.approx(_cv_l2(out), rel=2e-6)  # the table: the reference's float32 state
+    assert cv["l2_float64"]["avg"] == pytest.approx(_cv_l2(root, out), abs=1e-9)  # = an independent numpy L2
+    assert cv["l2"]["avg"] == pytest.approx(_cv_l2(root, out), rel=2e-6)  # the table: the reference's float32 state
     assert set(s["closed_loop"]) == {"Expert", "Constant velocity", "R&B-EnCoRe"}
     assert {"warmstart", "refine", "bootstrap", "baseline noreason", "baseline all",
             "baseline all_noreason"} <= set(s["timings_s"])
@@ -48,9 +50,14 @@ def test_demo_runs_every_stage_and_writes_the_summary(tmp_path: Path, capsys: py
     assert [r["primitive"] for r in rows][-1] == "Weather"
     warm = json.loads((out / "warmstart" / "stage.json").read_text())
     assert [r["warmstart_rate"] for r in rows] == [warm["keep_rate"][r["primitive"]] for r in rows]
-    assert {c["name"] for c in s["checks"]} >= {"refine: well-formed candidates", "held-out scenes"}
-    assert (out / "primitive_frequency.png").stat().st_size > 1000
-    # re-running reuses every finished stage (recorded hashes, not file times) and gives the same table
+    pooled = json.loads((root / "miniature.json").read_text())
+    names = {c["name"] for c in pooled["checks"]}
+    assert {"refine: well-formed posterior candidates", "Spearman(ΔI, refined frequency)"} <= names
+    assert {d["baseline"] for d in pooled["differences"]} >= {"All primitives", "Random primitives", "Constant velocity"}
+    assert {p["primitive"]: p["role"] for p in pooled["primitives"]}["Weather"] == "distractor"
+    assert (root / "primitive_frequency.png").stat().st_size > 1000
+    # re-running reuses every finished stage (recorded hashes, not file times) and writes the same tables
+    md = (root / "miniature.md").read_bytes()
     stages = ("warmstart", "refine", "bootstrap", "noreason", "all", "all_noreason")
     before = {st: (out / st / "stage.json").read_bytes() for st in stages}
     adapters = {st: (out / st / "adapter" / "adapter_model.safetensors").read_bytes() for st in stages
@@ -58,18 +65,19 @@ def test_demo_runs_every_stage_and_writes_the_summary(tmp_path: Path, capsys: py
     assert main(argv + ["--no-closed-loop"]) == 0
     again = json.loads((out / "summary.json").read_text())
     assert {k: m["eval"] for k, m in again["methods"].items()} == {k: m["eval"] for k, m in s["methods"].items()}
+    assert (root / "miniature.md").read_bytes() == md
     assert {st: (out / st / "stage.json").read_bytes() for st in stages} == before
     assert {st: (out / st / "adapter" / "adapter_model.safetensors").read_bytes() for st in adapters} == adapters
 
 
-def _cv_l2(out: Path) -> float:
+def _cv_l2(root: Path, out: Path) -> float:
     """UniAD L2 avg of the constant-velocity rows from the bundle with plain numpy: mean over samples of the
     distance at 1 s, 2 s and 3 s (steps 2, 4, 6), averaged over the three."""
     import numpy as np
 
     rows = [json.loads(x) for x in (out / "predict" / "constant_velocity" / "predictions.jsonl").read_text().splitlines()
             if x]
-    gt = np.load(out / "data" / "highway" / "eval_bundle" / "planning_gt.npz")
+    gt = np.load(root / "data" / "highway" / "eval_bundle" / "planning_gt.npz")
     tok = [str(t) for t in gt["tokens"]]
     pred = np.array([r["trajectory"] for r in rows])
     traj = gt["traj"][[tok.index(r["token"]) for r in rows]]
