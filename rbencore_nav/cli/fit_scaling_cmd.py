@@ -13,10 +13,14 @@ Several rows with the same K (one per seed) enable a stratified bootstrap confid
 Degenerate fits (listed in the output JSON's ``fit.degenerate``, printed on stderr, exit code 1):
     zero_variance   every y is equal: refused, no curve (a, b, c, R2 null)
     few_k           fewer than 4 distinct K (3 parameters interpolate 3 points exactly)
-    not_decreasing  y does not decrease with K (the law with a, b > 0 is strictly decreasing)
-    flat_fit        the fitted curve is constant over the data (R2 ~ 0)
-    at_bound        a or b at its lower bound, or a beyond 1e6 x max K (parameters not identified)
-    no_convergence  the optimiser failed (a, b, c, R2 null)
+    not_decreasing  the per-K means do not fall with log K (the law with a, b > 0 is strictly decreasing)
+    flat_fit        the fitted curve is constant over the data (spread < 1e-6 of y's); when y never
+                    co-varies positively with K^-b the fit is the constant mean: a = 0, b null, R2 = 0
+    at_bound        parameters not identified: a = 0 (constant), or b at an end of the range the K values
+                    set (the b -> 0 logarithmic limit, a = inf, or the b -> inf step at the smallest K)
+    no_convergence  the fit produced no finite result (a, b, c, R2 null)
+The fit is a function of the data (variable projection over b on a fixed grid, no starting guess), so the
+same CSV gives the same parameters and flags on every machine.
 The JSON is always strict JSON (no NaN tokens). Bad input (missing column, non-number, < 3 distinct K) exits 2.
 """
 
@@ -106,7 +110,7 @@ def _fit(args: argparse.Namespace, ks: list[float], ys: list[float]) -> ScalingF
 
 
 def _print_fit(fit: ScalingFit) -> None:
-    if fit.ok or all(math.isfinite(v) for v in (fit.a, fit.b, fit.c)):
+    if math.isfinite(fit.c):  # a flat fit prints a = 0 and b = nan (not identified), the log limit a = inf
         print(fit.formula(digits=4))
         r2 = "n/a" if not math.isfinite(fit.r2) else f"{fit.r2:.6f}"
         print(f"a = {fit.a:.6g}  b = {fit.b:.6g}  c = {fit.c:.6g}  R2 = {r2}  "

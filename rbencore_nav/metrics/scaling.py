@@ -1,8 +1,12 @@
 """The posterior-sample scaling law ``y = (a / K)^b + c`` (paper Fig. "collision rate scaling").
 
 The paper fits ``Collision Rate = (3.65 / K)^1.65 + 0.25`` to the collision rate of models trained with K
-posterior samples. :func:`fit_k_scaling` fits the same form by bounded non-linear least squares
-(:func:`scipy.optimize.curve_fit`, ``a > 0``, ``b > 0``, ``c`` free) from a log-linear initial guess.
+posterior samples. :func:`fit_k_scaling` fits the same form by least squares (``a, b > 0``, ``c`` free) with
+variable projection (:func:`fit_law`): for a fixed ``b`` the law is linear in ``A = (a / min K)^b`` and ``c``, so
+those are closed form and only ``b`` is searched, on a fixed grid over a range the K values set
+(:func:`b_range`) and then by a bounded 1-D search. The reported parameters and every flag are therefore a
+function of the data, not of a starting guess or of where a 3-D optimiser happens to stop, and no BLAS call is
+made (the thread count and the OpenBLAS kernel do not enter).
 
 Confidence intervals: when at least one K has several y values (e.g. one per training seed), the fit is
 repeated on stratified bootstrap resamples — y values are resampled with replacement **within each K**
@@ -10,26 +14,32 @@ repeated on stratified bootstrap resamples — y values are resampled with repla
 interval of each parameter is reported. K values with a single y contribute that value unchanged to every
 resample. Without repeats no interval is computed (``ci`` is empty) because there is nothing to resample.
 
-Degenerate fits: a fit is returned whenever the optimiser converges (and y is not constant), but :attr:`ScalingFit.degenerate` lists
-every reason not to trust it (the CLI exits 1 when it is non-empty):
+Degenerate fits: a fit is returned whenever y is not constant, but :attr:`ScalingFit.degenerate` lists every
+reason not to trust it (the CLI exits 1 when it is non-empty). Each flag is decided from the data or from the
+deterministic fit, with the tolerance stated:
 
 * ``zero_variance``: every y is equal: the fit is refused (parameters and R2 NaN, ``null`` in JSON), since any
   ``b`` with ``a -> 0`` "fits" a constant;
 * ``few_k``: fewer than :data:`MIN_RELIABLE_K` (4) distinct K; three parameters interpolate three points
   exactly, so R2 = 1 says nothing;
-* ``not_decreasing``: the per-K mean of y does not decrease with K (least-squares slope against log K >= 0),
-  while the law with ``a, b > 0`` is strictly decreasing;
-* ``flat_fit``: the fitted curve is constant over the data's K range (its spread is < 1e-6 of y's), i.e. the
-  law could not follow the data at all (R2 ~ 0);
-* ``at_bound``: ``a`` or ``b`` sits at its lower bound (<= 1e-9), or ``a`` ran off beyond 1e6 x max K (the
-  ``a -> inf, b -> 0`` logarithmic limit of the law), so the parameters are not identified;
-* ``no_convergence``: the optimiser failed from every initial guess (:func:`unfitted`; parameters NaN).
+* ``not_decreasing``: the per-K mean of y does not decrease with K: the least-squares line of the per-K means
+  against log K drops by less than 1e-9 of the means' spread over the K range (a data quantity; the law with
+  ``a, b > 0`` is strictly decreasing);
+* ``flat_fit``: the fitted curve's spread over the K range, ``A (1 - (max K / min K)^-b)``, is < 1e-6 of y's
+  spread. When no exponent gives y a positive covariance with ``K^-b`` (y rises, or is highest at the
+  largest K) the least-squares law is exactly the constant ``mean(y)``: ``a = 0``, ``b`` not identified (NaN,
+  ``null`` in JSON), R2 = 0;
+* ``at_bound``: the parameters are not identified: the least-squares law is that constant (``a = 0``), or the
+  best exponent is an end of :func:`b_range` (the ``b -> 0, a -> inf`` logarithmic limit ``c - A' ln K``, or the
+  ``b -> inf`` step that only moves the smallest K). The grid is fixed by the K values, so which end (if any)
+  wins is decided by the data;
+* ``no_convergence``: the fit produced no finite result (:func:`unfitted`; parameters NaN).
 """
 
 from __future__ import annotations
 
 import logging
-import warnings
+import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -40,15 +50,19 @@ logger = logging.getLogger(__name__)
 
 PARAMS = ("a", "b", "c")
 MIN_RELIABLE_K = 4
-_EPS = 1e-12
-_AT_BOUND = 1e-9
-_A_RUNAWAY = 1e6
-_FLAT = 1e-6
+_FLAT = 1e-6  # flat_fit: curve spread below this fraction of y's spread
+_SLOPE_TOL = 1e-9  # not_decreasing: the log-K line's drop below this fraction of the per-K means' spread
+_B_LOG = 1e-3  # b_range low end: b * ln(max K / min K)
+_B_STEP = 1e-12  # b_range high end: (K_2 / min K)^-b
+_GRID_PER_DECADE = 48
 
 
 def scaling_law(k: np.ndarray | float, a: float, b: float, c: float) -> np.ndarray:
-    """``(a / k)^b + c`` elementwise; ``k`` must be positive."""
-    return np.power(a / np.asarray(k, dtype=np.float64), b) + c
+    """``(a / k)^b + c`` elementwise; ``k`` must be positive. ``a = 0`` (a flat fit, ``b`` not identified) is ``c``."""
+    k = np.asarray(k, dtype=np.float64)
+    if a == 0.0:
+        return np.full(k.shape, c, dtype=np.float64)
+    return np.power(a / k, b) + c
 
 
 @dataclass(frozen=True)
@@ -56,7 +70,8 @@ class ScalingFit:
     """A fitted ``y = (a / K)^b + c``.
 
     Attributes:
-        a, b, c: Fitted parameters (``a > 0``, ``b > 0``).
+        a, b, c: Fitted parameters (``a > 0``, ``b > 0``); a flat fit has ``a = 0`` and ``b`` NaN (not identified),
+            the logarithmic limit ``a = inf`` (module docstring).
         r2: Coefficient of determination over all points (NaN when every y is equal and the fit is not exact).
         n_points: Number of (K, y) points used.
         n_k: Number of distinct K values.
@@ -96,12 +111,15 @@ class ScalingFit:
         if self.boot_params is None:
             return None
         k = np.asarray(k, dtype=np.float64)
-        curves = np.stack([scaling_law(k, *p) for p in self.boot_params if np.isfinite(p).all()])
+        curves = np.stack([scaling_law(k, *p) for p in self.boot_params])
+        curves = curves[np.isfinite(curves).all(axis=1)]
         alpha = (1.0 - self.ci_level) / 2.0
         return np.quantile(curves, alpha, axis=0), np.quantile(curves, 1.0 - alpha, axis=0)
 
     def formula(self, digits: int = 3) -> str:
-        """The fit as text, e.g. ``y = (3.65/K)^1.65 + 0.25``."""
+        """The fit as text, e.g. ``y = (3.65/K)^1.65 + 0.25`` (``y = 2.5 (a = 0)`` for a flat fit)."""
+        if self.a == 0.0:
+            return f"y = {self.c:.{digits}g} (a = 0)"
         return f"y = ({self.a:.{digits}g}/K)^{self.b:.{digits}g} + {self.c:.{digits}g}"
 
     def to_dict(self) -> dict[str, Any]:
@@ -145,49 +163,100 @@ def _validate(k: Sequence[float] | np.ndarray, y: Sequence[float] | np.ndarray) 
     return k, y
 
 
-def _initial_guesses(k: np.ndarray, y: np.ndarray) -> list[tuple[float, float, float]]:
-    """Log-linear guesses: for a few offsets c0 below min(y), regress log(y - c0) on log K."""
-    ks = np.unique(k)
-    means = np.array([y[k == v].mean() for v in ks])
-    span = max(float(means.max() - means.min()), 1e-6)
-    out = []
-    for frac in (0.01, 0.1, 0.5):
-        c0 = float(means.min() - frac * span)
-        slope, intercept = np.polyfit(np.log(ks), np.log(means - c0), 1)
-        b0 = float(-slope) if slope < -1e-3 else 1.0
-        a0 = float(np.exp(intercept / b0))
-        out.append((max(a0, 1e-6), b0, c0))
-    return out
+@dataclass(frozen=True)
+class LawFit:
+    """The least-squares ``y = A (K / min K)^-b + c`` (``A >= 0``), i.e. ``(a / K)^b + c`` with ``a^b = A min K^b``.
+
+    Attributes:
+        a, b, c: The law's parameters; ``a = 0`` and ``b = NaN`` (not identified) when ``amp == 0``; ``a`` is
+            ``inf`` when ``A^(1/b)`` overflows (at the logarithmic limit).
+        amp: ``A``, the amplitude of the decreasing term (``A >= 0``).
+        sse: Sum of squared residuals.
+        edge: ``""`` for an interior optimum, ``"b_low"`` / ``"b_high"`` when the best exponent is the end of the
+            searched range (:func:`b_range`), ``"flat"`` when no exponent gives a decreasing term (``A = 0``).
+    """
+
+    a: float
+    b: float
+    c: float
+    amp: float
+    sse: float
+    edge: str = ""
 
 
-def _curve_fit(k: np.ndarray, y: np.ndarray, p0: tuple[float, float, float]) -> tuple[np.ndarray, float]:
-    from scipy.optimize import curve_fit
+def b_range(k: np.ndarray) -> tuple[float, float]:
+    """The exponents ``b`` the fit searches, set by the distinct K values (module docstring).
 
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        popt, _ = curve_fit(scaling_law, k, y, p0=p0, bounds=([_EPS, _EPS, -np.inf], [np.inf, np.inf, np.inf]),
-                            method="trf", ftol=1e-15, xtol=1e-15, gtol=1e-15, max_nfev=20000)
-    sse = float(np.sum((scaling_law(k, *popt) - y) ** 2))
-    return popt, sse
-
-
-def _best_fit(k: np.ndarray, y: np.ndarray, guesses: Sequence[tuple[float, float, float]]) -> np.ndarray:
-    best: tuple[np.ndarray, float] | None = None
-    errors = []
-    for p0 in guesses:
-        try:
-            popt, sse = _curve_fit(k, y, p0)
-        except (RuntimeError, ValueError) as exc:
-            errors.append(str(exc))
-            continue
-        if best is None or sse < best[1]:
-            best = (popt, sse)
-    if best is None:
-        raise RuntimeError(f"scaling fit did not converge: {errors}")
-    return best[0]
+    ``b_low = 1e-3 / ln(max K / min K)``: below it the curve differs from the logarithmic limit
+    ``c' - A' ln K`` by less than 0.1 % over the data; ``b_high = ln(1e12) / ln(K_2 / min K)`` (``K_2`` the
+    second-smallest K): beyond it every K but the smallest sees less than 1e-12 of the decreasing term (a step).
+    """
+    ks = np.unique(np.asarray(k, dtype=np.float64))
+    return _B_LOG / math.log(ks[-1] / ks[0]), math.log(1.0 / _B_STEP) / math.log(ks[1] / ks[0])
 
 
-def _bootstrap(k: np.ndarray, y: np.ndarray, popt: np.ndarray, n_boot: int, seed: int, ci: float
+def _profile(x: np.ndarray, y: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """For each exponent ``b`` (m,), the least-squares ``A >= 0``, ``c`` of ``y ~ A x^-b + c`` and the SSE.
+
+    Closed form (a linear fit in ``A`` and ``c`` for a fixed ``b``): ``A = cov(y, g) / var(g)`` when the
+    covariance is positive, else ``A = 0`` and ``c = mean(y)``. Elementwise operations and sums only (no BLAS
+    call), so the BLAS kernel and the thread count do not enter.
+    """
+    g = np.power(x[None, :], -b[:, None])
+    g_mean = g.mean(axis=1)
+    gc = g - g_mean[:, None]
+    yc = y - y.mean()
+    cov = np.sum(gc * yc[None, :], axis=1)
+    var = np.sum(gc * gc, axis=1)
+    amp = np.where(cov > 0.0, cov / np.where(var > 0.0, var, 1.0), 0.0)
+    c = y.mean() - amp * g_mean
+    sse = np.sum((y[None, :] - c[:, None] - amp[:, None] * g) ** 2, axis=1)
+    return amp, c, sse
+
+
+def fit_law(k: np.ndarray, y: np.ndarray) -> LawFit:
+    """Least-squares ``y = (a / K)^b + c`` (``a, b > 0``) by variable projection: a deterministic function of the data.
+
+    For every ``b`` the best ``A = a^b / min K^b >= 0`` and ``c`` are closed form (:func:`_profile`), so only
+    ``b`` is searched: a fixed log-spaced grid over :func:`b_range` (48 points a decade), then a bounded Brent
+    search (``scipy.optimize.minimize_scalar``) between the best grid point's neighbours. No starting guess, no
+    multi-start, no BLAS: the result (and every flag derived from it) depends on the data alone, up to rounding.
+
+    Args:
+        k: (n,) K values (> 0, at least 3 distinct; validated by the caller).
+        y: (n,) the metric.
+
+    Returns:
+        The :class:`LawFit`; ``edge`` says whether the optimum is interior.
+    """
+    from scipy.optimize import minimize_scalar
+
+    x = k / float(k.min())
+    b_lo, b_hi = b_range(k)
+    grid = np.geomspace(b_lo, b_hi, max(int(math.ceil(_GRID_PER_DECADE * math.log10(b_hi / b_lo))), 3))
+    amp, c, sse = _profile(x, y, grid)
+    if not (amp > 0.0).any():  # no exponent gives a decreasing term: the best law is the constant mean
+        return LawFit(a=0.0, b=float("nan"), c=float(c[0]), amp=0.0, sse=float(sse[0]), edge="flat")
+    i = int(np.argmin(np.where(amp > 0.0, sse, np.inf)))
+    b_best = float(grid[i])
+    edge = "b_low" if i == 0 else "b_high" if i == grid.size - 1 else ""
+    if not edge:
+        def sse_at(log_b: float) -> float:
+            return float(_profile(x, y, np.array([math.exp(log_b)]))[2][0])
+
+        res = minimize_scalar(sse_at, bounds=(math.log(grid[i - 1]), math.log(grid[i + 1])), method="bounded",
+                              options={"xatol": 1e-12, "maxiter": 500})
+        if float(res.fun) < float(sse[i]):
+            b_best = math.exp(float(res.x))
+    amp_b, c_b, sse_b = (float(v[0]) for v in _profile(x, y, np.array([b_best])))
+    if amp_b <= 0.0:  # cannot happen for the grid's best point; kept so the law's a >= 0 invariant is explicit
+        return LawFit(a=0.0, b=float("nan"), c=float(np.mean(y)), amp=0.0, sse=float(sse[0]), edge="flat")
+    log_a = math.log(float(k.min())) + math.log(amp_b) / b_best
+    a = math.exp(log_a) if log_a < 709.0 else float("inf")
+    return LawFit(a=a, b=b_best, c=c_b, amp=amp_b, sse=sse_b, edge=edge)
+
+
+def _bootstrap(k: np.ndarray, y: np.ndarray, n_boot: int, seed: int, ci: float
                ) -> tuple[dict[str, tuple[float, float]], np.ndarray]:
     from scipy.stats import bootstrap
 
@@ -196,18 +265,18 @@ def _bootstrap(k: np.ndarray, y: np.ndarray, popt: np.ndarray, n_boot: int, seed
     k_rep = np.concatenate([np.full(len(s), v) for s, v in zip(samples, ks, strict=True)])
 
     def statistic(*groups: np.ndarray) -> np.ndarray:
-        try:
-            return _best_fit(k_rep, np.concatenate(groups), [tuple(popt)])
-        except RuntimeError:
-            return np.full(3, np.nan)
+        law = fit_law(k_rep, np.concatenate(groups))
+        return np.array([law.a, law.b, law.c])
 
-    res = bootstrap(samples, statistic, n_resamples=n_boot, vectorized=False, paired=False,
-                    confidence_level=ci, method="percentile", rng=np.random.default_rng(seed))
+    with np.errstate(invalid="ignore"):  # flat resamples have b = NaN (counted and logged below)
+        res = bootstrap(samples, statistic, n_resamples=n_boot, vectorized=False, paired=False,
+                        confidence_level=ci, method="percentile", rng=np.random.default_rng(seed))
     lo, hi = np.asarray(res.confidence_interval.low), np.asarray(res.confidence_interval.high)
     draws = np.asarray(res.bootstrap_distribution).T
-    n_failed = int((~np.isfinite(draws).all(axis=1)).sum())
-    if n_failed:
-        logger.warning("scaling bootstrap: %d of %d resamples did not converge (CI is NaN)", n_failed, n_boot)
+    n_flat = int((draws[:, 0] == 0.0).sum())
+    if n_flat:
+        logger.warning("scaling bootstrap: %d of %d resamples fit a constant (b not identified: its CI is NaN)",
+                       n_flat, n_boot)
     return {p: (float(lo[i]), float(hi[i])) for i, p in enumerate(PARAMS)}, draws
 
 
@@ -227,7 +296,7 @@ def fit_k_scaling(k: Sequence[float] | np.ndarray, y: Sequence[float] | np.ndarr
 
     Raises:
         ValueError: Fewer than 3 distinct K, K <= 0, non-finite values, mismatched shapes, bad ``ci``.
-        RuntimeError: The optimiser did not converge from any initial guess.
+        RuntimeError: The fit produced no finite ``c`` (not expected for finite input; callers flag it).
     """
     if not 0.0 < ci < 1.0:
         raise ValueError(f"ci must be in (0, 1), got {ci}")
@@ -238,8 +307,10 @@ def fit_k_scaling(k: Sequence[float] | np.ndarray, y: Sequence[float] | np.ndarr
         flags = ("zero_variance", "few_k") if np.unique(k).size < MIN_RELIABLE_K else ("zero_variance",)
         return ScalingFit(a=nan, b=nan, c=nan, r2=nan, n_points=int(k.size), n_k=int(np.unique(k).size),
                           ci_method="none: refused (zero variance)", degenerate=flags)
-    popt = _best_fit(k, y, _initial_guesses(k, y))
-    resid = float(np.sum((scaling_law(k, *popt) - y) ** 2))
+    law = fit_law(k, y)
+    if not math.isfinite(law.c) or not math.isfinite(law.sse):
+        raise RuntimeError(f"scaling fit did not converge: c = {law.c}, SSE = {law.sse}")
+    resid = law.sse
     total = float(np.sum((y - y.mean()) ** 2))
     r2 = 1.0 - resid / total if total > 0 else (1.0 if resid == 0 else float("nan"))
     n_k = int(np.unique(k).size)
@@ -248,16 +319,28 @@ def fit_k_scaling(k: Sequence[float] | np.ndarray, y: Sequence[float] | np.ndarr
     draws = None
     method = "none: no repeated K" if not repeats else "none: n_boot=0"
     if repeats and n_boot > 0:
-        intervals, draws = _bootstrap(k, y, popt, n_boot, seed, ci)
+        intervals, draws = _bootstrap(k, y, n_boot, seed, ci)
         method = f"stratified bootstrap within K (scipy.stats.bootstrap, percentile, n={n_boot}, seed={seed})"
-    return ScalingFit(a=float(popt[0]), b=float(popt[1]), c=float(popt[2]), r2=r2, n_points=int(k.size), n_k=n_k,
+    return ScalingFit(a=law.a, b=law.b, c=law.c, r2=r2, n_points=int(k.size), n_k=n_k,
                       ci=intervals, ci_level=ci, ci_method=method, boot_params=draws,
-                      degenerate=degeneracies(k, y, popt))
+                      degenerate=degeneracies(k, y, law))
 
 
-def degeneracies(k: np.ndarray, y: np.ndarray, popt: Sequence[float]) -> tuple[str, ...]:
-    """The reasons (module docstring) not to trust the fit ``popt = (a, b, c)`` of the points ``(k, y)``."""
-    a, b, _ = (float(v) for v in popt)
+def decreasing_trend(k: np.ndarray, y: np.ndarray) -> bool:
+    """Whether the per-K means of y fall with log K by more than the ``not_decreasing`` tolerance (module doc).
+
+    Plain sums (no ``polyfit``/BLAS): the slope's sign is a property of the data.
+    """
+    ks = np.unique(k)
+    means = np.array([y[k == v].mean() for v in ks])
+    lx = np.log(ks)
+    lc = lx - lx.mean()
+    slope = float(np.sum(lc * (means - means.mean())) / np.sum(lc * lc))
+    return slope * float(np.ptp(lx)) < -_SLOPE_TOL * float(np.ptp(means))
+
+
+def degeneracies(k: np.ndarray, y: np.ndarray, law: LawFit) -> tuple[str, ...]:
+    """The reasons (module docstring) not to trust the least-squares law ``law`` of the points ``(k, y)``."""
     ks = np.unique(k)
     out = []
     y_span = float(np.ptp(y))
@@ -266,12 +349,12 @@ def degeneracies(k: np.ndarray, y: np.ndarray, popt: Sequence[float]) -> tuple[s
     if ks.size < MIN_RELIABLE_K:
         out.append("few_k")
     if y_span > 0.0:
-        means = np.array([y[k == v].mean() for v in ks])
-        if np.polyfit(np.log(ks), means, 1)[0] >= 0.0:
+        if not decreasing_trend(k, y):
             out.append("not_decreasing")
-        if float(np.ptp(scaling_law(ks, *popt))) < _FLAT * y_span:
+        spread = 0.0 if law.amp == 0.0 else law.amp * (1.0 - float(ks.max() / ks.min()) ** -law.b)
+        if spread < _FLAT * y_span:
             out.append("flat_fit")
-    if a <= _AT_BOUND or b <= _AT_BOUND or a > _A_RUNAWAY * float(ks.max()):
+    if law.edge:
         out.append("at_bound")
     return tuple(out)
 
@@ -282,8 +365,8 @@ FLAG_MEANING = {
     "few_k": f"fewer than {MIN_RELIABLE_K} distinct K: three parameters interpolate three points",
     "not_decreasing": "y does not decrease with K, the law (a, b > 0) always does",
     "flat_fit": "the fitted curve is constant over the data",
-    "at_bound": "a or b at its bound (or a ran off): parameters not identified",
-    "no_convergence": "the optimiser did not converge",
+    "at_bound": "the best law is a constant, or b at an end of its range: parameters not identified",
+    "no_convergence": "the fit produced no finite result",
     "invalid_values": "some points have no value",
 }
 

@@ -61,7 +61,8 @@ def plot_scaling(fit: ScalingFit, k: Sequence[float] | np.ndarray, y: Sequence[f
     st = [t_interval(y[k == v]) for v in ks]
     if ks.size < k.size:
         ax.errorbar(ks, [s[0] for s in st], yerr=error_bars(st), label="per-K mean, 95 % CI over seeds", **MEAN_STYLE)
-    fitted = all(np.isfinite(getattr(fit, p)) for p in PARAMS)
+    # a flat fit (a = 0, b not identified) draws its constant; a = inf (the logarithmic limit) draws no curve
+    fitted = bool(np.isfinite(fit.c) and np.isfinite(fit.a))
     if fitted:
         b = fit.predict_band(grid) if band is None else None
         if band is not None:

@@ -69,34 +69,46 @@ def test_output_under_a_regular_file_is_refused_before_fitting(cli, tmp_path: Pa
     assert res.out == ""  # nothing was fitted or printed
 
 
+# Each expected (a, b, c, R2) follows from the data alone:
+# * constant_y: refused, every parameter null;
+# * increasing_y / jump_at_the_end: y never rises as K^-b does (cov(y, K^-b) <= 0 for every b > 0, Chebyshev's sum
+#   inequality), so the least-squares law with a, b > 0 is the constant mean(y): a = 0, b not identified (null),
+#   c = mean(y) (2 and 1.2), R2 = 0;
+# * three_k: 3, 2, 1.5 is exactly (2/K)^1 + 1 (differences 1 and 0.5: 2^-b = 1/2), so R2 = 1.
 DEGENERATE = [
-    ("constant_y", "K,y\n" + "".join(f"{k},2.5\n" for k in K), ["zero_variance"], True),
-    ("increasing_y", "K,y\n" + "".join(f"{k},{i}\n" for i, k in enumerate(K)), ["not_decreasing", "flat_fit", "at_bound"], False),
-    ("three_k", "K,y\n1,3\n2,2\n4,1.5\n", ["few_k"], False),
-    ("jump_at_the_end", "K,y\n1,1\n2,1\n4,1\n8,1\n16,2\n", ["not_decreasing", "flat_fit", "at_bound"], False),
+    ("constant_y", "K,y\n" + "".join(f"{k},2.5\n" for k in K), ["zero_variance"], (None, None, None, None)),
+    ("increasing_y", "K,y\n" + "".join(f"{k},{i}\n" for i, k in enumerate(K)), ["not_decreasing", "flat_fit", "at_bound"],
+     (0.0, None, 2.0, 0.0)),
+    ("three_k", "K,y\n1,3\n2,2\n4,1.5\n", ["few_k"], (2.0, 1.0, 1.0, 1.0)),
+    ("jump_at_the_end", "K,y\n1,1\n2,1\n4,1\n8,1\n16,2\n", ["not_decreasing", "flat_fit", "at_bound"],
+     (0.0, None, 1.2, 0.0)),
 ]
 
 
-@pytest.mark.parametrize(("content", "flags", "r2_null"), [c[1:] for c in DEGENERATE], ids=[c[0] for c in DEGENERATE])
+@pytest.mark.parametrize(("content", "flags", "params"), [c[1:] for c in DEGENERATE], ids=[c[0] for c in DEGENERATE])
 def test_degenerate_fit_exits_1_with_strict_json(cli, tmp_path: Path, content: str, flags: list[str],
-                                                 r2_null: bool) -> None:
+                                                 params: tuple[float | None, ...]) -> None:
     (tmp_path / "d.csv").write_text(content)
     res = cli("fit-scaling", tmp_path / "d.csv", "--out", tmp_path / "fit.json", "--plot", tmp_path / "fit.png")
     assert res.rc == 1
     assert res.err == (f"rbencore-nav fit-scaling: degenerate fit of {tmp_path / 'd.csv'}: {', '.join(flags)} "
                        "(see `rbencore-nav fit-scaling --help`)\n")
     fit = _strict((tmp_path / "fit.json").read_text())["fit"]
-    assert fit["degenerate"] == flags and (fit["r2"] is None) == r2_null
+    assert fit["degenerate"] == flags
+    got = tuple(fit[p] for p in ("a", "b", "c", "r2"))
+    assert [v is None for v in got] == [v is None for v in params]
+    assert [v for v in got if v is not None] == pytest.approx([v for v in params if v is not None], abs=1e-9)
     assert (tmp_path / "fit.png").stat().st_size > 1000
 
 
 def test_no_convergence_is_a_flagged_result(cli, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     import rbencore_nav.metrics.scaling as scaling
 
-    def fail(*args: object) -> None:
-        raise RuntimeError("Optimal parameters not found: The maximum number of function evaluations is exceeded.")
+    def nan_fit(k: object, y: object) -> scaling.LawFit:
+        nan = float("nan")
+        return scaling.LawFit(nan, nan, nan, amp=nan, sse=nan)
 
-    monkeypatch.setattr(scaling, "_curve_fit", fail)
+    monkeypatch.setattr(scaling, "fit_law", nan_fit)
     (tmp_path / "d.csv").write_text(PAPER)
     res = cli("fit-scaling", tmp_path / "d.csv", "--out", tmp_path / "fit.json", "--plot", tmp_path / "fit.png")
     assert res.rc == 1 and "degenerate fit" in res.err and "no_convergence" in res.err
