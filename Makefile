@@ -33,9 +33,11 @@ export HYPOTHESIS_PROFILE
 $(STAMP): pyproject.toml $(LOCK)
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
 	# Exactly the lock (CPU torch 2.13.0+cpu, pip and setuptools included), every file checked against its hash;
-	# then the project itself on top, resolving nothing and built with the locked setuptools.
+	# then the project itself on top, resolving nothing and built with the locked setuptools (PYTHONWARNINGS
+	# drops only setuptools' informational "Editable installation." screen, which every flat-layout editable
+	# install prints).
 	$(BIN)/python -m pip install -q --require-hashes --no-deps -r $(LOCK)
-	$(BIN)/python -m pip install -q --no-deps --no-build-isolation -e .
+	PYTHONWARNINGS="ignore:Editable installation" $(BIN)/python -m pip install -q --no-deps --no-build-isolation -e .
 	rm -f $(VENV)/.installed-*; touch $(STAMP)
 
 setup: $(STAMP)
