@@ -38,6 +38,7 @@ $(STAMP): pyproject.toml $(LOCK)
 	# install prints).
 	$(BIN)/python -m pip install -q --require-hashes --no-deps -r $(LOCK)
 	PYTHONWARNINGS="ignore:Editable installation" $(BIN)/python -m pip install -q --no-deps --no-build-isolation -e .
+	$(BIN)/python scripts/check_lock.py --prune $(BIN)/python $(LOCK)
 	rm -f $(VENV)/.installed-*; touch $(STAMP)
 
 setup: $(STAMP)

@@ -1,8 +1,10 @@
 """Check that an environment holds exactly the locked packages: ``pip freeze --all`` equals the lock files.
 
-Usage: ``python scripts/check_lock.py PYTHON LOCK [LOCK ...]``: PYTHON is the environment's interpreter (its pip
-runs as ``PYTHON -m pip``); the editable project itself is left out. Exit 0 when every locked ``name==version``
-is installed and nothing else is, 1 otherwise (the differences are printed), 2 on bad usage.
+Usage: ``python scripts/check_lock.py [--prune] PYTHON LOCK [LOCK ...]``: PYTHON is the environment's interpreter
+(its pip runs as ``PYTHON -m pip``); the editable project itself is left out. Exit 0 when every locked
+``name==version`` is installed and nothing else is, 1 otherwise (the differences are printed), 2 on bad usage.
+``--prune`` first uninstalls what is installed but not locked (a package an older lock had), so that an existing
+environment follows a lock that dropped a package; `make setup` uses it on ``.venv``.
 """
 
 from __future__ import annotations
@@ -40,8 +42,16 @@ def differences(installed: dict[str, str], locked: dict[str, str]) -> list[str]:
     return out
 
 
+def _freeze(python: str) -> dict[str, str]:
+    out = subprocess.run([python, "-m", "pip", "freeze", "--all", "--exclude-editable"], check=True,
+                         capture_output=True, text=True).stdout
+    return read_pins(out.splitlines())
+
+
 def main(argv: list[str]) -> int:
     """Compare ``PYTHON -m pip freeze --all --exclude-editable`` with the union of the lock files."""
+    prune = bool(argv) and argv[0] == "--prune"
+    argv = argv[1:] if prune else argv
     if len(argv) < 2:
         print(__doc__, file=sys.stderr)
         return 2
@@ -49,9 +59,13 @@ def main(argv: list[str]) -> int:
     locked: dict[str, str] = {}
     for lock in locks:
         locked.update(read_pins(lock.read_text(encoding="utf-8").splitlines()))
-    freeze = subprocess.run([python, "-m", "pip", "freeze", "--all", "--exclude-editable"], check=True,
-                            capture_output=True, text=True).stdout.splitlines()
-    diff = differences(read_pins(freeze), locked)
+    installed = _freeze(python)
+    extra = sorted(set(installed) - set(locked))
+    if prune and extra:
+        print(f"{python}: removing packages that are not locked: {', '.join(extra)}")
+        subprocess.run([python, "-m", "pip", "uninstall", "-q", "-y", *extra], check=True)
+        installed = _freeze(python)
+    diff = differences(installed, locked)
     if diff:
         print(f"{python}: pip freeze differs from {', '.join(map(str, locks))}:", *diff, sep="\n  ")
         return 1
