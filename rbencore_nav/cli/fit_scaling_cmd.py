@@ -1,9 +1,12 @@
 """Fit the posterior-sample scaling law ``y = (a/K)^b + c`` to a CSV of (K, y) points.
 
 Examples:
-    rbencore-nav fit-scaling k_vs_collision.csv
-    rbencore-nav fit-scaling runs.csv --k-col num_samples --y-col col_avg --plot fit.png --out fit.json
-    rbencore-nav fit-scaling runs/abl_k/ablation.csv --metric uniad.collision.avg --plot fit.png
+    rbencore-nav fit-scaling rbencore_nav/data/samples/k_vs_collision.csv --y-col collision
+    rbencore-nav fit-scaling rbencore_nav/data/samples/k_vs_collision.csv --k-col K --y-col collision \\
+        --y-label "collision rate (%)" --y-range 0,100 --plot --out runs/fit
+    rbencore-nav fit-scaling runs/abl_k/ablation.csv --metric uniad.collision.avg --plot --out runs/abl_k/fit
+
+``--out DIR`` writes ``fit.json`` and, with ``--plot``, ``k_scaling.png`` and ``k_scaling.pdf``.
 
 A tidy CSV (``rbencore-nav ablate``'s ``ablation.csv``: columns ``K``, ``metric``, ``y``) needs ``--metric`` to
 pick the rows of one metric (it is refused when several metrics are present and none is chosen).
@@ -49,8 +52,28 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--n-boot", type=int, default=2000, help="bootstrap resamples (default: 2000)")
     parser.add_argument("--seed", type=int, default=0, help="bootstrap seed (default: 0)")
     parser.add_argument("--ci", type=float, default=0.95, help="confidence level (default: 0.95)")
-    parser.add_argument("--plot", type=Path, default=None, help="write a PNG of points + fit (+ CI band)")
-    parser.add_argument("--out", type=Path, default=None, help="write the fit as JSON")
+    parser.add_argument("--plot", action="store_true",
+                        help="also draw points + fit (+ CI band) into --out as k_scaling.png and .pdf")
+    parser.add_argument("--y-label", default=None, metavar="TEXT",
+                        help="the plot's y label: name the quantity and its unit, e.g. 'collision rate (%%)' "
+                             "(default: the metric's label for --metric, else the --y-col name)")
+    parser.add_argument("--y-range", type=_range, default=None, metavar="LO,HI",
+                        help="the range the metric lies in, e.g. 0,100 for a percentage: the plotted band stays "
+                             "inside it (the legend says when it is cut); default: the --metric's unit, else none")
+    parser.add_argument("--out", type=Path, default=None, metavar="DIR",
+                        help="output folder: fit.json (and the plot with --plot)")
+
+
+def _range(text: str) -> tuple[float, float]:
+    """``LO,HI`` (``inf`` allowed) with LO < HI."""
+    parts = text.split(",")
+    try:
+        lo, hi = (float(p) for p in parts)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected LO,HI (two numbers), got {text!r}") from None
+    if not lo < hi:
+        raise argparse.ArgumentTypeError(f"expected LO < HI, got {text!r}")
+    return lo, hi
 
 
 def read_k_y(path: Path, k_col: str, y_col: str, metric: str | None = None) -> tuple[list[float], list[float]]:
@@ -121,18 +144,22 @@ def run(args: argparse.Namespace) -> int:
     from rbencore_nav.core.provenance import atomic_write_json, env_block
     from rbencore_nav.core.staging import check_output_dir
 
-    for flag, path in (("--out", args.out), ("--plot", args.plot)):
-        if path is not None:
-            check_output_dir(path.parent, flag)
+    if args.plot and args.out is None:
+        raise ValueError("--plot writes into --out DIR: give --out")
+    if args.out is not None:
+        if args.out.suffix.lower() in (".json", ".png", ".pdf", ".svg"):
+            raise ValueError(f"--out {args.out}: is a folder (fit.json and the plot go into it); "
+                             f"e.g. --out {args.out.with_suffix('')}")
+        check_output_dir(args.out, "--out")
     ks, ys = read_k_y(args.csv, args.k_col, args.y_col, args.metric)
     fit = _fit(args, ks, ys)
     _print_fit(fit)
     config = {"csv": str(args.csv), "k_col": args.k_col, "y_col": args.y_col, "metric": args.metric,
               "n_boot": args.n_boot, "seed": args.seed, "ci": args.ci}
     if args.out:
-        atomic_write_json(args.out, {"fit": fit.to_dict(), "config": config, "env": env_block(config)},
+        atomic_write_json(args.out / "fit.json", {"fit": fit.to_dict(), "config": config, "env": env_block(config)},
                           allow_nan=False)
-        print(f"wrote {args.out}")
+        print(f"wrote {args.out / 'fit.json'}")
     if args.plot and "no_convergence" not in fit.degenerate:  # a refused fit draws its points, no curve
         _plot(fit, ks, ys, args)
     if fit.degenerate:
@@ -144,8 +171,22 @@ def run(args: argparse.Namespace) -> int:
 
 def _plot(fit: ScalingFit, ks: list[float], ys: list[float], args: argparse.Namespace) -> None:
     from rbencore_nav.viz.scaling import plot_scaling
-    from rbencore_nav.viz.study import metric_label, save_figure
+    from rbencore_nav.viz.study import metric_label, metric_range
+    from rbencore_nav.viz.style import save_figure
 
-    fig, _ = plot_scaling(fit, ks, ys, y_label=metric_label(args.metric) if args.metric else args.y_col)
-    save_figure(fig, args.plot)
-    print(f"wrote {args.plot}")
+    unit = _tidy_unit(args) if args.metric else ""
+    label = args.y_label or (metric_label(args.metric, unit) if args.metric else args.y_col)
+    y_range = args.y_range or (metric_range(unit) if unit else None)
+    fig, _ = plot_scaling(fit, ks, ys, y_label=label, y_range=y_range)
+    for path in save_figure(fig, args.out / "k_scaling.png"):
+        print(f"wrote {path}")
+
+
+def _tidy_unit(args: argparse.Namespace) -> str:
+    """The ``unit`` column of the tidy CSV's ``--metric`` rows (``ablation.csv`` has one), else ``""``."""
+    from rbencore_nav.core.strict_json import read_text
+
+    rows = [r for r in csv.DictReader(io.StringIO(read_text(args.csv, "CSV"), newline=""))
+            if r.get("metric") == args.metric]
+    units = {r.get("unit") or "" for r in rows}
+    return units.pop() if len(units) == 1 else ""

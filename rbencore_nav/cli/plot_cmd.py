@@ -1,21 +1,26 @@
 """Draw predictions over the ground truth: BEV plots for planning, image overlays for NaviTrace.
 
 Examples:
-    rbencore-nav plot bev --gt runs/nusc_val/eval_bundle --pred model=preds.json --first 4 --out plots/
-    rbencore-nav plot bev --gt data/metrics --allow-pickle --pred a=a.pkl --pred b=b.json --tokens t1 t2 --grid \\
-        --out plots/
-    rbencore-nav plot navitrace --gt navitrace/ --pred model=model.jsonl --samples s001 s002 --penalty-mask \\
-        --out plots/
+    rbencore-nav plot bev --gt rbencore_nav/data/samples/nuscenes/eval_bundle \\
+        --pred noisy=rbencore_nav/data/samples/nuscenes/preds/noisy_gt.json --first 4 --out plots/bev
+    rbencore-nav plot bev --gt rbencore_nav/data/samples/nuscenes/eval_bundle --grid --out plots/bev_grid \\
+        --pred noisy=rbencore_nav/data/samples/nuscenes/preds/noisy_gt.json \\
+        --pred straight=rbencore_nav/data/samples/nuscenes/preds/straight_forward.json
+    rbencore-nav plot navitrace --gt rbencore_nav/data/samples/navitrace --penalty-mask --out plots/nav \\
+        --pred noisy=rbencore_nav/data/samples/navitrace/preds/noisy_gt.jsonl
     rbencore-nav plot study runs/abl_k                     # the figures of an ablation study (ablation.json)
-    rbencore-nav plot refined --run highway=runs/demo --run nuscenes=runs/nusc --out refined.png
+    rbencore-nav plot refined --run highway=runs/demo --run nuscenes=runs/nusc --out plots/refined
 
-``bev`` writes one ``<token>.png`` per token (or one ``bev_grid.png`` with --grid); colliding steps come from
+Every figure is written as ``.png`` and ``.pdf``; ``--out`` is always a folder. ``bev`` writes one
+``<token>.png`` per token (or one ``bev_grid.png`` with --grid); colliding steps come from
 ``evaluate_planning(per_sample=True)`` under --metric (default uniad). ``navitrace`` writes one
 ``<sample_id>_<embodiment>.png`` per row, with each prediction's score (--metric, default navitrace) in the
 title; --penalty-mask shades the penalty mask of GT #1. A method keeps its colour in every image of a command.
+Lists (--tokens, --samples) take comma-separated values, as every list option of rbencore-nav does.
 ``study`` redraws every figure of ``rbencore-nav ablate`` from its ``ablation.json`` (into the study folder or
---out). ``refined`` draws the refined primitive distributions of one or several runs side by side (a run is a
-folder with ``refine/`` or a refine folder itself; its sibling ``warmstart/`` gives the realised keep rates).
+--out). ``refined`` draws the refined primitive distributions of one or several runs side by side into
+``refined_distribution.png`` (a run is a folder with ``refine/`` or a refine folder itself; its sibling
+``warmstart/`` gives the realised keep rates).
 """
 
 from __future__ import annotations
@@ -38,7 +43,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     bev.add_argument("--allow-pickle", action="store_true", help="allow pickle inputs (they can run code)")
     bev.add_argument("--grid", action="store_true", help="one grid figure instead of one PNG per token")
     sel = bev.add_mutually_exclusive_group()
-    sel.add_argument("--tokens", nargs="+", default=None, help="tokens to plot")
+    sel.add_argument("--tokens", default=None, metavar="IDS_OR_FILE",
+                     help="tokens to plot: comma-separated, or a file with one token per line")
     sel.add_argument("--first", type=int, default=None, help="plot the first N GT tokens (default: 4)")
     nav = sub.add_parser("navitrace", help="NaviTrace image overlays with scores")
     nav.add_argument("--gt", type=Path, required=True, help="NaviTrace parquet folder or file")
@@ -46,7 +52,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     nav.add_argument("--split", default="validation", help="split (default: validation)")
     nav.add_argument("--penalty-mask", action="store_true", help="shade the penalty mask of GT #1")
     nsel = nav.add_mutually_exclusive_group()
-    nsel.add_argument("--samples", nargs="+", default=None, help="sample ids to plot")
+    nsel.add_argument("--sample-ids", default=None, metavar="IDS_OR_FILE",
+                      help="sample ids to plot, as `eval --sample-ids`: comma-separated, a file with one id per line, "
+                           "or a split.json (its test side; SPLIT.json:train for the other)")
     nsel.add_argument("--first", type=int, default=None, help="plot the first N samples (default: 4)")
     for p in (bev, nav):
         p.add_argument("--pred", action="append", default=[], metavar="NAME=FILE", help="predictions (repeatable)")
@@ -57,20 +65,29 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     rf = sub.add_parser("refined", help="refined primitive distributions of runs, side by side")
     rf.add_argument("--run", action="append", default=[], required=True, metavar="LABEL=DIR",
                     help="a run folder (with refine/) or a refine folder (repeatable)")
-    rf.add_argument("--out", type=Path, required=True, help="output PNG")
+    rf.add_argument("--out", type=Path, required=True, help="output folder (refined_distribution.png / .pdf)")
 
 
 def _safe(name: str) -> str:
     return re.sub(r"[^A-Za-z0-9_.-]+", "_", name)
 
 
-def _save(fig: Any, path: Path) -> Path:
-    import matplotlib.pyplot as plt
+def _save(fig: Any, path: Path) -> list[Path]:
+    from rbencore_nav.viz.style import save_figure
 
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=fig.dpi)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)
+
+
+def _check_out(out: Path | None) -> None:
+    """``--out`` is a folder: refuse an existing file (or a path with an image suffix) before any work."""
+    from rbencore_nav.core.staging import check_output_dir
+
+    if out is None:
+        return
+    if out.suffix.lower() in (".png", ".pdf", ".svg", ".jpg"):
+        raise ValueError(f"--out {out}: is a folder (every figure is written as .png and .pdf into it); "
+                         f"e.g. --out {out.with_suffix('')}")
+    check_output_dir(out, "--out")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -78,6 +95,7 @@ def run(args: argparse.Namespace) -> int:
     from rbencore_nav.cli.eval_cmd import named_paths
 
     try:
+        _check_out(args.out)
         if args.plot_kind in ("study", "refined"):
             written = _run_study(args) if args.plot_kind == "study" else _run_refined(args)
         else:
@@ -94,9 +112,12 @@ def run(args: argparse.Namespace) -> int:
 # --------------------------------------------------------------------------------------------- bev
 
 
-def _select_tokens(gt_tokens: tuple[str, ...], tokens: list[str] | None, first: int | None) -> list[int]:
+def _select_tokens(gt_tokens: tuple[str, ...], tokens: str | None, first: int | None) -> list[int]:
+    from rbencore_nav.datasets.navitrace.split import parse_id_list
+
     if tokens is None:
         return list(range(min(first if first is not None else 4, len(gt_tokens))))
+    tokens = parse_id_list(tokens)
     index = {t: i for i, t in enumerate(gt_tokens)}
     unknown = [t for t in tokens if t not in index]
     if unknown:
@@ -118,8 +139,8 @@ def bev_inputs(args: argparse.Namespace, preds: list[tuple[str, Path]]) -> list[
     gt = load_planning_gt(args.gt, allow_pickle=args.allow_pickle)
     occ, _ = planning_occupancy(spec, gt)
     idx = _select_tokens(gt.tokens, args.tokens, args.first)
-    items = [{"token": gt.tokens[i], "gt": gt.traj[i], "mask": gt.mask[i], "occ": occ[i], "preds": {},
-              "collisions": {}} for i in idx]
+    items = [{"token": gt.tokens[i], "title": f"sample {i + 1} of {len(gt.tokens)}, token {gt.tokens[i][:12]}",
+              "gt": gt.traj[i], "mask": gt.mask[i], "occ": occ[i], "preds": {}, "collisions": {}} for i in idx]
     for name, path in preds:
         loaded = load_planning_predictions(path, allow_pickle=args.allow_pickle)
         have = [j for j, i in enumerate(idx) if gt.tokens[i] in loaded.trajectories]
@@ -148,13 +169,14 @@ def _run_bev(args: argparse.Namespace, preds: list[tuple[str, Path]]) -> list[Pa
                                {it["token"]: it["gt"] for it in items},
                                {n: {it["token"]: it["preds"][n] for it in items if n in it["preds"]} for n in names},
                                collisions={n: {it["token"]: it["collisions"][n] for it in items if n in it["preds"]}
-                                           for n in names}, convention=preset, colors=colors)
-        return [_save(fig, args.out / "bev_grid.png")]
+                                           for n in names}, convention=preset, colors=colors,
+                               titles={it["token"]: it["title"] for it in items})
+        return _save(fig, args.out / "bev_grid.png")
     out = []
     for it in items:
-        fig, _ = plot_bev(it["occ"], it["gt"], it["preds"], collisions=it["collisions"], title=it["token"],
+        fig, _ = plot_bev(it["occ"], it["gt"], it["preds"], collisions=it["collisions"], title=it["title"],
                           convention=preset, colors=colors)
-        out.append(_save(fig, args.out / f"{_safe(it['token'])}.png"))
+        out += _save(fig, args.out / f"{_safe(it['token'])}.png")
     return out
 
 
@@ -188,7 +210,9 @@ def _run_navitrace(args: argparse.Namespace, preds: list[tuple[str, Path]]) -> l
     spec = resolve_metric(args.metric, "navitrace")
     colors = method_colors([n for n, _ in preds])
     loaded = {n: load_navitrace_predictions(p) for n, p in preds}
-    wanted = set(args.samples) if args.samples else None
+    from rbencore_nav.datasets.navitrace.split import parse_id_list
+
+    wanted = set(parse_id_list(args.sample_ids)) if args.sample_ids else None
     limit = None if wanted else (args.first if args.first is not None else 4)
     out: list[Path] = []
     seen: set[str] = set()
@@ -210,8 +234,8 @@ def _run_navitrace(args: argparse.Namespace, preds: list[tuple[str, Path]]) -> l
             mask = penalty_mask(sample.segmentation_mask, gts[0], emb) if args.penalty_mask else None
             fig, _ = plot_trace_overlay(image, gts, px, penalty_mask=mask, score=scores or None,
                                         title=f"{sample.sample_id} / {emb}", instruction=sample.task or None,
-                                        colors=colors)
-            out.append(_save(fig, args.out / f"{_safe(sample.sample_id)}_{_safe(emb)}.png"))
+                                        colors=colors, score_name=f"{spec.name} score (0-100, higher is better)")
+            out += _save(fig, args.out / f"{_safe(sample.sample_id)}_{_safe(emb)}.png")
     if wanted is not None and wanted - seen:
         raise ValueError(f"samples not found in {args.gt}: {sorted(wanted - seen)[:5]}")
     return out
@@ -274,8 +298,8 @@ def _study_warm(cell: Path) -> dict[str, Any]:
 
 def _run_refined(args: argparse.Namespace) -> list[Path]:
     from rbencore_nav.cli.eval_cmd import named_paths
-    from rbencore_nav.viz.study import plot_refined_distributions, save_figure
+    from rbencore_nav.viz.study import plot_refined_distributions
 
     runs = [refined_run(label, folder) for label, folder in named_paths(args.run)]
     fig, _ = plot_refined_distributions(runs)
-    return [save_figure(fig, args.out)]
+    return _save(fig, args.out / "refined_distribution.png")

@@ -7,9 +7,11 @@ Obstacles are drawn **per time step**: the cells occupied at step t are shaded i
 ``style.BEV_TIME_CMAP`` (light = 0.5 s, dark = 3 s; a colour bar names the steps), so a box that the ego only
 passes after it moved away does not look like a collision; :func:`plot_bev_steps` draws one panel per step
 instead. Cells that are 255 (past the scene end) and never occupied are tinted separately. The ego footprint
-(never rotated, centre 0.5 m ahead of the waypoint) is drawn at every step; counted collisions (footprint hit at
-that step, GT footprint clear) get a red X with a legend entry per method. The title carries each method's mean
-L2 over the steps and its number of colliding steps. Methods keep their colour across images
+(never rotated, centre 0.5 m ahead of the waypoint) is outlined at every step (no fill, so obstacles and lines
+stay visible); counted collisions (footprint hit at that step, GT footprint clear) get a yellow X with a legend
+entry per method. The GT line is drawn on top of every method (black, dashed, white halo). The title carries the
+sample's name and each method's mean L2 over the steps and its number of colliding steps; the legend sits below
+the map. A grid has one colour bar and one legend for all panels. Methods keep their colour across images
 (``style.method_colors``; pass ``colors`` to share one mapping between calls).
 
 Example:
@@ -28,17 +30,7 @@ import numpy as np
 from rbencore_nav.metrics.planning.conventions import PlanningPreset, get_planning_preset
 from rbencore_nav.viz import style
 
-__all__ = ["plot_bev", "plot_bev_grid", "plot_bev_steps", "summary_title", "time_colors"]
-
-
-def _new_figure(size_in: tuple[float, float]) -> Any:
-    """A pyplot-free figure on an Agg canvas (thread-safe, no GUI backend)."""
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
-    fig = Figure(figsize=size_in, dpi=style.DPI)
-    FigureCanvasAgg(fig)
-    return fig
+__all__ = ["legend_handles", "plot_bev", "plot_bev_grid", "plot_bev_steps", "summary_title", "time_colors"]
 
 
 def _check(occupancy: Any, gt: Any, preds: Mapping[str, Any], preset: PlanningPreset
@@ -91,29 +83,38 @@ def _draw_grid(ax: Any, occ: np.ndarray, preset: PlanningPreset, steps: Sequence
         ax.imshow(layer, cmap=ListedColormap([colors[t]]), alpha=style.BEV_OBSTACLE_ALPHA, zorder=1 + t * 1e-3, **kw)
 
 
-def _time_colorbar(ax: Any, preset: PlanningPreset) -> None:
+def _time_colorbar(axes: Any, preset: PlanningPreset) -> Any:
+    """One colour bar naming the obstacle time steps, beside ``axes`` (an axes or a list of axes)."""
     from matplotlib.cm import ScalarMappable
     from matplotlib.colors import BoundaryNorm, ListedColormap
 
     n = preset.horizon
     norm = BoundaryNorm(np.arange(n + 1) + 0.5, n)
     sm = ScalarMappable(norm=norm, cmap=ListedColormap(time_colors(n)))
-    cb = ax.figure.colorbar(sm, ax=ax, fraction=0.046, pad=0.02, ticks=np.arange(1, n + 1))
+    first = axes[0] if isinstance(axes, (list, tuple)) else axes
+    shrink = 0.8 if first is axes else 0.5
+    cb = first.figure.colorbar(sm, ax=axes, fraction=0.046, pad=0.02, shrink=shrink, ticks=np.arange(1, n + 1))
     cb.ax.set_yticklabels([f"{(t + 1) * preset.dt:g} s" for t in range(n)])
-    cb.ax.set_title("obstacles\nat t", fontsize=7)
+    cb.set_label("obstacles at time t (s)")
+    cb.ax.grid(False)
+    return cb
 
 
 def _draw_traj(ax: Any, traj: np.ndarray, color: str, label: str, preset: PlanningPreset, dashed: bool,
                steps: Sequence[int] | None = None) -> None:
+    from matplotlib import patheffects
     from matplotlib.patches import Rectangle
 
     path = np.vstack([[0.0, 0.0], traj])
-    ax.plot(path[:, 0], path[:, 1], "--" if dashed else "-", color=color, lw=2.0, marker="o", ms=3.5,
-            label=label, zorder=4)
+    z = 7 if dashed else 5  # the GT (dashed) on top of every method
+    halo = [patheffects.Stroke(linewidth=3.6, foreground="white"), patheffects.Normal()]
+    ax.plot(path[:, 0], path[:, 1], "--" if dashed else "-", color=color, lw=1.8, marker="o", ms=3.5,
+            label=label, zorder=z, path_effects=halo)
     w, h = preset.ego_width, preset.ego_length
     for x, y in traj if steps is None else traj[list(steps)]:
-        ax.add_patch(Rectangle((x - w / 2, y + preset.ego_forward_offset - h / 2), w, h, facecolor=color,
-                               edgecolor=color, alpha=style.BEV_FOOTPRINT_ALPHA, lw=1.0, zorder=3))
+        ax.add_patch(Rectangle((x - w / 2, y + preset.ego_forward_offset - h / 2), w, h, facecolor="none",
+                               edgecolor=color, lw=style.BEV_FOOTPRINT_LW, ls=":" if dashed else "-",
+                               alpha=style.BEV_FOOTPRINT_ALPHA, zorder=z - 1))
 
 
 def _view(ax: Any, trajs: Sequence[np.ndarray], preset: PlanningPreset) -> None:
@@ -123,6 +124,7 @@ def _view(ax: Any, trajs: Sequence[np.ndarray], preset: PlanningPreset) -> None:
     ax.set_xlim(centre[0] - half, centre[0] + half)
     ax.set_ylim(centre[1] - half, centre[1] + half)
     ax.set_aspect("equal")
+    ax.grid(False)
     ax.set_xlabel("x (m, right)")
     ax.set_ylabel("y (m, forward)")
 
@@ -145,10 +147,11 @@ def _marks(occ: np.ndarray, gt: np.ndarray, preds: dict[str, np.ndarray], preset
     return {k: np.asarray(v, dtype=bool).reshape(preset.horizon) for k, v in collisions.items()}
 
 
+@style.styled
 def plot_bev(occupancy_6: Any, gt: Any, preds: Mapping[str, Any], *,
              collisions: Mapping[str, Any] | None = None, ax: Any = None, title: str | None = None,
              convention: str | PlanningPreset = "uniad", colors: Mapping[str, str] | None = None,
-             colorbar: bool = True) -> tuple[Any, Any]:
+             colorbar: bool = True, legend: bool = True) -> tuple[Any, Any]:
     """Draw one token's BEV: time-graded obstacles, GT and predicted trajectories, footprints, collision markers.
 
     Args:
@@ -158,10 +161,11 @@ def plot_bev(occupancy_6: Any, gt: Any, preds: Mapping[str, Any], *,
         collisions: ``{label: (6,) bool}`` steps to mark; default: computed with the metric's GT-masked
             footprint test.
         ax: Existing matplotlib axes; a new Agg figure of ``style.BEV_FIG_SIZE_IN`` at ``style.DPI`` otherwise.
-        title: First title line (e.g. the token); the L2 / collision lines follow.
+        title: First title line (the sample's name); the L2 / collision lines follow.
         convention: Preset supplying grid and ego box.
         colors: ``{label: colour}`` shared between figures; default ``style.method_colors(list(preds))``.
         colorbar: Add the time-step colour bar.
+        legend: Add the legend below the map (a grid draws one figure legend instead).
 
     Returns:
         ``(fig, ax)``.
@@ -170,12 +174,13 @@ def plot_bev(occupancy_6: Any, gt: Any, preds: Mapping[str, Any], *,
     occ, gt_arr, pred_arr = _check(occupancy_6, gt, preds, preset)
     marks = _marks(occ, gt_arr, pred_arr, preset, collisions)
     if ax is None:
-        ax = _new_figure(style.BEV_FIG_SIZE_IN).add_subplot(1, 1, 1)
+        ax = style.new_figure(style.BEV_FIG_SIZE_IN).add_subplot(1, 1, 1)
     _draw_grid(ax, occ, preset)
     _draw_methods(ax, gt_arr, pred_arr, marks, preset, colors)
     _view(ax, [gt_arr, *pred_arr.values()], preset)
-    ax.set_title(summary_title(title, gt_arr, pred_arr, marks), fontsize=8)
-    _legend(ax, occ, preset)
+    ax.set_title(summary_title(title, gt_arr, pred_arr, marks))
+    if legend:
+        style.legend_outside(ax, legend_handles(ax, occ, preset), where="below", ncol=2)
     if colorbar:
         _time_colorbar(ax, preset)
     return ax.figure, ax
@@ -193,11 +198,12 @@ def _draw_methods(ax: Any, gt: np.ndarray, preds: dict[str, np.ndarray], marks: 
         if steps is not None:
             hit &= np.isin(np.arange(preset.horizon), steps)
         if hit.any():
-            ax.scatter(traj[hit, 0], traj[hit, 1], color=style.COLLISION_COLOR, label=f"collision: {name}",
+            ax.scatter(traj[hit, 0], traj[hit, 1], facecolors=style.COLLISION_COLOR, label=f"collision: {name}",
                        **style.BEV_COLLISION_MARKER)
 
 
-def _legend(ax: Any, occ: np.ndarray, preset: PlanningPreset) -> None:
+def legend_handles(ax: Any, occ: np.ndarray, preset: PlanningPreset) -> list[Any]:
+    """The axes' labelled lines and markers plus patches for the obstacles and (when present) past-scene-end."""
     from matplotlib.patches import Patch
 
     handles, _ = ax.get_legend_handles_labels()
@@ -205,9 +211,10 @@ def _legend(ax: Any, occ: np.ndarray, preset: PlanningPreset) -> None:
     handles.append(Patch(facecolor=c[-1], alpha=style.BEV_OBSTACLE_ALPHA, label="obstacles (by time step)"))
     if (occ == preset.ignore_value).any():
         handles.append(Patch(facecolor=style.BEV_IGNORE_COLOR, label="past scene end"))
-    ax.legend(handles=handles, loc="upper right", fontsize="x-small", framealpha=0.8)
+    return handles
 
 
+@style.styled
 def plot_bev_steps(occupancy_6: Any, gt: Any, preds: Mapping[str, Any], *,
                    collisions: Mapping[str, Any] | None = None, title: str | None = None,
                    convention: str | PlanningPreset = "uniad", colors: Mapping[str, str] | None = None
@@ -225,7 +232,7 @@ def plot_bev_steps(occupancy_6: Any, gt: Any, preds: Mapping[str, Any], *,
     n = preset.horizon
     w, h = style.BEV_FIG_SIZE_IN
     ncols = min(3, n)
-    fig = _new_figure((w * ncols, h * math.ceil(n / ncols) + 0.6))
+    fig = style.new_figure((w * ncols * 0.8, h * 0.8 * math.ceil(n / ncols) + 1.2))
     axes = np.array(fig.subplots(math.ceil(n / ncols), ncols, squeeze=False), dtype=object).reshape(-1)
     for t, ax in enumerate(axes):
         if t >= n:
@@ -234,33 +241,45 @@ def plot_bev_steps(occupancy_6: Any, gt: Any, preds: Mapping[str, Any], *,
         _draw_grid(ax, occ, preset, steps=[t])
         _draw_methods(ax, gt_arr, pred_arr, marks, preset, colors, steps=[t])
         _view(ax, [gt_arr, *pred_arr.values()], preset)
-        ax.set_title(f"t = {(t + 1) * preset.dt:g} s", fontsize=9)
-        _legend(ax, occ, preset)
-    fig.suptitle(summary_title(title, gt_arr, pred_arr, marks), fontsize=9)
-    fig.tight_layout()
+        ax.set_title(f"t = {(t + 1) * preset.dt:g} s")
+    fig.suptitle(summary_title(title, gt_arr, pred_arr, marks))
+    _figure_legend(fig, axes[:n], occ, preset)
     return fig, axes[:n]
 
 
+def _figure_legend(fig: Any, axes: Sequence[Any], occ: np.ndarray, preset: PlanningPreset) -> None:
+    """One legend below all panels: every distinct label of the panels, obstacles last."""
+    seen: dict[str, Any] = {}
+    for ax in axes:
+        for h in legend_handles(ax, occ, preset):
+            seen.setdefault(h.get_label(), h)
+    fig.legend(handles=list(seen.values()), loc="outside lower center", ncol=min(4, len(seen)))
+
+
+@style.styled
 def plot_bev_grid(tokens: Sequence[str], occupancy: Mapping[str, Any], gt: Mapping[str, Any],
-                  preds: Mapping[str, Mapping[str, Any]], *, ncols: int = 3,
+                  preds: Mapping[str, Mapping[str, Any]], *, ncols: int | None = None,
                   collisions: Mapping[str, Mapping[str, Any]] | None = None,
-                  convention: str | PlanningPreset = "uniad", colors: Mapping[str, str] | None = None
-                  ) -> tuple[Any, np.ndarray]:
-    """A grid of :func:`plot_bev` panels, one per token.
+                  convention: str | PlanningPreset = "uniad", colors: Mapping[str, str] | None = None,
+                  titles: Mapping[str, str] | None = None) -> tuple[Any, np.ndarray]:
+    """A grid of :func:`plot_bev` panels, one per token, with one colour bar and one legend below.
 
     Args:
         tokens: Sample tokens to draw, in order.
         occupancy: ``{token: (6, 200, 200)}``.
         gt: ``{token: (6, 2)}``.
         preds: ``{label: {token: (6, 2)}}``; a label lacking a token is left out of that panel.
-        ncols: Panels per row.
+        ncols: Panels per row (default: 2 for 4 tokens, else up to 3).
         collisions: Optional ``{label: {token: (6,) bool}}``.
         convention: Preset supplying grid and ego box.
         colors: ``{label: colour}``; default ``style.method_colors(list(preds))`` (same in every panel).
+        titles: ``{token: first title line}`` (default: the token).
 
     Returns:
         ``(fig, axes)`` with ``axes`` a ``(rows, ncols)`` object array (unused panels are hidden).
     """
+    if ncols is None:
+        ncols = 2 if len(tokens) == 4 else min(3, len(tokens))
     if not tokens or ncols < 1:
         raise ValueError("plot_bev_grid: need at least one token and ncols >= 1")
     for tok in tokens:
@@ -270,7 +289,7 @@ def plot_bev_grid(tokens: Sequence[str], occupancy: Mapping[str, Any], gt: Mappi
     colors = dict(colors) if colors is not None else style.method_colors(list(preds))
     nrows = math.ceil(len(tokens) / ncols)
     w, h = style.BEV_FIG_SIZE_IN
-    fig = _new_figure((w * ncols, h * nrows))
+    fig = style.new_figure((w * ncols, (h - 0.6) * nrows + 0.8))
     axes = np.array(fig.subplots(nrows, ncols, squeeze=False), dtype=object)
     for k, ax in enumerate(axes.flat):
         if k >= len(tokens):
@@ -279,6 +298,10 @@ def plot_bev_grid(tokens: Sequence[str], occupancy: Mapping[str, Any], gt: Mappi
         tok = tokens[k]
         marks = None if collisions is None else {n: c[tok] for n, c in collisions.items() if tok in c}
         plot_bev(occupancy[tok], gt[tok], {n: p[tok] for n, p in preds.items() if tok in p}, collisions=marks, ax=ax,
-                 title=tok, convention=convention, colors=colors)
-    fig.tight_layout()
+                 title=(titles or {}).get(tok, tok), convention=convention, colors=colors, colorbar=False,
+                 legend=False)
+    used = [ax for ax in axes.flat if ax.get_visible()]
+    _time_colorbar(used, get_planning_preset(convention))
+    occ_all = np.stack([np.asarray(occupancy[t]) for t in tokens])
+    _figure_legend(fig, used, occ_all, get_planning_preset(convention))
     return fig, axes

@@ -1,14 +1,18 @@
 """Figures of an ablation study, drawn from the plain ``ablation.json`` dict (no recipe imports).
 
 * :func:`plot_metric_vs_value`: a metric vs the swept value (K on a log axis), every seed as a dot, the mean with
-  a 95 % t-interval over seeds, and each baseline method as a labelled horizontal line (paper Figs. 9-12).
-* :func:`plot_frequency_vs_value`: refined primitive frequency vs the swept value with 95 % intervals (t over
-  seeds; Wilson over the refined demonstrations with one seed), and the realised warm-start keep rate dotted.
+  its interval over seeds (:func:`rbencore_nav.viz.intervals.seed_interval`: bootstrap with >= 3 seeds, the range
+  with 2, none with 1; always inside the metric's range), and each baseline method as a labelled horizontal line
+  with its own dash pattern and its value in the legend (paper Figs. 9-12).
+* :func:`plot_frequency_vs_value`: refined primitive frequency vs the swept value, one small panel per primitive
+  (intervals over seeds; Wilson over the refined demonstrations with one seed), the realised warm-start keep rate
+  dotted.
 * :func:`plot_refined_distributions`: refined primitive distributions of one or several runs side by side, bars
-  with 95 % Wilson intervals, d, K and n in each title (paper Fig. 4 compares embodiments).
-* :func:`write_study_figures`: all of them (and the K-scaling fit of :mod:`rbencore_nav.viz.scaling`) as PNGs.
+  with 95 % Wilson intervals (paper Fig. 4 compares embodiments).
+* :func:`write_study_figures`: all of them (and the K-scaling fit of :mod:`rbencore_nav.viz.scaling`) as PNG + PDF.
 
-Every plot function takes an optional ``ax`` and returns ``(fig, ax)``; figures are pyplot-free (Agg canvas).
+Every figure is pyplot-free (Agg canvas) and drawn under the package style (:mod:`rbencore_nav.viz.style`);
+legends sit outside the data.
 """
 
 from __future__ import annotations
@@ -22,32 +26,16 @@ from typing import Any
 import numpy as np
 
 from rbencore_nav.viz import style
-from rbencore_nav.viz.primitives import wilson_interval
+from rbencore_nav.viz.intervals import Interval, error_bars, interval_note, seed_interval, wilson_interval
 
-__all__ = ["RefinedRun", "error_bars", "metric_label", "new_figure", "plot_frequency_vs_value", "plot_metric_vs_value",
-           "plot_refined_distributions", "save_figure", "t_interval", "write_study_figures"]
+__all__ = ["RefinedRun", "metric_label", "metric_range", "plot_frequency_vs_value", "plot_metric_vs_value",
+           "plot_metrics_grid", "plot_refined_distributions", "refined_runs", "write_study_figures"]
 
-
-def new_figure(size_in: tuple[float, float]) -> Any:
-    """A pyplot-free matplotlib figure on an Agg canvas."""
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
-    fig = Figure(figsize=size_in, dpi=style.STUDY_DPI)
-    FigureCanvasAgg(fig)
-    return fig
-
-
-def save_figure(fig: Any, path: str | Path) -> Path:
-    """Write ``fig`` as PNG (folders created) and return the path."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, bbox_inches="tight")
-    return path
+RBE = "R&B-EnCoRe"
 
 
 def metric_label(metric: str, unit: str = "") -> str:
-    """Axis label of a study metric: ``uniad.collision.avg`` + ``percent`` -> ``UniAD collision, avg (%)``."""
+    """Axis label of a study metric: ``uniad.collision.avg`` + ``percent`` -> ``UniAD collision rate, avg (%)``."""
     parts = metric.split(".")
     if len(parts) == 3:
         preset, qty, horizon = parts
@@ -59,26 +47,9 @@ def metric_label(metric: str, unit: str = "") -> str:
     return f"{text} ({u})" if u else text
 
 
-def t_interval(values: Sequence[float], level: float = 0.95) -> tuple[float, float, float]:
-    """``(mean, low, high)``: Student-t interval of the mean (``low = high = mean`` for a single value).
-
-    Args:
-        values: (n,) finite values (e.g. one per seed).
-        level: Confidence level.
-    """
-    from scipy.stats import t
-
-    v = np.asarray(values, dtype=np.float64)
-    m = float(v.mean())
-    if v.size < 2:
-        return m, m, m
-    half = float(t.ppf(0.5 + level / 2, v.size - 1) * v.std(ddof=1) / math.sqrt(v.size))
-    return m, m - half, m + half
-
-
-def error_bars(stats: Sequence[tuple[float, float, float]]) -> np.ndarray:
-    """``(2, n)`` non-negative error-bar lengths from ``(mean, low, high)`` triples."""
-    return np.clip(np.array([[s[0] - s[1] for s in stats], [s[2] - s[0] for s in stats]], dtype=float), 0.0, None)
+def metric_range(unit: str) -> tuple[float, float]:
+    """The range a metric of ``unit`` lies in (``percent``: [0, 100], ``m``: [0, inf), unknown: unbounded)."""
+    return style.UNIT_RANGES.get(unit, (-math.inf, math.inf))
 
 
 def _by_value(cells: Sequence[Mapping[str, Any]], get: Any) -> tuple[list[Any], list[list[float]]]:
@@ -91,26 +62,38 @@ def _x_axis(ax: Any, param: str, xs: Sequence[Any]) -> None:
     if param == "refine.k" and min(xs) > 0:
         ax.set_xscale("log", base=2)
         ax.set_xticks(list(xs), [f"{x:g}" for x in xs])
-    ax.set_xlabel({"refine.k": "posterior samples K", "warmstart.d": "reasoning dropout d"}.get(param, param))
-    ax.grid(True, alpha=0.3)
+        ax.minorticks_off()
+    ax.set_xlabel(param_label(param))
+
+
+def param_label(param: str) -> str:
+    """The axis label of a swept field (``refine.k`` -> ``posterior samples K``; others: the field name)."""
+    return {"refine.k": "posterior samples K", "warmstart.d": "reasoning dropout d"}.get(param, param)
 
 
 def _axes(ax: Any, size: tuple[float, float] = style.STUDY_PANEL_IN) -> tuple[Any, Any]:
     if ax is None:
-        fig = new_figure(size)
+        fig = style.new_figure(size)
         return fig, fig.add_subplot(1, 1, 1)
     return ax.figure, ax
 
 
-def plot_metric_vs_value(study: Mapping[str, Any], metric: str, *, ax: Any = None,
-                         baselines: bool = True) -> tuple[Any, Any]:
-    """One metric vs the swept value: seeds as dots, mean with a 95 % t-interval, baselines as horizontal lines.
+def _fmt(v: float) -> str:
+    return f"{v:.3g}"
+
+
+@style.styled
+def plot_metric_vs_value(study: Mapping[str, Any], metric: str, *, ax: Any = None, baselines: bool = True,
+                         legend: bool = True) -> tuple[Any, Any]:
+    """One metric vs the swept value: seeds as dots, the mean with its interval over seeds, baselines as lines.
 
     Args:
         study: ``ablation.json`` content (``param``, ``cells``, ``baselines``).
         metric: A key of the cells' ``metrics`` (e.g. ``uniad.l2.avg``).
         ax: Axes to draw into (new figure when None).
-        baselines: Draw the baseline methods that have this metric.
+        baselines: Draw the baseline methods that have this metric (dashed, each its own dash pattern and colour,
+            its value in the legend so coinciding lines are told apart).
+        legend: Draw the legend right of the axes.
 
     Returns:
         ``(fig, ax)``.
@@ -119,28 +102,32 @@ def plot_metric_vs_value(study: Mapping[str, Any], metric: str, *, ax: Any = Non
     cells = study["cells"]
     if not cells or metric not in cells[0]["metrics"]:
         raise KeyError(f"metric {metric!r} not in the study; valid: {sorted(cells[0]['metrics']) if cells else []}")
-    xs, ys = _by_value(cells, lambda c: c["metrics"].get(metric))
-    n_seeds = max((len(y) for y in ys), default=0)
-    colors = style.method_colors(["R&B-EnCoRe", *study.get("baselines", {})])
-    for x, y in zip(xs, ys, strict=True):
-        ax.scatter([x] * len(y), y, color=colors["R&B-EnCoRe"], **style.SEED_POINT_STYLE)
-    stats = [t_interval(y) if y else (np.nan, np.nan, np.nan) for y in ys]
-    mean = np.array([s[0] for s in stats])
-    err = error_bars(stats)
-    spread = f"mean, 95 % CI over {n_seeds} seeds" if n_seeds > 1 else "1 seed (no spread)"
-    ax.errorbar(xs, mean, yerr=err, color=colors["R&B-EnCoRe"], marker="o", capsize=3,
-                label=f"R&B-EnCoRe ({spread})", zorder=3)
-    if baselines:
-        for label, rec in study.get("baselines", {}).items():
-            v = rec["metrics"].get(metric)
-            if v is not None:
-                ax.axhline(v, color=colors[label], ls="--", lw=1.2, label=f"{label} (baseline)")
     unit = cells[0].get("units", {}).get(metric, "")
+    xs, ys = _by_value(cells, lambda c: c["metrics"].get(metric))
+    names = list(study.get("baselines", {}))
+    colors = style.method_colors([RBE, *names])
+    for x, y in zip(xs, ys, strict=True):
+        ax.scatter([x] * len(y), y, color=colors[RBE], **style.SEED_POINT_STYLE)
+    stats = [seed_interval(y) for y in ys]
+    ax.errorbar(xs, [s.mean for s in stats], yerr=error_bars(stats), color=colors[RBE], marker="o", zorder=4,
+                label=f"{RBE} ({interval_note(stats)})")
+    if baselines:
+        for i, label in enumerate(names):
+            v = study["baselines"][label]["metrics"].get(metric)
+            if v is not None:
+                ax.axhline(v, color=colors[label], ls=style.BASELINE_DASHES[i % len(style.BASELINE_DASHES)], lw=1.3,
+                           label=f"{label}: {_fmt(v)}", zorder=3)
+    lo, hi = metric_range(unit)
+    if lo == 0.0:
+        ax.set_ylim(bottom=0.0)
+    if hi < math.inf:
+        ax.set_ylim(top=min(hi, ax.get_ylim()[1]))
     ax.set_ylabel(metric_label(metric, unit))
     ax.ticklabel_format(axis="y", useOffset=False, style="plain")
     _x_axis(ax, study["param"], xs)
-    ax.set_title(f"{metric_label(metric)} vs {study['param']}", fontsize=9)
-    ax.legend(fontsize=6.5)
+    ax.set_title(f"{metric_label(metric)} vs {param_label(study['param'])}")
+    if legend:
+        style.legend_outside(ax, where="right")
     return fig, ax
 
 
@@ -152,66 +139,94 @@ def headline_metrics(study: Mapping[str, Any]) -> list[str]:
     return [k for p in study.get("presets", []) for k in keys if k.startswith(f"{p}.") and k.endswith(".avg")]
 
 
+@style.styled
 def plot_metrics_grid(study: Mapping[str, Any]) -> tuple[Any, np.ndarray]:
-    """:func:`plot_metric_vs_value` for every headline metric: one row per preset, one column per quantity."""
+    """:func:`plot_metric_vs_value` for every headline metric: one row per preset, one column per quantity, and
+    one figure legend below the panels (baseline values per panel stay in the panels' lines)."""
     metrics = headline_metrics(study)
     presets = list(dict.fromkeys(m.split(".")[0] for m in metrics))
     ncols = max(1, math.ceil(len(metrics) / max(len(presets), 1)))
     w, h = style.STUDY_PANEL_IN
-    fig = new_figure((w * ncols, h * len(presets)))
+    fig = style.new_figure((w * ncols, h * len(presets) + 0.9))
     axes = np.array(fig.subplots(len(presets), ncols, squeeze=False), dtype=object)
     for ax, metric in zip(axes.flat, metrics, strict=False):
-        plot_metric_vs_value(study, metric, ax=ax)
+        plot_metric_vs_value(study, metric, ax=ax, legend=False)
+        ax.set_title(metric_label(metric))  # the figure title says "vs <param>"
     for ax in axes.flat[len(metrics):]:
         ax.set_visible(False)
-    handles, labels = axes.flat[0].get_legend_handles_labels()
-    for ax in axes.flat:
-        if ax.get_legend() is not None:
-            ax.get_legend().remove()
-    fig.tight_layout(rect=(0, 0.1 / max(len(presets), 1) + 0.02, 1, 1))
-    fig.legend(handles, labels, loc="lower center", ncol=min(3, len(labels)), fontsize=7)
+    handles, labels = [], []
+    for ax in axes.flat[:len(metrics)]:  # one entry per method: drop the per-panel values from the labels
+        for hd, lb in zip(*ax.get_legend_handles_labels(), strict=True):
+            name = lb.split(": ")[0] if not lb.startswith(RBE) else lb
+            if name not in labels:
+                handles.append(hd)
+                labels.append(name)
+    n = len(study["cells"])
+    fig.suptitle(f"Open-loop metrics vs {param_label(study['param'])} ({n} cells; baselines dashed)")
+    fig.legend(handles, labels, loc="outside lower center", ncol=min(3, len(labels)))
     return fig, axes
 
 
-def _freq_interval(values: Sequence[float], n: int) -> tuple[float, float, float]:
-    """``(mean, low, high)`` of a frequency: t over seeds (clipped to [0, 1]), or Wilson over ``n`` rows."""
+def _freq_interval(values: Sequence[float], n: int) -> Interval:
+    """A frequency's interval: over seeds (:func:`seed_interval`), or Wilson over ``n`` rows with one seed."""
     if len(values) > 1:
-        m, lo, hi = t_interval(values)
-        return m, max(lo, 0.0), min(hi, 1.0)
+        return seed_interval(values)
     lo, hi = wilson_interval(values[0], n)
-    return float(values[0]), float(lo), float(hi)
+    return Interval(float(values[0]), float(lo), float(hi), "wilson", 1)
 
 
-def plot_frequency_vs_value(study: Mapping[str, Any], *, ax: Any = None) -> tuple[Any, Any]:
-    """Refined primitive frequency vs the swept value (95 % intervals) and the realised warm-start keep rate.
+@style.styled
+def plot_frequency_vs_value(study: Mapping[str, Any]) -> tuple[Any, np.ndarray]:
+    """Refined primitive frequency vs the swept value, one panel per primitive, and the realised warm-start rate.
 
-    With several seeds per value the interval is the t-interval of the seeds' mean; with one seed it is the
-    Wilson interval over that cell's refined demonstrations. The warm-start rate is the keep rate the warm start
-    realised per primitive (mean over the cells' warm starts), dotted in the primitive's colour.
+    With several seeds per value the interval is over the seeds (:func:`seed_interval`); with one seed it is the
+    95 % Wilson interval over that cell's refined demonstrations. The warm-start rate is the keep rate the warm
+    start realised for the primitive (mean over the cells' warm starts), dotted. Panels share both axes; the y
+    axis ends above 1.0.
+
+    Returns:
+        ``(fig, axes)`` with ``axes`` a ``(n_primitives,)`` object array.
     """
-    fig, ax = _axes(ax, (6.4, 3.9))
+    from rbencore_nav.viz.primitives import frequency_axis
+
     cells = study["cells"]
     names = list(cells[0]["refined_freq"])
     n = int(min(c["n_refined"] for c in cells))
-    n_seeds = max(len(y) for y in _by_value(cells, lambda c: c["seed"])[1])
-    for i, name in enumerate(names):
-        color = style.PRIMITIVE_COLORS[i % len(style.PRIMITIVE_COLORS)]
+    ncols = len(names) if len(names) <= 4 else (3 if len(names) in (5, 6, 9) else 4)
+    nrows = math.ceil(len(names) / ncols)
+    fig = style.new_figure((2.5 * ncols, 2.1 * nrows + 0.9))
+    grid = np.array(fig.subplots(nrows, ncols, squeeze=False), dtype=object)
+    axes = grid.reshape(-1)
+    for ax in axes[len(names):]:
+        ax.set_visible(False)
+    notes = []
+    values = sorted({c["value"] for c in cells})
+    for i, (ax, name) in enumerate(zip(axes, names, strict=False)):
         xs, ys = _by_value(cells, lambda c, nm=name: c["refined_freq"].get(nm))
         st = [_freq_interval(y, n) for y in ys]
-        ax.errorbar(xs, [s[0] for s in st], yerr=error_bars(st), color=color, marker="o", capsize=2, label=name)
+        notes += st
+        ax.errorbar(xs, [s.mean for s in st], yerr=error_bars(st), color=style.PRIMITIVE_BAR_COLORS[2], marker="o",
+                    label="refined (SIR)", zorder=4)
         wx, wy = _by_value(cells, lambda c, nm=name: c["warm_keep_rate"].get(nm))
-        ax.plot(wx, [float(np.mean(y)) if y else np.nan for y in wy], ls=":", color=color, lw=1.2)
-    from matplotlib.lines import Line2D
-
-    proxy = Line2D([], [], ls=":", color="k", label="warm start (realised keep rate)")
-    handles, _ = ax.get_legend_handles_labels()
-    ax.legend(handles=[*handles, proxy], fontsize=7, ncol=2)
-    ax.set_ylim(0, 1)
-    ax.set_ylabel("refined frequency (fraction of demos)")
-    ci = f"95 % CI over {n_seeds} seeds" if n_seeds > 1 else f"95 % Wilson CI, n = {n} demos"
-    ax.set_title(f"Refined primitive frequency vs {study['param']} ({ci})", fontsize=9)
-    _x_axis(ax, study["param"], sorted({c["value"] for c in cells}))
-    return fig, ax
+        ax.plot(wx, [float(np.mean(y)) if y else np.nan for y in wy], ls=":", color="k", lw=1.3,
+                label="warm start (realised keep rate)", zorder=3)
+        ax.set_title(name)
+        frequency_axis(ax)
+        _x_axis(ax, study["param"], values)
+        if i % ncols:
+            ax.set_ylabel("")
+            ax.tick_params(labelleft=False)
+        if i < len(names) - ncols:
+            ax.set_xlabel("")
+            ax.tick_params(labelbottom=False)
+    if notes and notes[0].method == "wilson":
+        ci = f"95 % Wilson CI over n = {n} refined demos (1 seed)"
+    else:
+        ci = interval_note(notes)
+    fig.suptitle(f"Refined primitive frequency vs {param_label(study['param'])} ({ci})")
+    handles, labels = axes[0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="outside lower center", ncol=2)
+    return fig, axes[:len(names)]
 
 
 @dataclass(frozen=True)
@@ -241,9 +256,16 @@ class RefinedRun:
     n_candidates: int = 0
 
 
+def _shared(values: Sequence[Any]) -> Any:
+    """The one value all runs share, else None."""
+    return values[0] if len(set(values)) == 1 else None
+
+
+@style.styled
 def plot_refined_distributions(runs: Sequence[RefinedRun]) -> tuple[Any, np.ndarray]:
-    """One panel per run, side by side: refined frequencies (and the realised warm-start rates) with 95 % Wilson
-    intervals; each title names the run, d, K and n.
+    """One panel per run: the realised warm-start rates, posterior-candidate and refined frequencies, bars with
+    95 % Wilson intervals; what the runs share (d, K) is in the figure title, what differs and every row count in
+    the panel titles, one legend below the panels.
 
     Returns:
         ``(fig, axes)`` with ``axes`` a ``(len(runs),)`` object array.
@@ -253,24 +275,42 @@ def plot_refined_distributions(runs: Sequence[RefinedRun]) -> tuple[Any, np.ndar
     if not runs:
         raise ValueError("plot_refined_distributions: no runs")
     names = list(dict.fromkeys(n for r in runs for n in r.freq))
-    w = max(5.0, 1.0 * len(names))
-    ncols = min(3, len(runs))
+    ncols = 2 if len(runs) == 4 else min(3, len(runs))
     nrows = math.ceil(len(runs) / ncols)
-    fig = new_figure((w * ncols, 3.9 * nrows))
-    axes = np.array(fig.subplots(nrows, ncols, squeeze=False), dtype=object).reshape(-1)
+    fig = style.new_figure((max(3.6, 0.75 * len(names) + 1.2) * ncols, 2.9 * nrows + 0.9))
+    axes = np.array(fig.subplots(nrows, ncols, squeeze=False, sharey=True), dtype=object).reshape(-1)
     for ax in axes[len(runs):]:
         ax.set_visible(False)
     axes = axes[:len(runs)]
-    for ax, r in zip(axes, runs, strict=True):
+    d_all = _shared([r.d for r in runs])
+    k_all = _shared([r.k for r in runs])
+    for i, (ax, r) in enumerate(zip(axes, runs, strict=True)):
         # the palette of viz.primitives: warm start, posterior candidates, refined, answers
         series = [FrequencySeries("warm start (realised)", r.warm_rate or {}, r.n_warm),
                   FrequencySeries("posterior candidates", r.candidates or {}, r.n_candidates),
                   FrequencySeries("refined (SIR)", r.freq, r.n)]
         series = [x for x in series if x.freq]
-        d = "?" if r.d is None else f"{r.d:g}"
-        k = "?" if r.k is None else str(r.k)
-        plot_primitive_frequencies(names, series, title=f"{r.label}: d = {d}, K = {k}, n = {r.n}", ax=ax)
-    fig.tight_layout()
+        facts = [] if d_all is not None else [f"d = {'?' if r.d is None else f'{r.d:g}'}"]
+        facts += [] if k_all is not None else [f"K = {'?' if r.k is None else r.k}"]
+        facts = [f for f in facts if f not in r.label]
+        counts = f"n = {r.n} refined" + (f", {r.n_candidates} candidates" if r.candidates else "")
+        title = ", ".join([r.label, *facts]) + f"\n{counts}"
+        plot_primitive_frequencies(names, series, title=title, ax=ax, legend=False)
+        if i % ncols:
+            ax.set_ylabel("")
+        if i < len(runs) - ncols:
+            ax.set_xlabel("")
+    shared = [f"d = {d_all:g}"] if d_all is not None else []
+    shared += [f"K = {k_all}"] if k_all is not None else []
+    fig.suptitle("Refined primitive distribution (95 % Wilson CI)" + (f": {', '.join(shared)}" if shared else ""))
+    handles, labels = [], []
+    for ax in axes:
+        for hd, lb in zip(*ax.get_legend_handles_labels(), strict=True):
+            lb = lb.split(" (n = ")[0]
+            if lb not in labels:
+                handles.append(hd)
+                labels.append(lb)
+    fig.legend(handles, labels, loc="outside lower center", ncol=len(labels))
     return fig, axes
 
 
@@ -279,7 +319,8 @@ def refined_runs(study: Mapping[str, Any]) -> list[RefinedRun]:
     out = []
     for v in sorted({c["value"] for c in study["cells"]}):
         c = min((c for c in study["cells"] if c["value"] == v), key=lambda c: c["seed"])
-        out.append(RefinedRun(f"{study['param']} = {v:g}" if isinstance(v, float) else f"{study['param']} = {v}",
+        name = {"refine.k": "K", "warmstart.d": "d"}.get(study["param"], study["param"])
+        out.append(RefinedRun(f"{name} = {v:g}" if isinstance(v, float) else f"{name} = {v}",
                               c["refined_freq"], int(c["n_refined"]), c.get("d"), c.get("k"), c["warm_keep_rate"],
                               int(c.get("n_warm_traces", 0)), c.get("candidate_freq"),
                               int(c.get("n_candidates", 0))))
@@ -287,16 +328,16 @@ def refined_runs(study: Mapping[str, Any]) -> list[RefinedRun]:
 
 
 def write_study_figures(study: Mapping[str, Any], out_dir: str | Path) -> list[Path]:
-    """Write ``metrics_vs_<col>.png``, ``primitive_freq_vs_<col>.png``, ``refined_distribution.png`` and, for a
-    K study, ``k_scaling.png`` (a refused fit draws its points and says why) into ``out_dir``; returns the paths."""
+    """Write ``metrics_vs_<col>``, ``primitive_freq_vs_<col>``, ``refined_distribution`` and, for a K study,
+    ``k_scaling`` (a refused fit draws its points and says why) into ``out_dir``, each as ``.png`` and ``.pdf``;
+    returns the paths."""
     from rbencore_nav.viz.scaling import plot_study_fit
 
     out = Path(out_dir)
     col = study.get("column") or study["param"].replace(".", "_")
-    files = [save_figure(plot_metrics_grid(study)[0], out / f"metrics_vs_{col}.png"),
-             save_figure(plot_frequency_vs_value(study)[0], out / f"primitive_freq_vs_{col}.png"),
-             save_figure(plot_refined_distributions(refined_runs(study))[0], out / "refined_distribution.png")]
-    fit = study.get("fit")
-    if fit is not None:
-        files.append(save_figure(plot_study_fit(study)[0], out / "k_scaling.png"))
+    files = [*style.save_figure(plot_metrics_grid(study)[0], out / f"metrics_vs_{col}.png"),
+             *style.save_figure(plot_frequency_vs_value(study)[0], out / f"primitive_freq_vs_{col}.png"),
+             *style.save_figure(plot_refined_distributions(refined_runs(study))[0], out / "refined_distribution.png")]
+    if study.get("fit") is not None:
+        files += style.save_figure(plot_study_fit(study)[0], out / "k_scaling.png")
     return files

@@ -1,8 +1,7 @@
-"""``rbencore-nav plot`` end to end: PNG pixel sizes, titles, legends, collision marks and scores as drawn.
+"""``rbencore-nav plot`` end to end: PNG resolution, titles, legends, collision marks and scores as drawn.
 
-Each figure is inspected just before ``plot`` writes and closes it (a spy on ``plot_cmd._save``); the PNG on
-disk is read back with PIL. Sizes: BEV figures are 5 x 5 in at 100 dpi (500 x 500 px, ``viz.style``); NaviTrace
-overlays are 8 in wide at 100 dpi and ``8 * H / W + 0.4`` in high (the image's aspect plus a title strip).
+Each figure is inspected just before ``plot`` writes it (a spy on ``plot_cmd._save``); the PNG on disk is read
+back with PIL: every figure is written at the one ``viz.style.DPI`` (cropped to its content) next to a PDF.
 """
 
 from __future__ import annotations
@@ -16,8 +15,9 @@ from PIL import Image
 
 from rbencore_nav.cli.main import main
 from rbencore_nav.evaluation.gt_bundle import save_planning_bundle
+from rbencore_nav.viz import style
 
-COLLISION_RGB = to_rgb("#d50000")  # viz.style.COLLISION_COLOR
+COLLISION_RGB = to_rgb(style.COLLISION_COLOR)
 
 
 @pytest.fixture
@@ -31,11 +31,12 @@ def figures(monkeypatch: pytest.MonkeyPatch) -> list[dict]:
     def spy(fig, path):
         axes = []
         for ax in fig.axes:
-            if not ax.get_visible() or ax.get_legend() is None:  # hidden panels, colour bars
+            if not ax.get_visible() or not ax.get_title():  # hidden panels, colour bars
                 continue
-            legend = ax.get_legend()
+            legend = ax.get_legend() or (fig.legends[0] if fig.legends else None)
             marks = [c.get_offsets().tolist() for c in ax.collections
-                     if len(c.get_offsets()) and np.allclose(c.get_facecolor()[0][:3], COLLISION_RGB)]
+                     if len(c.get_offsets()) and len(c.get_facecolor())
+                     and np.allclose(c.get_facecolor()[0][:3], COLLISION_RGB)]
             axes.append({"title": ax.get_title(), "legend": [t.get_text() for t in legend.get_texts()] if legend
                          else [], "marks": marks, "lines": {ln.get_label(): ln.get_xydata().tolist()
                                                              for ln in ax.get_lines()},
@@ -47,9 +48,10 @@ def figures(monkeypatch: pytest.MonkeyPatch) -> list[dict]:
     return seen
 
 
-def _png_size(path) -> tuple[int, int]:
+def _png_dpi(path) -> int:
     with Image.open(path) as im:
-        return im.size
+        assert path.with_suffix(".pdf").read_bytes()[:4] == b"%PDF"
+        return round(im.info["dpi"][0])
 
 
 def _bundle(tmp_path):
@@ -78,20 +80,22 @@ def test_plot_bev_per_token_and_grid(tmp_path, capsys, figures):
     assert sorted(p.name for p in (tmp_path / "out").glob("*.png")) == ["t0.png", "t1.png"]
     assert [f["name"] for f in figures] == ["t0.png", "t1.png"]
     for fig, token in zip(figures, ("t0", "t1"), strict=True):
-        assert _png_size(tmp_path / "out" / f"{token}.png") == (500, 500)
+        assert _png_dpi(tmp_path / "out" / f"{token}.png") == style.DPI
         (ax,) = fig["axes"]
         # m: x = 0 vs GT x = 10 at every step -> mean L2 10.00 m; 4 colliding steps
-        assert ax["title"] == f"{token}\nm: L2 10.00 m, collision 4/6 steps"
+        i = int(token[1])
+        assert ax["title"] == f"sample {i + 1} of 3, token {token}\nm: L2 10.00 m, collision 4/6 steps"
         assert ax["legend"] == ["GT", "m", "collision: m", "obstacles (by time step)"]
         assert ax["marks"] == [[[0.0, 3.0], [0.0, 4.0], [0.0, 5.0], [0.0, 6.0]]]
         assert ax["lines"]["m"] == [[0.0, 0.0]] + [[0.0, y] for y in range(1, 7)]  # drawn from the origin
-    assert capsys.readouterr().out.count("wrote ") == 2
+    assert capsys.readouterr().out.count("wrote ") == 4  # PNG + PDF each
     figures.clear()
-    assert main(["plot", "bev", "--gt", str(gt), "--pred", f"m={tmp_path / 'p.json'}", "--tokens", "t2", "t0",
+    assert main(["plot", "bev", "--gt", str(gt), "--pred", f"m={tmp_path / 'p.json'}", "--tokens", "t2,t0",
                  "--grid", "--out", str(tmp_path / "grid")]) == 0
-    assert _png_size(tmp_path / "grid" / "bev_grid.png") == (1500, 500)  # 3 columns x 1 row of 500 px panels
+    assert _png_dpi(tmp_path / "grid" / "bev_grid.png") == style.DPI
     (fig,) = figures
-    assert [a["title"].split("\n")[0] for a in fig["axes"]] == ["t2", "t0"]  # the unused third panel is hidden
+    assert [a["title"].split("\n")[0] for a in fig["axes"]] == ["sample 3 of 3, token t2", "sample 1 of 3, token t0"]
+    assert fig["axes"][0]["legend"] == ["GT", "m", "collision: m", "obstacles (by time step)"]  # one figure legend
     assert all(a["marks"] == [[[0.0, 3.0], [0.0, 4.0], [0.0, 5.0], [0.0, 6.0]]] for a in fig["axes"])
     assert main(["plot", "bev", "--gt", str(gt), "--tokens", "nope", "--out", str(tmp_path / "x")]) == 2
     assert "tokens not in the GT: ['nope']" in capsys.readouterr().err
@@ -104,7 +108,7 @@ def test_plot_bev_without_collisions_has_no_marks(tmp_path, figures):
                  "--out", str(tmp_path / "out")]) == 0
     (ax,) = figures[0]["axes"]
     assert ax["legend"] == ["GT", "replay", "obstacles (by time step)"] and ax["marks"] == []
-    assert ax["title"] == "t1\nreplay: L2 0.00 m, collision 0/6 steps"
+    assert ax["title"] == "sample 2 of 3, token t1\nreplay: L2 0.00 m, collision 0/6 steps"
 
 
 def test_plot_navitrace_hand_scored(hand_navitrace, tmp_path, capsys, figures):
@@ -114,26 +118,27 @@ def test_plot_navitrace_hand_scored(hand_navitrace, tmp_path, capsys, figures):
     assert rc == 0
     assert sorted(p.name for p in (tmp_path / "out").glob("*.png")) == ["hand_000_Bicycle.png", "hand_000_Human.png"]
     by_name = {f["name"]: f["axes"][0] for f in figures}
-    mask_label = "penalty mask (shaded: off-path cost)"
+    mask_label = "penalty mask (darker: higher off-path cost), max 320"
     for emb, legend in (("Human", ["GT 0", "GT 1", "start", "goal (end of GT 0)", "m", "txt", mask_label]),
                         ("Bicycle", ["GT", "start", "goal", "m", "txt", mask_label])):
-        # 100 x 80 image: 8 in x 100 dpi = 800 px wide, (8 * 80 / 100 + 0.4) in x 100 dpi = 680 px high
-        assert _png_size(tmp_path / "out" / f"hand_000_{emb}.png") == (800, 680)
+        assert _png_dpi(tmp_path / "out" / f"hand_000_{emb}.png") == style.DPI
         ax = by_name[f"hand_000_{emb}.png"]
         score = f"{h.score(emb):.2f}"  # Human 89.95, Bicycle 90.27 (conftest: derived by hand)
-        assert ax["title"] == f"hand_000 / {emb}  |  m: {score}  |  txt: {score}"
+        assert ax["title"].startswith(f"hand_000 / {emb}\nnavitrace score (0-100, higher is better): "
+                                      f"m {score}, txt {score}")
         assert ax["legend"] == legend
         assert ax["lines"]["m"] == ax["lines"]["txt"] == [[90.0, 70.0], [90.0, 40.0], [90.0, 10.0]]
     # Human's penalty mask of GT #1 (x = 10): Road (rows 40..79) pays 0.8 x 400 = 320 beyond 35 px, the
     # Sidewalk (rows 0..39) costs a Human 0, so only Road pixels are shaded and all at 320.
-    image, mask = by_name["hand_000_Human.png"]["images"]
-    shaded = ~np.ma.getmaskarray(mask)
+    image, mask = by_name["hand_000_Human.png"]["images"]  # the mask as RGBA: alpha > 0 where penalised
+    shaded = np.asarray(mask)[..., 3] > 0
     assert image.shape == (80, 100, 3) and not shaded[:40].any()
-    assert set(np.unique(mask.compressed()).tolist()) == {320.0}
+    # every shaded pixel costs the image's largest penalty (320): the most opaque shade
+    assert set(np.unique(np.asarray(mask)[..., 3][shaded]).tolist()) == {style.NAVITRACE_PENALTY_ALPHA[1]}
     # distance from the GT raster (column 10, rows 10..70) is > 35 px on row 40 from column 46 on
     assert shaded[40].tolist() == [False] * 46 + [True] * 54
-    assert capsys.readouterr().out.count("wrote ") == 2
-    assert main(["plot", "navitrace", "--gt", str(h.root), "--samples", "missing-id",
+    assert capsys.readouterr().out.count("wrote ") == 4
+    assert main(["plot", "navitrace", "--gt", str(h.root), "--sample-ids", "missing-id",
                  "--out", str(tmp_path / "o2")]) == 2
     assert f"samples not found in {h.root}: ['missing-id']" in capsys.readouterr().err
 
@@ -171,10 +176,13 @@ def test_plot_study_and_refined(tmp_path, cli):
     assert res.rc == 0, res.err
     assert sorted(p.name for p in (tmp_path / "figs").glob("*.png")) == [
         "metrics_vs_K.png", "primitive_freq_vs_K.png", "refined_distribution.png"]  # no fit: no k_scaling.png
-    assert res.out.count("wrote ") == 3
+    assert res.out.count("wrote ") == 6  # PNG + PDF each
     res = cli("plot", "refined", "--run", f"highway={run}", "--run", f"again={run / 'refine'}",
-              "--out", tmp_path / "refined.png")
-    assert res.rc == 0 and (tmp_path / "refined.png").stat().st_size > 1000
+              "--out", tmp_path / "refined")
+    assert res.rc == 0 and (tmp_path / "refined" / "refined_distribution.png").stat().st_size > 1000
+    assert (tmp_path / "refined" / "refined_distribution.pdf").is_file()
+    res = cli("plot", "refined", "--run", f"highway={run}", "--out", tmp_path / "refined.png")
+    assert res.rc == 2 and "is a folder" in res.err  # --out is always a folder
     from rbencore_nav.cli.plot_cmd import refined_run
 
     r = refined_run("highway", run)

@@ -108,10 +108,17 @@ def test_plot_bev_grid_and_errors():
     assert [ax.get_title().split("\n")[0] for ax in axes.flat[:4]] == toks
     assert axes[0, 0].get_title().split("\n")[1:] == ["m1: L2 10.00 m, collision 4/6 steps",
                                                       "m2: L2 0.71 m, collision 0/6 steps"]  # |(0.5, 0.5)|
-    assert _rgba(fig).shape[:2] == (2 * int(style.BEV_FIG_SIZE_IN[1] * style.DPI),
-                                    3 * int(style.BEV_FIG_SIZE_IN[0] * style.DPI))
+    w, h = style.BEV_FIG_SIZE_IN
+    assert _rgba(fig).shape[:2] == (round(((h - 0.6) * 2 + 0.8) * style.DPI), round(3 * w * style.DPI))
+    assert len([a for a in fig.axes if a.get_ylabel() == "obstacles at time t (s)"]) == 1  # one shared colour bar
+    (legend,) = fig.legends  # one legend for all panels, none on the maps
+    assert [t.get_text() for t in legend.get_texts()] == ["GT", "m1", "collision: m1", "m2",
+                                                          "obstacles (by time step)"]
+    assert all(ax.get_legend() is None for ax in axes.flat)
     fig, axes = plot_bev_grid(["a", "b"], {"a": occ, "b": occ}, {"a": gt, "b": gt}, {"m": {"a": pred}})
-    assert [t.get_text() for t in axes[0, 1].get_legend().get_texts()] == ["GT", "obstacles (by time step)"]
+    assert axes.shape == (1, 2)
+    assert [t.get_text() for t in fig.legends[0].get_texts()] == ["GT", "m", "collision: m",
+                                                                  "obstacles (by time step)"]
     with pytest.raises(KeyError, match="'e'"):
         plot_bev_grid(["e"], {"a": occ}, {"a": gt}, {"m": {"a": pred}})
     with pytest.raises(ValueError, match="occupancy_6"):

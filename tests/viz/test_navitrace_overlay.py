@@ -52,10 +52,13 @@ def test_overlay_default_figure_with_mask_score_and_pil_image() -> None:
     assert mask[60, 80] == 0.0 and mask[60, 0] == 320.0
     fig, ax = plot_trace_overlay(img, [gt, gt + [5, 0]], {"a": gt + [10, 0], "b": gt - [10, 0]},
                                  penalty_mask=mask, score={"a": 97.5, "b": float("nan")}, title="sample 7")
-    assert ax.get_title() == "sample 7  |  a: 97.50  |  b: invalid"
-    png = _png(fig)
-    assert png.size == (800, 640)
-    r, g, b = png.getpixel((20, 320))  # far left: inside the penalised (shaded red) region
+    assert ax.get_title() == "sample 7\nNaviTrace score (0-100, higher is better): a 97.50, b invalid"
+    png = _png(fig)  # 6 in wide at the one DPI; the image's aspect plus the title and legend rows
+    assert png.size == (int(style.NAVITRACE_FIG_WIDTH_IN * style.DPI),
+                        int((style.NAVITRACE_FIG_WIDTH_IN * 120 / 160 + 1.3) * style.DPI))
+    fig.canvas.draw()
+    x, y = ax.transData.transform((5.0, 60.0))  # far left: inside the penalised (shaded magenta) region
+    r, g, b = png.getpixel((int(x), int(png.size[1] - y)))
     assert r > g + 20 and r > b + 20
 
 
@@ -79,14 +82,14 @@ def test_overlay_legend_markers_instruction_and_colours() -> None:
                                instruction="Walk to the bench, staying on the sidewalk.", colors=colors)
     legend = [t.get_text() for t in ax.get_legend().get_texts()]
     assert legend == ["GT 0", "GT 1", "start", "goal (end of GT 0)", "a", "b",
-                      "penalty mask (shaded: off-path cost)"]
+                      "penalty mask (darker: higher off-path cost), max 320"]
     lines = {ln.get_label(): ln for ln in ax.get_lines()}
     assert lines["GT 0"].get_color() != lines["GT 1"].get_color()
     assert lines["GT 0"].get_linestyle() != lines["GT 1"].get_linestyle()
     assert lines["a"].get_color() == colors["a"] and lines["b"].get_color() == colors["b"]
     start, goal = (c for c in ax.collections if c.get_label() in ("start", "goal (end of GT 0)"))
     assert start.get_offsets().tolist() == [[80.0, 115.0]] and goal.get_offsets().tolist() == [[80.0, 10.0]]
-    assert [t.get_text() for t in ax.texts] == ["Walk to the bench, staying on the sidewalk."]
+    assert ax.get_title() == "task: Walk to the bench, staying on the sidewalk."
     # the same mapping keeps b's colour when it is drawn alone
     _, ax2 = plot_trace_overlay(img, [gt], {"b": gt}, colors=colors)
     assert {ln.get_label(): ln.get_color() for ln in ax2.get_lines()}["b"] == colors["b"]
