@@ -78,6 +78,19 @@ def _axes(ax: Any, size: tuple[float, float] = style.STUDY_PANEL_IN) -> tuple[An
     return ax.figure, ax
 
 
+def _range_axis(ax: Any, bounds: tuple[float, float]) -> None:
+    """Start the y axis just below the metric's lower bound (4 % of the span, so a line at 0 % stays visible above
+    the axis) and end it at most that far past the upper bound."""
+    lo, hi = bounds
+    bottom, top = ax.get_ylim()
+    pad = 0.04 * (top - min(bottom, lo) if math.isfinite(lo) else top - bottom)
+    if math.isfinite(lo):
+        bottom = lo - pad
+    if math.isfinite(hi) and top > hi:
+        top = hi + pad
+    ax.set_ylim(bottom, top)
+
+
 def _fmt(v: float) -> str:
     return f"{v:.3g}"
 
@@ -117,11 +130,7 @@ def plot_metric_vs_value(study: Mapping[str, Any], metric: str, *, ax: Any = Non
             if v is not None:
                 ax.axhline(v, color=colors[label], ls=style.BASELINE_DASHES[i % len(style.BASELINE_DASHES)], lw=1.3,
                            label=f"{label}: {_fmt(v)}", zorder=3)
-    lo, hi = metric_range(unit)
-    if lo == 0.0:
-        ax.set_ylim(bottom=0.0)
-    if hi < math.inf:
-        ax.set_ylim(top=min(hi, ax.get_ylim()[1]))
+    _range_axis(ax, metric_range(unit))
     ax.set_ylabel(metric_label(metric, unit))
     ax.ticklabel_format(axis="y", useOffset=False, style="plain")
     _x_axis(ax, study["param"], xs)

@@ -67,7 +67,8 @@ def test_metric_vs_k_has_seed_spread_and_baselines(study: dict) -> None:
     fig, ax = plot_metric_vs_value(study, "uniad.collision.avg")
     assert _legend(ax) == ["No reasoning: 5", "R&B-EnCoRe (mean and range, n = 2 seeds)"]
     assert ax.get_ylabel() == "UniAD collision rate, avg (%)" and ax.get_xlabel() == "posterior samples K"
-    assert ax.get_xscale() == "log" and ax.get_ylim()[0] == 0.0
+    bottom, top = ax.get_ylim()  # the axis starts just below 0 % (4 % of the span): a line at 0 stays visible
+    assert ax.get_xscale() == "log" and bottom == pytest.approx(-0.04 * top)
     assert [ln.get_ydata()[0] for ln in ax.get_lines() if ln.get_label().startswith("No reasoning")] == [5.0]
     # every seed is a dot: 6 points
     assert sum(len(c.get_offsets()) for c in ax.collections if c.get_offsets().ndim == 2) >= 6
