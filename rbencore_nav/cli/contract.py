@@ -24,6 +24,8 @@ import sys
 import traceback
 from collections.abc import Callable
 
+from rbencore_nav.core.redact import redact
+
 EXIT_OK, EXIT_THRESHOLD, EXIT_INPUT, EXIT_INTERNAL, EXIT_INTERRUPTED = 0, 1, 2, 3, 130
 
 EXIT_CODES_HELP = """exit codes:
@@ -37,7 +39,7 @@ EXIT_CODES_HELP = """exit codes:
 EXTRAS: dict[str, str] = {
     "torch": "engine", "transformers": "engine", "peft": "engine", "accelerate": "engine", "tokenizers": "engine",
     "safetensors": "engine", "trl": "engine", "gymnasium": "sim", "highway_env": "sim", "pygame": "sim",
-    "nuscenes": "nuscenes", "pyquaternion": "nuscenes", "pandas": "dev", "datasets": "dev",
+    "nuscenes": "nuscenes", "pyquaternion": "nuscenes", "pandas": "dev", "datasets": "dev", "httpx2": "vqa",
 }
 REQUIRES: dict[str, tuple[str, ...]] = {"convert highway": ("gymnasium", "highway_env"),
                                         "sim": ("gymnasium", "highway_env")}
@@ -174,8 +176,10 @@ def run_command(fn: Callable[[], int], command: str, verbose: int) -> int:
 
 def _report(exc: BaseException, command: str, verbose: int) -> int:
     code, message = classify(exc)
+    message = redact(message)
     if verbose:
-        traceback.print_exception(type(exc), exc, exc.__traceback__, file=sys.stderr)
+        print(redact("".join(traceback.format_exception(type(exc), exc, exc.__traceback__))), end="",
+              file=sys.stderr)
     if code == EXIT_INTERNAL:
         line = f"rbencore-nav {command}: {message}" + ("" if verbose else " (-v for the traceback)")
     else:

@@ -24,6 +24,7 @@ import sys
 from collections.abc import Sequence
 
 from rbencore_nav.cli.contract import EXIT_CODES_HELP, EXIT_INPUT, check_requirements, run_command, silence_stdout
+from rbencore_nav.core.redact import redact
 
 SUBCOMMANDS: dict[str, str] = {
     "eval": "rbencore_nav.cli.eval_cmd",
@@ -105,8 +106,8 @@ class _ConsoleFormatter(logging.Formatter):
         if record.exc_info and self.verbose:
             msg += "\n" + self.formatException(record.exc_info)
         if self.verbose:
-            return f"{record.levelname.lower()} {record.name}: {msg}"
-        return msg if record.levelno <= logging.INFO else f"{record.levelname.lower()}: {msg}"
+            return redact(f"{record.levelname.lower()} {record.name}: {msg}")
+        return redact(msg if record.levelno <= logging.INFO else f"{record.levelname.lower()}: {msg}")
 
 
 def _configure_logging(verbose: int) -> None:

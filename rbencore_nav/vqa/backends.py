@@ -3,7 +3,7 @@
 Backends sit behind :class:`VQABackend` and are registered by name in :data:`VQA_BACKENDS`:
 
 * ``transformers``: a local VLM folder (``AutoModelForImageTextToText`` + ``AutoProcessor``, never downloads);
-* ``openai``: an OpenAI-compatible ``/chat/completions`` endpoint, standard library only;
+* ``openai``: an OpenAI-compatible ``/chat/completions`` endpoint (:mod:`rbencore_nav.vqa.endpoint`);
 * ``precomputed``: responses from a JSONL file ``{"sample_id", "embodiment", "text"}``.
 """
 
@@ -17,9 +17,6 @@ import json
 import logging
 import os
 import re
-import time
-import urllib.error
-import urllib.request
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
@@ -27,7 +24,9 @@ from pathlib import Path
 from typing import Any
 
 from rbencore_nav.core.records import read_jsonl
+from rbencore_nav.core.redact import redact, register_secret
 from rbencore_nav.core.registry import Registry
+from rbencore_nav.vqa.endpoint import JSONEndpoint, RetryPolicy, body_excerpt
 
 logger = logging.getLogger(__name__)
 
@@ -143,20 +142,21 @@ def image_data_url(image: Any, fmt: str = "PNG") -> str:
     return f"data:image/{fmt.lower()};base64,{base64.b64encode(buf.getvalue()).decode('ascii')}"
 
 
-_RETRY_STATUS = frozenset({408, 409, 425, 429, 500, 502, 503, 504})
-
-
 @register_vqa_backend("openai")
 class OpenAIBackend(VQABackend):
     """An OpenAI-compatible ``POST {base_url}/chat/completions`` endpoint (vLLM, SGLang, OpenAI, ...).
 
+    Requests go through :class:`rbencore_nav.vqa.endpoint.JSONEndpoint` (``httpx2``): redirects are refused,
+    never followed, error replies are reduced to status, reason and a redacted excerpt, and the API key is
+    registered with :func:`rbencore_nav.core.redact.register_secret` so no message or file carries it.
+
     Args:
-        base_url: e.g. ``http://127.0.0.1:8000/v1``.
+        base_url: e.g. ``http://127.0.0.1:8000/v1`` (no user info: the key comes from ``api_key_env``).
         model: Model name sent in the request.
         api_key_env: Environment variable holding the API key (``Authorization: Bearer``); None sends none.
         temperature: Sampling temperature.
         max_tokens: Response cap.
-        timeout_s: Per-request socket timeout.
+        timeout_s: Per-request timeout.
         retries: Extra attempts after a timeout, connection error or HTTP 408/409/425/429/5xx.
         backoff_s: First retry delay; doubles each attempt.
         concurrency: Requests in flight at once (thread pool).
@@ -169,17 +169,20 @@ class OpenAIBackend(VQABackend):
                  max_tokens: int = 2048, timeout_s: float = 120.0, retries: int = 3, backoff_s: float = 1.0,
                  concurrency: int = 4, seed: int | None = 0) -> None:
         if not re.match(r"^https?://", base_url or ""):
-            raise ValueError(f"openai VQA backend: base_url must start with http:// or https://, got {base_url!r}")
+            raise ValueError(f"openai VQA backend: base_url must start with http:// or https://, "
+                             f"got {redact(base_url)!r}")
         if not model:
             raise ValueError("openai VQA backend: --model is required")
-        self.api_key = None
+        api_key = None
         if api_key_env:
-            self.api_key = os.environ.get(api_key_env)
-            if not self.api_key:
+            api_key = os.environ.get(api_key_env)
+            if not api_key:
                 raise ValueError(f"openai VQA backend: environment variable {api_key_env} is not set")
+            register_secret(api_key)
         self.url = base_url.rstrip("/") + "/chat/completions"
         self.model, self.temperature, self.max_tokens, self.seed = model, temperature, max_tokens, seed
-        self.timeout_s, self.retries, self.backoff_s = timeout_s, retries, backoff_s
+        self.endpoint = JSONEndpoint(self.url, api_key, RetryPolicy(retries=retries, backoff_s=backoff_s,
+                                                                    timeout_s=timeout_s))
         self.concurrency = max(1, int(concurrency))
 
     @property
@@ -187,47 +190,27 @@ class OpenAIBackend(VQABackend):
         """Endpoint, model and sampling settings."""
         return f"openai:{self.url}:{self.model}:t={self.temperature}:max={self.max_tokens}:seed={self.seed}"
 
-    def _payload(self, req: VQARequest) -> bytes:
+    def _payload(self, req: VQARequest) -> dict[str, Any]:
         content = [{"type": "image_url", "image_url": {"url": image_data_url(req.image)}},
                    {"type": "text", "text": req.prompt}]
         body: dict[str, Any] = {"model": self.model, "messages": [{"role": "user", "content": content}],
                                 "temperature": self.temperature, "max_tokens": self.max_tokens}
         if self.seed is not None:
             body["seed"] = self.seed
-        return json.dumps(body).encode("utf-8")
-
-    def _post(self, data: bytes) -> dict[str, Any]:
-        headers = {"Content-Type": "application/json"}
-        if self.api_key:
-            headers["Authorization"] = f"Bearer {self.api_key}"
-        for attempt in range(self.retries + 1):
-            try:
-                req = urllib.request.Request(self.url, data=data, headers=headers, method="POST")
-                with urllib.request.urlopen(req, timeout=self.timeout_s) as resp:
-                    return json.loads(resp.read().decode("utf-8"))
-            except urllib.error.HTTPError as exc:
-                detail = exc.read()[:300].decode("utf-8", "replace")
-                if exc.code not in _RETRY_STATUS or attempt == self.retries:
-                    raise RuntimeError(f"HTTP {exc.code} from {self.url}: {detail}") from None
-            except (urllib.error.URLError, TimeoutError, ConnectionError) as exc:
-                if attempt == self.retries:
-                    raise RuntimeError(f"{type(exc).__name__} talking to {self.url}: {exc}") from None
-            delay = self.backoff_s * 2 ** attempt
-            logger.warning("VQA request to %s failed (attempt %d); retrying in %.2fs", self.url, attempt + 1, delay)
-            time.sleep(delay)
-        raise AssertionError("unreachable")  # pragma: no cover
+        return body
 
     def _one(self, req: VQARequest) -> str:
-        data = self._post(self._payload(req))
+        data = self.endpoint.post_json(self._payload(req))
         try:
             content = data["choices"][0]["message"]["content"]
         except (KeyError, IndexError, TypeError):
-            raise RuntimeError(f"malformed chat completion for {req.key}: {str(data)[:200]}") from None
+            raise RuntimeError(f"malformed chat completion for {req.key} from {self.url}: "
+                               f"{body_excerpt(json.dumps(data).encode('utf-8'))}") from None
         if isinstance(content, list):
             content = "".join(p.get("text", "") for p in content if isinstance(p, dict))
         if not isinstance(content, str):
             raise RuntimeError(f"chat completion for {req.key} has no text content")
-        return content
+        return redact(content, patterns=False)
 
     def generate(self, requests: list[VQARequest]) -> list[str]:
         """Query the endpoint concurrently; failed requests raise :class:`VQABatchError` after the rest finish."""
@@ -239,7 +222,7 @@ class OpenAIBackend(VQABackend):
                 try:
                     results[i] = fut.result()
                 except Exception as exc:  # noqa: BLE001 - isolated per request, reported to the caller
-                    errors[i] = f"{type(exc).__name__}: {exc}"
+                    errors[i] = redact(f"{type(exc).__name__}: {exc}")
         if errors:
             raise VQABatchError(results, errors)
         return [results[i] for i in range(len(requests))]

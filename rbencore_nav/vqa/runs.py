@@ -5,7 +5,7 @@ prompt (:func:`build_vqa_prompt`), and answers one XML block per primitive; :fun
 the texts out robustly. Backends sit behind :class:`VQABackend` and are registered by name:
 
 * ``transformers``: a local VLM folder (``AutoModelForImageTextToText`` + ``AutoProcessor``, never downloads);
-* ``openai``: an OpenAI-compatible ``/chat/completions`` endpoint, standard library only;
+* ``openai``: an OpenAI-compatible ``/chat/completions`` endpoint (``httpx2``, redirects refused);
 * ``precomputed``: responses from a JSONL file ``{"sample_id", "embodiment", "text"}``.
 
 :func:`run_vqa` caches each answer on disk (one JSON file per key, written atomically), so a rerun resumes
@@ -31,6 +31,7 @@ import numpy as np
 
 from rbencore_nav.core.provenance import atomic_write_json
 from rbencore_nav.core.records import PrimitiveType
+from rbencore_nav.core.redact import redact
 from rbencore_nav.vqa.backends import (
     VQABackend,
     VQABatchError,
@@ -167,6 +168,7 @@ def _flush(batch: list[_Pending], backend: VQABackend, fingerprint: str,
         got, errors = exc.results, exc.errors
     except Exception as exc:  # noqa: BLE001 - outermost per-batch isolation; every key is reported
         got, errors = {}, {i: f"{type(exc).__name__}: {exc}" for i in range(len(batch))}
+    errors = {i: redact(e) for i, e in errors.items()}
     for i, p in enumerate(batch):
         if i in got:
             atomic_write_json(p.path, {"sample_id": p.key[0], "embodiment": p.key[1],
