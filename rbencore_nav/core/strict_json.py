@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import json
 import re
+import sys
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -99,6 +100,9 @@ def loads(text: str, where: str, *, one_line: bool = False) -> Any:
         at = f" at column {exc.colno}" if one_line else ""
         pos = "" if one_line else f":{exc.lineno}:{exc.colno}"
         raise ValueError(f"{where}{pos}: invalid JSON ({exc.msg}{at})") from None
+    except RecursionError:
+        raise ValueError(f"{where}: JSON nested too deeply (more than about {sys.getrecursionlimit()} levels of "
+                         "arrays / objects)") from None
 
 
 def load_json(path: str | Path) -> Any:

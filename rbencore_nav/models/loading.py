@@ -19,6 +19,9 @@ from typing import Any
 import torch
 from transformers import Qwen2VLImageProcessorPil, Qwen3VLProcessor
 
+from rbencore_nav.core.strict_json import load_json
+from rbencore_nav.models.weights import WeightsError, check_loading_info, checkpoint_weight_files, safetensors_shapes
+
 logger = logging.getLogger(__name__)
 
 #: One Qwen3-VL visual token covers 32×32 px (16 px patches, 2×2 merge).
@@ -26,6 +29,8 @@ PIXELS_PER_TOKEN = 32 * 32
 DEFAULT_MIN_PIXELS = PIXELS_PER_TOKEN
 DEFAULT_MAX_PIXELS = 256 * PIXELS_PER_TOKEN
 SUPPORTED_MODEL_TYPES = ("qwen3_vl", "qwen3_vl_moe")
+ARCHITECTURES = {"qwen3_vl": "Qwen3VLForConditionalGeneration", "qwen3_vl_moe": "Qwen3VLMoeForConditionalGeneration"}
+"""The model class each supported ``model_type`` loads; ``config.json``'s ``architectures`` must agree."""
 
 
 class ImageOnlyQwen3VLProcessor(Qwen3VLProcessor):
@@ -66,9 +71,16 @@ def read_model_type(path: Path) -> str:
     cfg_file = path / "config.json"
     if not cfg_file.is_file():
         raise FileNotFoundError(f"{cfg_file}: no config.json; is {path} a Hugging Face checkpoint folder?")
-    model_type = json.loads(cfg_file.read_text(encoding="utf-8")).get("model_type")
+    cfg = load_json(cfg_file)
+    if not isinstance(cfg, dict):
+        raise ValueError(f"{cfg_file}: expected a JSON object, got {type(cfg).__name__}")
+    model_type = cfg.get("model_type")
     if model_type not in SUPPORTED_MODEL_TYPES:
         raise ValueError(f"{cfg_file}: model_type {model_type!r} is not supported; valid: {SUPPORTED_MODEL_TYPES}")
+    archs = cfg.get("architectures")
+    if archs is not None and ARCHITECTURES[model_type] not in (archs if isinstance(archs, list) else [archs]):
+        raise WeightsError(f"{cfg_file}: model_type {model_type!r} needs architectures "
+                           f"[{ARCHITECTURES[model_type]!r}], the file says {archs!r} (architecture mismatch)")
     return model_type
 
 
@@ -123,6 +135,10 @@ def load_base(path: str | Path, *, device: str | torch.device | None = None, dty
         min_pixels: Smallest image area after resizing (images are upscaled to it), in pixels.
         max_pixels: Largest image area after resizing; one visual token per 32×32 px.
 
+    The weights must match the model exactly (:mod:`rbencore_nav.models.weights`): a missing, unexpected or
+    mis-shaped tensor, a truncated file, a pickle-only checkpoint or an ``architectures`` entry of another model
+    type is a :class:`~rbencore_nav.models.weights.WeightsError` naming the file, never a half-random model.
+
     Returns:
         ``(model, processor)``: the model in eval mode on ``device`` (``model.device``/``model.dtype`` record
         where it went) and an :class:`ImageOnlyQwen3VLProcessor`.
@@ -137,11 +153,16 @@ def load_base(path: str | Path, *, device: str | torch.device | None = None, dty
     dt = resolve_dtype(dtype, dev)
     tokenizer = AutoTokenizer.from_pretrained(str(path), local_files_only=True)
     processor = build_processor(path, tokenizer, load_image_processor(path, min_pixels, max_pixels))
+    files = checkpoint_weight_files(path)
+    for file in files:
+        safetensors_shapes(file)  # a truncated or foreign file is refused here, named
     cls = Qwen3VLForConditionalGeneration if model_type == "qwen3_vl" else AutoModelForImageTextToText
-    kwargs: dict[str, Any] = {"dtype": dt, "local_files_only": True}
+    kwargs: dict[str, Any] = {"dtype": dt, "local_files_only": True, "use_safetensors": True,
+                              "output_loading_info": True, "ignore_mismatched_sizes": True}
     if dev.type == "cuda":
         kwargs["device_map"] = {"": str(dev)}
-    model = cls.from_pretrained(str(path), **kwargs)
+    model, info = cls.from_pretrained(str(path), **kwargs)
+    check_loading_info(files[0] if len(files) == 1 else path, info, type(model).__name__)
     if dev.type != "cuda":
         model = model.to(dev)
     model.eval()

@@ -61,11 +61,13 @@ import torch
 
 from rbencore_nav.core.provenance import atomic_write_json, env_block
 from rbencore_nav.core.records import Demonstration, PrimitiveType, ReasoningTrace
+from rbencore_nav.core.strict_json import load_json
 from rbencore_nav.encore.refine import Candidate, Proposal
 from rbencore_nav.encore.sequences import KINDS, Sequence, action_segments, format_action, render
 from rbencore_nav.models.loading import DEFAULT_MAX_PIXELS, DEFAULT_MIN_PIXELS, load_base
 from rbencore_nav.models.records import REASONER_FILE, TARGET_REGEX, Generation, ReasonerConfig
 from rbencore_nav.models.training import IGNORE_INDEX, TrainingMixin, target_mask
+from rbencore_nav.models.weights import load_checked_adapter
 
 logger = logging.getLogger(__name__)
 
@@ -286,16 +288,14 @@ class Qwen3VLReasoner(TrainingMixin):
                 same function with one matrix product per projection instead of three, about twice as fast to sample
                 and score on a CPU; such a reasoner cannot train or be saved.
         """
-        from peft import PeftModel
-
         adapter_dir = _find_adapter_dir(Path(run_dir_or_adapter_dir))
-        cfg = ReasonerConfig.from_dict(json.loads((adapter_dir / REASONER_FILE).read_text(encoding="utf-8")))
+        cfg = ReasonerConfig.from_dict(load_json(adapter_dir / REASONER_FILE))
         base = Path(base_path) if base_path is not None else _resolve_from(cfg.base_path, adapter_dir)
         if image_root is None and cfg.image_root is not None:
             image_root = _resolve_from(cfg.image_root, adapter_dir)
         model, processor = load_base(base, device=device, dtype=dtype, min_pixels=cfg.min_pixels,
                                      max_pixels=cfg.max_pixels)
-        pm = PeftModel.from_pretrained(model, str(adapter_dir), is_trainable=trainable)
+        pm = load_checked_adapter(model, adapter_dir, trainable=trainable)
         pm.eval()
         changes: dict[str, Any] = {"base_path": str(base), "device": str(pm.device),
                                    "dtype": str(pm.dtype).replace("torch.", "")}

@@ -273,6 +273,8 @@ class TransformersBackend(VQABackend):
         import torch
         from transformers import AutoModelForImageTextToText, AutoProcessor
 
+        from rbencore_nav.models.weights import check_loading_info
+
         model_type = json.loads((self.path / "config.json").read_text(encoding="utf-8")).get("model_type")
         if model_type in ("qwen3_vl", "qwen3_vl_moe"):
             from rbencore_nav.models.loading import load_base
@@ -282,8 +284,11 @@ class TransformersBackend(VQABackend):
         else:
             device = self.device or ("cuda" if torch.cuda.is_available() else "cpu")
             self._processor = AutoProcessor.from_pretrained(self.path, local_files_only=True)
-            self._model = AutoModelForImageTextToText.from_pretrained(
-                self.path, local_files_only=True, dtype=self.dtype or "auto").to(device).eval()
+            model, info = AutoModelForImageTextToText.from_pretrained(
+                self.path, local_files_only=True, dtype=self.dtype or "auto", use_safetensors=True,
+                output_loading_info=True, ignore_mismatched_sizes=True)
+            check_loading_info(self.path, info, type(model).__name__)
+            self._model = model.to(device).eval()
         self._processor.tokenizer.padding_side = "left"
         logger.info("transformers VQA backend: %s (%s) from %s", type(self._model).__name__, model_type, self.path)
 
