@@ -41,6 +41,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=bounded_int(0), default=0, help="seed of the --limit subset (default: 0)")
     parser.add_argument("--max-invalid-fraction", type=unit_fraction, default=0.05,
                         help="exit 1 when more than this fraction of records is skipped (default: 0.05)")
+    parser.add_argument("--allow-external-paths", action="store_true",
+                        help="accept front images that resolve (symlinks followed) outside --images-dir / --dataroot")
     parser.add_argument("--json", action="store_true", help="print the full report as JSON")
 
 
@@ -52,7 +54,7 @@ def run(args: argparse.Namespace) -> int:
     report = convert_nuscenes(args.annotations, split_file=args.split_file, split=args.split,
                               images_dir=args.images_dir, dataroot=args.dataroot, out_dir=args.out,
                               skip_invalid=args.skip_invalid, limit=args.limit, seed=args.seed,
-                              version=args.version)
+                              version=args.version, allow_external_paths=args.allow_external_paths)
     if args.json:
         print(json.dumps(report.to_dict(), indent=2))
     else:

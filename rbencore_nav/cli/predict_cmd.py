@@ -38,6 +38,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="generation cap (default: the run's predict.max_new_tokens)")
     p.add_argument("--batch-size", type=bounded_int(1), default=16, help="demos per generate call (default: 16)")
     p.add_argument("--limit", type=bounded_int(0), default=0, help="predict only the first N demonstrations")
+    p.add_argument("--allow-external-paths", action="store_true",
+                   help="read image paths of --demos that resolve outside its folder (refused by default)")
     p.add_argument("--sample-ids", default=None, metavar="IDS_OR_FILE",
                    help="navigation: predict only demonstrations of these samples (meta.sample_id): a split.json "
                         "(its test side; SPLIT.json:train for the other), a file with one id per line, or a,b,c")
@@ -55,7 +57,7 @@ def run(args: argparse.Namespace) -> int:
     folder, flag = (args.base, "--base") if zeroshot else (args.run_dir, "--run-dir")
     if not Path(folder).is_dir():
         raise FileNotFoundError(f"{flag} {folder}: no such folder")
-    demos = load_demos_jsonl(args.demos)
+    demos = load_demos_jsonl(args.demos, allow_external_paths=args.allow_external_paths)
     if args.sample_ids:
         from rbencore_nav.datasets.navitrace.split import parse_id_list
 

@@ -55,6 +55,8 @@ class DataConfig:
                     "data.train holds every demonstration, the split's train side trains and its test side is "
                     "evaluated (data.val stays empty)")
     eval_gt: str = _f("", "planning eval bundle / reference GT folder, or NaviTrace parquet folder")
+    allow_external_paths: bool = _f(False, "source 'jsonl': accept image paths that resolve outside the JSONL "
+                                    "file's folder (refused by default)")
     primitives: list = _f([], "restrict to these primitive names (empty = all of the domain)", items="str")
     extra_primitives: list = _f([], "user primitives: list of {name, tag, style, description}", items="primitive")
     highway_episodes: int = _f(24, "highway: number of episodes to simulate", ge=1)

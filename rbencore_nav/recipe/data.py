@@ -10,6 +10,7 @@ import math
 from dataclasses import dataclass
 from pathlib import Path
 
+from rbencore_nav.core.paths import contained_path
 from rbencore_nav.core.records import Demonstration, PrimitiveType, primitive_set, read_jsonl
 from rbencore_nav.recipe.config import RecipeConfig
 
@@ -43,8 +44,17 @@ class DataBundle:
     eval_samples: tuple[str, ...] = ()
 
 
-def load_demos_jsonl(path: str | Path) -> list[Demonstration]:
-    """Read demonstrations; relative image paths are resolved against the JSONL file's folder."""
+def load_demos_jsonl(path: str | Path, *, allow_external_paths: bool = False) -> list[Demonstration]:
+    """Read demonstrations; image paths are resolved (symlinks followed) against the JSONL file's folder.
+
+    Args:
+        path: The JSONL file.
+        allow_external_paths: Accept image paths that resolve outside the file's folder (``../x``, an absolute
+            path elsewhere, a symlink pointing out); without it they are refused naming file, line and field.
+
+    Returns:
+        The demonstrations, with absolute resolved image paths.
+    """
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"demonstrations file not found: {path}")
@@ -54,8 +64,9 @@ def load_demos_jsonl(path: str | Path) -> list[Demonstration]:
             demo = Demonstration.from_dict(rec)
         except (ValueError, TypeError, KeyError) as exc:
             raise ValueError(f"{path}:{i}: {exc}") from None
-        images = tuple(str((path.parent / p).resolve()) if not Path(p).is_absolute() else p
-                       for p in demo.context.images)
+        images = tuple(str(contained_path(p, path.parent, where=f"{path}:{i}: field 'context.images[{j}]'",
+                                          allow_external=allow_external_paths))
+                       for j, p in enumerate(demo.context.images))
         out.append(dataclasses.replace(demo, context=dataclasses.replace(demo.context, images=images)))
     ids = [d.id for d in out]
     if len(set(ids)) != len(ids):
@@ -176,9 +187,10 @@ def _jsonl(cfg: RecipeConfig) -> DataBundle:
     (then ``eval_samples`` are the split's held-out sample ids)."""
     if not cfg.data.train:
         raise ValueError("config data.source 'jsonl' needs data.train (and data.val or data.split for evaluation)")
-    demos = load_demos_jsonl(cfg.data.train)
+    external = cfg.data.allow_external_paths
+    demos = load_demos_jsonl(cfg.data.train, allow_external_paths=external)
     if not cfg.data.split:
-        val = load_demos_jsonl(cfg.data.val) if cfg.data.val else []
+        val = load_demos_jsonl(cfg.data.val, allow_external_paths=external) if cfg.data.val else []
         return DataBundle(_cap(demos, cfg.data.max_train), _cap(val, cfg.data.max_val), _types(cfg),
                           cfg.data.eval_gt, "jsonl")
     from rbencore_nav.datasets.navitrace.split import read_split, split_demos

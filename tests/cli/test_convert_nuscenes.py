@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from rbencore_nav.cli.main import main
+from rbencore_nav.core.paths import safe_file_name
 from rbencore_nav.core.records import read_jsonl
 from rbencore_nav.datasets.nuscenes.samples import make_nuscenes_samples
 
@@ -108,7 +109,9 @@ def test_convert_bundled_val_counts_and_fields(tmp_path, capsys):
     assert first["action"] == PAPER_PLAN
     assert first["primitives"]["Mission Goal"] == "FORWARD"  # final x = 0.25 m: |x| < 2 m
     assert first["primitives"]["Driving Plan"] == "STOP"  # the paper example's plan
-    assert first["context"]["images"] == [str(BUNDLED / "images" / f"{raw[0]['token']}.jpg")]
+    image = first["context"]["images"][0]  # placed inside --out under the token's one-to-one name
+    assert image == f"images/{safe_file_name(raw[0]['token'], '.jpg')}"
+    assert (out / image).read_bytes() == (BUNDLED / "images" / f"{raw[0]['token']}.jpg").read_bytes()
     for r, demo in zip(raw, rows, strict=True):  # action = ego_fut_traj without the current (0, 0)
         np.testing.assert_allclose(demo["action"], np.asarray(r["ego_fut_traj"])[1:], atol=0)
 
@@ -169,3 +172,46 @@ def test_convert_rasterises_a_hand_placed_box(tmp_path):
         assert _cells(occ[t]) == _hand_cells(t + 1, with_pedestrian=False), t
         assert _cells(occ3[t]) == _hand_cells(t + 1, with_pedestrian=True), t
     assert [len(_cells(occ[t])) for t in range(6)] == [95] * 6  # 45 + 50
+
+
+@pytest.fixture
+def hostile(samples, tmp_path):
+    """Annotations whose tokens escape --images-dir: ``../outside/evil``, an absolute path, and a token whose
+    ``<token>.jpg`` is a symlink pointing out; the fourth record is ordinary."""
+    import os
+    import shutil
+
+    from rbencore_nav.datasets.nuscenes.convert import load_annotations
+
+    images, outside = tmp_path / "images", tmp_path / "outside"
+    shutil.copytree(samples.images, images)
+    outside.mkdir()
+    (outside / "evil.jpg").write_bytes(b"not for you")
+    records = load_annotations(samples.val)
+    records[0]["token"] = "../outside/evil"
+    records[1]["token"] = str(outside / "evil")
+    (images / f"{records[2]['token']}.jpg").unlink()
+    os.symlink(outside / "evil.jpg", images / f"{records[2]['token']}.jpg")
+    ann = tmp_path / "ann.json"
+    ann.write_text(json.dumps(records))
+    return ann, images, records
+
+
+def test_tokens_escaping_the_images_dir_are_refused(hostile, tmp_path, capsys):
+    ann, images, records = hostile
+    argv = ["convert", "nuscenes", "--annotations", str(ann), "--images-dir", str(images)]
+    assert main([*argv, "--out", str(tmp_path / "a")]) == 2
+    err = capsys.readouterr().err
+    assert f"{ann}: record '../outside/evil': field 'image': ../outside/evil.jpg resolves to " in err
+    assert "outside" in err and "--allow-external-paths" in err
+    assert main([*argv, "--out", str(tmp_path / "b"), "--skip-invalid", "--max-invalid-fraction", "1"]) == 0
+    report = json.loads((tmp_path / "b" / "report.json").read_text())
+    assert [(s["token"], s["field"]) for s in report["skipped"]] == [(r["token"], "image") for r in records[:3]]
+    assert report["n_converted"] == len(records) - 3
+    out = tmp_path / "c"
+    assert main([*argv, "--out", str(out), "--allow-external-paths"]) == 0
+    rows = list(read_jsonl(out / "demos.jsonl"))
+    assert len(rows) == len(records)
+    for r in rows:  # every image lies inside --out, so the demonstrations load without the flag
+        assert (out / r["context"]["images"][0]).resolve().is_relative_to(out.resolve())
+    assert (out / rows[0]["context"]["images"][0]).read_bytes() == b"not for you"

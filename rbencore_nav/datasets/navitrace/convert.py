@@ -17,17 +17,19 @@ from typing import Any
 
 import numpy as np
 
+from rbencore_nav.core.paths import FileNameRegistry, safe_file_name
 from rbencore_nav.core.records import Context, Demonstration
 from rbencore_nav.datasets.navitrace.split import scene_id
 from rbencore_nav.evaluation.navitrace_files import NaviTraceSample, iter_navitrace
 
 logger = logging.getLogger(__name__)
 
+_UNSAFE_EXT = re.compile(r"[^A-Za-z0-9]")
+
 def image_filename(sample: NaviTraceSample) -> str:
-    """A filesystem-safe image file name for ``sample`` (``<sanitised id>.<ext>``)."""
-    safe = re.sub(r"[^A-Za-z0-9._-]", "_", sample.sample_id)
+    """The image file name of ``sample``: ``<sanitised id>-<hash>.<ext>`` (:func:`safe_file_name`, one-to-one)."""
     ext = {"jpeg": "jpg"}.get(sample.image_format, sample.image_format)
-    return f"{safe}.{ext}"
+    return safe_file_name(sample.sample_id, f".{_UNSAFE_EXT.sub('_', ext)}")
 
 
 def normalise_trace(trace_px: np.ndarray, width: int, height: int) -> np.ndarray:
@@ -110,8 +112,9 @@ def _limited(parquet: str | Path, split: str | None, limit: int | None) -> Itera
 
 def _writing_images(samples: Iterable[NaviTraceSample], image_dir: Path) -> Iterator[NaviTraceSample]:
     image_dir.mkdir(parents=True, exist_ok=True)
+    names = FileNameRegistry()
     for s in samples:
-        (image_dir / image_filename(s)).write_bytes(s.image_bytes)
+        (image_dir / names.claim(image_filename(s), s.sample_id)).write_bytes(s.image_bytes)
         yield s
 
 

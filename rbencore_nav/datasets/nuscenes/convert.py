@@ -5,8 +5,12 @@ Each record (keyed by a nuScenes keyframe ``sample`` token) becomes one driving 
 
 * **context**: the ``ego`` block **without** its ``Mission Goal:`` line (current state, CAN bus, 2 s history),
   under the normalised header ``*****Ego States:*****``, plus the front camera image: ``<images_dir>/<token>.jpg``
-  or, with ``dataroot``, the ``CAM_FRONT`` sample_data path from nuscenes-devkit. Image paths in ``demos.jsonl``
-  are relative to ``out_dir`` when the image lies inside it, absolute otherwise.
+  or, with ``dataroot``, the ``CAM_FRONT`` sample_data path from nuscenes-devkit. That source path must resolve
+  (symlinks followed) inside ``images_dir`` / ``dataroot`` (a token such as ``../../x`` or a symlinked
+  ``<token>.jpg`` pointing out is refused unless ``allow_external_paths``); the image is then placed in
+  ``out_dir/images/`` (a hard link, or a copy across file systems) under the one-to-one name
+  :func:`rbencore_nav.core.paths.safe_file_name` gives the token, and ``demos.jsonl`` records it relative to
+  ``out_dir``, so the output folder holds everything its demonstrations read.
 * **action**: the six waypoints of ``planning_target`` (``Planned Trajectory:\\n[(x,y), ...]``), read with
   bracket matching + ``ast.literal_eval``. When the record carries the numeric array ``ego_fut_traj`` (our
   extension, Agent-Driver pickle layout ``(7, 2)`` with the current point first, or ``(6, 2)``) the array is
@@ -36,7 +40,9 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import re
+import shutil
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -45,6 +51,7 @@ from typing import Any
 import numpy as np
 
 from rbencore_nav.core.numbers import real_array
+from rbencore_nav.core.paths import contained_path, safe_file_name
 from rbencore_nav.core.provenance import atomic_write_json, env_block
 from rbencore_nav.core.records import Context, Demonstration, write_jsonl
 from rbencore_nav.core.strict_json import DECODER, DuplicateKeyError, line_of_duplicate, load_json, read_text
@@ -349,17 +356,19 @@ class ConversionReport:
 # ------------------------------------------------------------------------------------------------ images
 
 
-def images_dir_lookup(images_dir: str | Path) -> Callable[[str], str]:
-    """Token -> ``<images_dir>/<token>.jpg``; a missing file raises naming the token and field ``image``."""
+def images_dir_lookup(images_dir: str | Path, allow_external: bool = False) -> Callable[[str], str]:
+    """Token -> ``<images_dir>/<token>.jpg`` resolved; a path outside ``images_dir`` (unless ``allow_external``)
+    or a missing file raises naming the token and field ``image``."""
     root = Path(images_dir)
     if not root.is_dir():
         raise FileNotFoundError(f"images dir {root} does not exist")
 
     def lookup(token: str) -> str:
-        path = root / f"{token}.jpg"
+        path = contained_path(f"{token}.jpg", root, where=f"record {token!r}: field 'image'",
+                              allow_external=allow_external)
         if not path.is_file():
             raise ValueError(f"record {token!r}: field 'image': {path} not found")
-        return str(path.resolve())
+        return str(path)
 
     return lookup
 
@@ -375,13 +384,37 @@ def load_devkit(dataroot: str | Path, version: str) -> Any:
     return NuScenes(version=version, dataroot=str(dataroot), verbose=False)
 
 
-def devkit_front_image(nusc: Any, token: str) -> str:
-    """Absolute CAM_FRONT image path of ``token`` (``sample`` -> ``sample_data`` -> file)."""
+def devkit_front_image(nusc: Any, token: str, allow_external: bool = False) -> str:
+    """Absolute CAM_FRONT image path of ``token`` (``sample`` -> ``sample_data`` -> file), inside the dataroot
+    unless ``allow_external``."""
     try:
         sample = nusc.get("sample", token)
     except KeyError:
         raise ValueError(f"record {token!r}: field 'image': token not in the nuScenes tables") from None
-    return str(Path(nusc.get_sample_data_path(sample["data"]["CAM_FRONT"])).resolve())
+    path = nusc.get_sample_data_path(sample["data"]["CAM_FRONT"])
+    return str(contained_path(path, nusc.dataroot, where=f"record {token!r}: field 'image' (sample_data filename)",
+                              allow_external=allow_external))
+
+
+def place_image(src: str | Path, out_dir: Path, token: str) -> str:
+    """The image ``src`` as a path relative to ``out_dir``: as it is when it already lies inside ``out_dir``, else
+    placed at ``out_dir/images/<safe_file_name(token)>.jpg`` (a hard link, or a copy when linking fails)."""
+    src, out_r = Path(src).resolve(), out_dir.resolve()
+    if out_r in src.parents:
+        return str(src.relative_to(out_r))
+    rel = f"images/{safe_file_name(token, src.suffix or '.jpg')}"
+    dst = out_dir / rel
+    if dst.is_file() and os.path.samefile(src, dst):
+        return rel
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    tmp = dst.with_name(f".{dst.name}.tmp")
+    tmp.unlink(missing_ok=True)
+    try:
+        os.link(src, tmp)
+    except OSError:
+        shutil.copyfile(src, tmp)
+    os.replace(tmp, dst)
+    return rel
 
 
 def devkit_boxes(nusc: Any, token: str, n_future: int = HORIZON) -> list[list[dict[str, Any]] | None]:
@@ -538,11 +571,7 @@ def _convert_one(token: str, record: Mapping[str, Any], image_fn: Callable[[str]
     text = parse_ego(record_ego(record, token)).context_text()
     images: tuple[str, ...] = ()
     if image_fn is not None:
-        path = Path(image_fn(token))
-        try:
-            images = (str(path.relative_to(out_dir.resolve())),)
-        except ValueError:
-            images = (str(path),)
+        images = (place_image(image_fn(token), out_dir, token),)
     fields = sorted(k for k in TEXT_FIELDS if record.get(k) is not None)
     demo = Demonstration(id=token, domain="driving", context=Context(images=images, text=text), action=action,
                          primitives=primitives, meta={**meta, "fields": fields})
@@ -593,11 +622,11 @@ def _split_tokens(split_file: str | Path | None, split: str | None) -> set[str] 
     return set(splits[split])
 
 
-def _image_source(images_dir: str | Path | None, nusc: Any) -> Callable[[str], str] | None:
+def _image_source(images_dir: str | Path | None, nusc: Any, allow_external: bool) -> Callable[[str], str] | None:
     if images_dir is not None:
-        return images_dir_lookup(images_dir)
+        return images_dir_lookup(images_dir, allow_external)
     if nusc is not None:
-        return lambda token: devkit_front_image(nusc, token)
+        return lambda token: devkit_front_image(nusc, token, allow_external)
     logger.warning("no images_dir or dataroot: demonstrations have no front image")
     return None
 
@@ -605,7 +634,8 @@ def _image_source(images_dir: str | Path | None, nusc: Any) -> Callable[[str], s
 def convert_nuscenes(annotations: str | Path, split_file: str | Path | None = None, split: str | None = "val",
                      images_dir: str | Path | None = None, dataroot: str | Path | None = None,
                      out_dir: str | Path | None = None, skip_invalid: bool = False, limit: int | None = None,
-                     seed: int = 0, version: str = "v1.0-trainval") -> ConversionReport:
+                     seed: int = 0, version: str = "v1.0-trainval", allow_external_paths: bool = False
+                     ) -> ConversionReport:
     """Convert a ``data_samples_*.json`` file into ``demos.jsonl``, ``report.json`` and ``eval_bundle/``.
 
     Args:
@@ -619,6 +649,7 @@ def convert_nuscenes(annotations: str | Path, split_file: str | Path | None = No
         limit: Keep a seeded random subset of this many records (input order preserved).
         seed: Seed of that subset.
         version: nuScenes version for ``dataroot``.
+        allow_external_paths: Accept front-image paths that resolve outside ``images_dir`` / ``dataroot``.
 
     Returns:
         The :class:`ConversionReport` (also written to ``out_dir/report.json``).
@@ -631,7 +662,7 @@ def convert_nuscenes(annotations: str | Path, split_file: str | Path | None = No
     config = {"annotations": src, "split_file": None if split_file is None else str(split_file), "split": split,
               "images_dir": None if images_dir is None else str(images_dir),
               "dataroot": None if dataroot is None else str(dataroot), "version": version,
-              "skip_invalid": skip_invalid, "limit": limit, "seed": seed}
+              "skip_invalid": skip_invalid, "limit": limit, "seed": seed, "allow_external_paths": allow_external_paths}
     records = load_annotations(annotations)
     split_tokens = _split_tokens(split_file, split)
     skipped: list[dict[str, str]] = []
@@ -639,7 +670,7 @@ def convert_nuscenes(annotations: str | Path, split_file: str | Path | None = No
     if not items and split_tokens is not None:
         raise ValueError(f"{src}: no record belongs to split {split!r} of {split_file} ({len(records)} records)")
     nusc = load_devkit(dataroot, version) if dataroot is not None else None
-    image_fn = _image_source(images_dir, nusc)
+    image_fn = _image_source(images_dir, nusc, allow_external_paths)
     meta = {"source": Path(src).name, "split": split}
     done, absents = [], {}
     for token, rec in items:

@@ -72,6 +72,7 @@ def _occupancy(bundle: Path) -> dict[str, np.ndarray]:
 
 
 def test_dataroot_route_matches_the_gt_boxes_route(tmp_path: Path) -> None:
+    from rbencore_nav.core.paths import safe_file_name
     from rbencore_nav.core.records import Demonstration, read_jsonl
 
     python = devkit_python()
@@ -85,7 +86,10 @@ def test_dataroot_route_matches_the_gt_boxes_route(tmp_path: Path) -> None:
 
     demos = [Demonstration.from_dict(d) for d in read_jsonl(tmp_path / "devkit" / "demos.jsonl")]
     assert [d.id for d in demos] == list(root.tokens)
-    assert [d.context.images for d in demos] == [(str(root.front_images[t].resolve()),) for t in root.tokens]
+    # each CAM_FRONT file, placed inside --out under the token's one-to-one name
+    assert [d.context.images for d in demos] == [(f"images/{safe_file_name(t, '.jpg')}",) for t in root.tokens]
+    assert all((tmp_path / "devkit" / d.context.images[0]).read_bytes() == root.front_images[d.id].read_bytes()
+               for d in demos)
     via_devkit, via_boxes = _occupancy(tmp_path / "devkit" / "eval_bundle"), _occupancy(tmp_path / "boxes" / "eval_bundle")
     assert list(via_devkit["tokens"]) == list(via_boxes["tokens"]) == list(root.tokens)
     for key in ("occ", "occ_stp3"):
