@@ -37,7 +37,7 @@ def run(args: argparse.Namespace) -> int:
         raise SystemExit("--warm-run and --run-dir are required")
     from rbencore_nav.cli.outputs import check_run_dir
     from rbencore_nav.recipe.config import load_config
-    from rbencore_nav.recipe.stages import adapter_digest, run_refine
+    from rbencore_nav.recipe.stages import adapter_digest, locked_run_folder, run_refine
 
     load_config(args.config, args.overrides)  # fail on a bad config before any data or model work
     check_run_dir(args.run_dir)
@@ -45,8 +45,9 @@ def run(args: argparse.Namespace) -> int:
         raise FileNotFoundError(f"--warm-run {args.warm_run}: no such run folder (train --stage warmstart first)")
     adapter_digest(args.warm_run)  # names the folder when it holds no trained adapter
 
-    cfg, data, _ = load_recipe(args, need_base=False)
-    out = run_refine(cfg, args.warm_run, args.run_dir, data, overwrite=args.overwrite)
+    with locked_run_folder(Path(args.run_dir)):  # a second process on this run folder is refused before any work
+        cfg, data, _ = load_recipe(args, need_base=False)
+        out = run_refine(cfg, args.warm_run, args.run_dir, data, overwrite=args.overwrite)
     if "primitive_stats" not in out:
         return 0  # non-zero ranks
     rows = out["primitive_stats"].get("primitives", out["primitive_stats"])

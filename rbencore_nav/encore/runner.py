@@ -31,6 +31,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from rbencore_nav.core.locks import folder_lock
 from rbencore_nav.core.progress import progress_bar
 from rbencore_nav.core.records import read_jsonl, write_jsonl
 from rbencore_nav.encore.refine import RefineRecord, refine
@@ -207,6 +208,9 @@ def refine_to_jsonl(demos: Iterable[Any], model: Any, k: int, out_path: str | Pa
 
     Returns:
         A :class:`RefineRunReport`.
+
+    Raises:
+        FolderBusyError: Another process is writing this shard (its lock ``.<shard name>.lock`` names the PID).
     """
     if flush_every < 1:
         raise ValueError(f"flush_every must be >= 1, got {flush_every!r}")
@@ -216,6 +220,17 @@ def refine_to_jsonl(demos: Iterable[Any], model: Any, k: int, out_path: str | Pa
            "weighting": weighting, "malformed": malformed, **dict(run_extra or {})}
     path = Path(out_path)
     path.parent.mkdir(parents=True, exist_ok=True)
+    with folder_lock(path.parent, what=f"refine shard {path.name} in", name=f".{path.name}.lock"):
+        return _refine_locked(chunks, shard_ids, run, path, model, k, seed=seed, temperature=temperature, rank=rank,
+                              world_size=world_size, trace_to_dict=trace_to_dict, flush_every=flush_every,
+                              weighting=weighting, malformed=malformed, on_record=on_record)
+
+
+def _refine_locked(chunks: list[list[Any]], shard_ids: set[str], run: dict[str, Any], path: Path, model: Any, k: int,
+                   *, seed: int, temperature: float, rank: int, world_size: int,
+                   trace_to_dict: Callable[[Any], Any] | None, flush_every: int, weighting: str, malformed: str,
+                   on_record: Callable[[Any], None] | None) -> RefineRunReport:
+    """:func:`refine_to_jsonl` once its shard is locked: resume, refine the missing chunks, append."""
     done, truncated = _scan_existing(path, run, shard_ids)
     todo = [c for c in chunks if not all(d.id in done for d in c)]
     n_todo = sum(1 for c in todo for d in c if d.id not in done)

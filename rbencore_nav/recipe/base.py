@@ -20,6 +20,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from rbencore_nav.core.locks import folder_lock
 from rbencore_nav.core.provenance import atomic_write_json, config_hash
 from rbencore_nav.core.records import Demonstration, PrimitiveType
 from rbencore_nav.recipe.config import RecipeConfig
@@ -77,6 +78,14 @@ def _cached(root: Path, prefix: str, spec: dict[str, Any], build: Any) -> Path:
     if (out / STAMP).is_file():
         log.info("reusing base checkpoint %s", out)
         return out
+    with folder_lock(out.parent, what="base cache", wait=True):  # one builder; the others wait, then reuse it
+        if (out / STAMP).is_file():
+            log.info("reusing base checkpoint %s (built by another process)", out)
+            return out
+        return _build(out, spec, build)
+
+
+def _build(out: Path, spec: dict[str, Any], build: Any) -> Path:
     tmp = out.with_name(f".{out.name}.building")
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.parent.mkdir(parents=True, exist_ok=True)

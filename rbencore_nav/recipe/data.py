@@ -10,6 +10,7 @@ import math
 from dataclasses import dataclass
 from pathlib import Path
 
+from rbencore_nav.core.locks import folder_lock
 from rbencore_nav.core.paths import contained_path
 from rbencore_nav.core.records import Demonstration, PrimitiveType, primitive_set, read_jsonl
 from rbencore_nav.recipe.config import RecipeConfig
@@ -208,17 +209,19 @@ def _jsonl(cfg: RecipeConfig) -> DataBundle:
 
 
 def prepare_data(cfg: RecipeConfig, root: str | Path) -> DataBundle:
-    """Load (generating or converting first when needed) the demonstrations of ``cfg`` under ``root``."""
+    """Load (generating or converting first when needed) the demonstrations of ``cfg`` under ``root``.
+
+    Generated and converted sources are written under ``root/data`` by one process at a time: another process
+    preparing the same root waits for it (:func:`rbencore_nav.core.locks.folder_lock`), then reuses its files.
+    """
     root = Path(root)
-    if cfg.data.source == "highway":
-        return _highway(cfg, root)
-    if cfg.data.source == "nuscenes-sample":
-        return _nuscenes_sample(cfg, root)
-    if cfg.data.source == "navitrace-sample":
-        if cfg.data.domain != "navigation":
-            raise ValueError(f"config data.source 'navitrace-sample' needs data.domain 'navigation', "
-                             f"got {cfg.data.domain!r}")
-        return _navitrace_sample(cfg, root)
+    if cfg.data.source == "navitrace-sample" and cfg.data.domain != "navigation":
+        raise ValueError(f"config data.source 'navitrace-sample' needs data.domain 'navigation', "
+                         f"got {cfg.data.domain!r}")
+    makers = {"highway": _highway, "nuscenes-sample": _nuscenes_sample, "navitrace-sample": _navitrace_sample}
+    if cfg.data.source in makers:
+        with folder_lock(root / "data", what="data cache", wait=True):
+            return makers[cfg.data.source](cfg, root)
     if cfg.data.source == "jsonl":
         return _jsonl(cfg)
     raise ValueError(f"config data.source must be one of {', '.join(map(repr, SOURCES))}, got {cfg.data.source!r}")

@@ -26,6 +26,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from rbencore_nav.core.locks import folder_lock
 from rbencore_nav.core.provenance import atomic_write_json, config_hash, env_block
 from rbencore_nav.core.records import PrimitiveType, ReasoningTrace
 from rbencore_nav.recipe.config import RecipeConfig
@@ -205,6 +206,19 @@ def continue_reasoner(parent: str | Path, base: Path) -> Any:
 
 
 @contextmanager
+def locked_run_folder(run_dir: Path) -> Iterator[None]:
+    """Hold ``run_dir``'s lock (:func:`rbencore_nav.core.locks.folder_lock`): a second process on the same run
+    folder is refused naming this one's PID. Under torchrun only rank 0 locks (the ranks of one launch share it)."""
+    from rbencore_nav.encore.runner import dist_info
+
+    if dist_info().rank != 0:
+        yield
+        return
+    with folder_lock(run_dir, what="run folder"):
+        yield
+
+
+@contextmanager
 def stage_log(run_dir: Path) -> Iterator[None]:
     """Copy this package's INFO-and-above log records into ``run_dir/log.txt`` while a stage runs."""
     run_dir.mkdir(parents=True, exist_ok=True)
@@ -238,7 +252,7 @@ def run_train_stage(cfg: RecipeConfig, stage: str, run_dir: str | Path, data: Da
     Returns:
         The stage record (also written to ``run_dir/stage.json``; the log goes to ``run_dir/log.txt``).
     """
-    with stage_log(Path(run_dir)):
+    with locked_run_folder(Path(run_dir)), stage_log(Path(run_dir)):
         return _run_train_stage(cfg, stage, Path(run_dir), data, base, refined, parent, overwrite, callbacks)
 
 
@@ -285,7 +299,7 @@ def run_refine(cfg: RecipeConfig, warm_dir: str | Path, run_dir: str | Path, dat
     Writes ``refined.rank<r>-of-<w>.jsonl`` per rank (incremental, resumable), then rank 0 merges them into
     ``refined.jsonl`` (original demo order) and writes ``primitive_stats.json`` and ``stage.json``.
     """
-    with stage_log(Path(run_dir)):
+    with locked_run_folder(Path(run_dir)), stage_log(Path(run_dir)):
         return _run_refine(cfg, warm_dir, Path(run_dir), data, overwrite)
 
 
