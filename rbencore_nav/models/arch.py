@@ -87,6 +87,8 @@ def load_arch_config(path: str | Path) -> Any:
         data = json.loads(p.read_text(encoding="utf-8"))
     except (OSError, ValueError) as exc:
         raise ValueError(f"{p}: not a readable config.json ({exc})") from None
+    except RecursionError:
+        raise ValueError(f"{p}: not a readable config.json (nested too deeply)") from None
     model_type = data.get("model_type") if isinstance(data, dict) else None
     if model_type not in SUPPORTED_MODEL_TYPES:
         raise ValueError(f"{p}: field 'model_type' is {model_type!r}; supported: {SUPPORTED_MODEL_TYPES}")

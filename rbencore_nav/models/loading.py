@@ -10,7 +10,6 @@ Example:
 
 from __future__ import annotations
 
-import json
 import logging
 import os
 from pathlib import Path
@@ -91,7 +90,10 @@ def read_chat_template(path: Path, tokenizer: Any) -> str:
         return jinja.read_text(encoding="utf-8")
     js = path / "chat_template.json"
     if js.is_file():
-        return json.loads(js.read_text(encoding="utf-8"))["chat_template"]
+        data = load_json(js)
+        if not isinstance(data, dict) or not isinstance(data.get("chat_template"), str):
+            raise ValueError(f"{js}: expected an object with a string field 'chat_template'")
+        return data["chat_template"]
     template = getattr(tokenizer, "chat_template", None)
     if not template:
         raise ValueError(f"{path}: no chat template (chat_template.jinja / chat_template.json / tokenizer_config)")

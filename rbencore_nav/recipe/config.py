@@ -248,6 +248,8 @@ def read_config_file(path: str | Path) -> tuple[dict[str, Any], dict[str, int]]:
         data = yaml.load(text, Loader=_Loader)  # noqa: S506 - _Loader is a SafeLoader
     except yaml.YAMLError as exc:
         raise _yaml_error(where, exc) from None
+    except RecursionError:
+        raise ConfigError(f"{where}: YAML nested too deeply (a recipe config is sections of keys)") from None
     if node is None or data is None:
         return {}, {}
     if not isinstance(data, dict):
@@ -446,6 +448,8 @@ def parse_override(text: str) -> tuple[str, Any]:
     except yaml.YAMLError as exc:
         raise ConfigError(f"{where}: {key}: the value is not valid YAML: "
                           f"{one_line(getattr(exc, 'problem', None) or exc)}") from None
+    except RecursionError:
+        raise ConfigError(f"{where}: {key}: the value is nested too deeply") from None
     return key, value
 
 

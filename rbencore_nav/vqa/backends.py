@@ -273,9 +273,11 @@ class TransformersBackend(VQABackend):
         import torch
         from transformers import AutoModelForImageTextToText, AutoProcessor
 
+        from rbencore_nav.core.strict_json import load_json
         from rbencore_nav.models.weights import check_loading_info
 
-        model_type = json.loads((self.path / "config.json").read_text(encoding="utf-8")).get("model_type")
+        cfg = load_json(self.path / "config.json")
+        model_type = cfg.get("model_type") if isinstance(cfg, dict) else None
         if model_type in ("qwen3_vl", "qwen3_vl_moe"):
             from rbencore_nav.models.loading import load_base
 

@@ -130,8 +130,9 @@ def _read_cache(path: Path, sample_id: str, embodiment: str, prompt: str) -> str
         return None
     try:
         rec = json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, json.JSONDecodeError) as exc:
-        raise ValueError(f"VQA cache file {path} is unreadable ({exc}); delete it to regenerate") from None
+    except (OSError, json.JSONDecodeError, RecursionError) as exc:
+        raise ValueError(f"VQA cache file {path} is unreadable ({type(exc).__name__}); delete it to regenerate"
+                         ) from None
     if (rec.get("sample_id"), rec.get("embodiment"), rec.get("prompt_hash")) != (
             sample_id, embodiment, _prompt_hash(prompt)) or not isinstance(rec.get("text"), str):
         raise ValueError(f"VQA cache file {path} does not match key ({sample_id!r}, {embodiment!r})")
