@@ -7,18 +7,23 @@
   :meth:`StagedOutputs.commit` moves them into place together. Files that are replaced are first moved aside;
   when a move fails the new files are removed and the old ones restored, so a failure never leaves a partial
   set (one new CSV next to an old summary). New files get the process umask (plain ``open``).
+* :func:`staged_folder` does the same for a whole folder written by a library (an adapter's
+  ``save_pretrained``): written aside, renamed into place only when complete, with umask modes.
 """
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
+import re
 import shutil
 import tempfile
+from collections.abc import Iterator
 from pathlib import Path
 from types import TracebackType
 
-from rbencore_nav.core.provenance import write_text_synced
+from rbencore_nav.core.provenance import umask_mode, write_text_synced
 
 logger = logging.getLogger(__name__)
 
@@ -133,3 +138,68 @@ class StagedOutputs:
                 self._keep = True
                 logger.error("could not restore %s from %s (%s); the old file is kept there", self.dest / name,
                              backup / name, exc)
+
+
+def apply_umask(folder: str | Path) -> None:
+    """Give ``folder`` and the regular files directly inside it the modes the process umask gives new ones.
+
+    Some writers ignore the umask (safetensors writes weights 0600, ``tempfile.mkdtemp`` makes 0700 folders);
+    every output of this package follows the umask like a plain ``open``.
+    """
+    folder = Path(folder)
+    os.chmod(folder, umask_mode(0o777))
+    for f in folder.iterdir():
+        if f.is_file() and not f.is_symlink():
+            os.chmod(f, umask_mode())
+
+
+def _os_error(exc: BaseException) -> OSError | None:
+    """``exc`` as an ``OSError`` when it is one or wraps one (safetensors reports ``... (os error 28)``)."""
+    if isinstance(exc, OSError):
+        return exc
+    m = re.search(r"os error (\d+)", str(exc))
+    return OSError(int(m.group(1)), os.strerror(int(m.group(1)))) if m else None
+
+
+@contextlib.contextmanager
+def staged_folder(dest: str | Path) -> Iterator[Path]:
+    """A fresh hidden sibling folder that replaces ``dest`` (a folder) when the ``with`` block succeeds.
+
+    The block writes into the yielded folder; on success its modes follow the umask (:func:`apply_umask`) and it
+    is renamed to ``dest`` (an old ``dest`` is moved aside first and removed after). On any exception the staged
+    folder is removed and ``dest`` is left as it was, so a full disk never leaves a partial folder. An I/O error
+    (also one wrapped by a library, e.g. safetensors' ``os error 28``) is re-raised as an ``OSError`` naming
+    ``dest`` (exit 2 in the CLI).
+
+    Yields:
+        The staging folder (same parent as ``dest``, so relative paths computed for ``dest`` hold there).
+    """
+    dest = Path(dest)
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{dest.name}.staging-", dir=dest.parent))
+    try:
+        yield tmp
+        apply_umask(tmp)
+        _swap_in(tmp, dest)
+    except BaseException as exc:
+        shutil.rmtree(tmp, ignore_errors=True)
+        err = _os_error(exc) if isinstance(exc, Exception) else None
+        if err is None:
+            raise
+        raise OSError(err.errno, f"could not write {dest}: {err.strerror or err}; nothing was left there "
+                                 "(the previous contents, if any, are unchanged)") from None
+
+
+def _swap_in(tmp: Path, dest: Path) -> None:
+    if not dest.exists():
+        os.replace(tmp, dest)
+        return
+    old = dest.with_name(f".{dest.name}.replaced-{os.getpid()}")
+    shutil.rmtree(old, ignore_errors=True)
+    os.replace(dest, old)
+    try:
+        os.replace(tmp, dest)
+    except OSError:
+        os.replace(old, dest)
+        raise
+    shutil.rmtree(old, ignore_errors=True)

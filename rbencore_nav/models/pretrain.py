@@ -26,6 +26,7 @@ import numpy as np
 import torch
 
 from rbencore_nav.core.progress import train_progress_callback
+from rbencore_nav.core.staging import apply_umask
 from rbencore_nav.models.loading import load_base
 from rbencore_nav.models.training import LogCallback
 
@@ -141,6 +142,7 @@ def pretrain_checkpoint(base_dir: str | Path, out_dir: str | Path, texts: Sequen
         if (base_dir / name).is_file():
             shutil.copy2(base_dir / name, out / name)
     shutil.rmtree(out / "trainer", ignore_errors=True)
+    apply_umask(out)  # safetensors writes the weights 0600
     curve = tuple((int(h["step"]), float(h["loss"])) for h in trainer.state.log_history if "loss" in h)
     n_tokens = int(blocks.numel())
     logger.info("pretrained %s for %d steps in %.1f s on %d tokens; final loss %s", out, result.global_step,

@@ -60,6 +60,7 @@ import torch
 
 from rbencore_nav.core.provenance import atomic_write_json, env_block
 from rbencore_nav.core.records import Demonstration, PrimitiveType, ReasoningTrace
+from rbencore_nav.core.staging import apply_umask, staged_folder
 from rbencore_nav.core.strict_json import load_json
 from rbencore_nav.encore.refine import Candidate, Proposal
 from rbencore_nav.encore.sequences import KINDS, Sequence, action_segments, format_action, render
@@ -318,16 +319,22 @@ class Qwen3VLReasoner(TrainingMixin):
         return self._merged
 
     def save(self, adapter_dir: str | Path) -> Path:
-        """Write the adapter, tokenizer, image processor, chat template and ``reasoner.json`` to ``adapter_dir``."""
+        """Write the adapter, tokenizer, image processor, chat template and ``reasoner.json`` to ``adapter_dir``.
+
+        The folder is written aside and renamed into place when complete (:func:`staged_folder`): a full disk
+        raises ``OSError`` naming ``adapter_dir`` and leaves no partial adapter (an older one stays unchanged).
+        """
         if self.merged:
             raise ValueError("save: this reasoner was loaded for inference (LoRA merged); load it with trainable=True")
         out = Path(adapter_dir)
-        out.mkdir(parents=True, exist_ok=True)
-        self.model.save_pretrained(str(out))
-        return self._save_meta(out)
+        with staged_folder(out) as tmp:
+            self.model.save_pretrained(str(tmp))
+            self._save_meta(tmp, final=out)
+        return out
 
-    def _save_meta(self, out: Path) -> Path:
-        """Everything :meth:`save` writes except the adapter weights."""
+    def _save_meta(self, out: Path, final: Path | None = None) -> Path:
+        """Everything :meth:`save` writes except the adapter weights, into ``out`` (``final``: the folder ``out``
+        becomes, for the log; a sibling, so recorded relative paths are the same); file modes follow the umask."""
         out.mkdir(parents=True, exist_ok=True)
         self.tokenizer.save_pretrained(str(out))
         self.processor.image_processor.save_pretrained(str(out))
@@ -336,7 +343,8 @@ class Qwen3VLReasoner(TrainingMixin):
                       base_path=_relative_to(self.config.base_path, out),
                       image_root=None if self.config.image_root is None else _relative_to(self.config.image_root, out))
         atomic_write_json(out / REASONER_FILE, {**cfg.to_dict(), "env": env_block(cfg.to_dict())})
-        logger.info("saved reasoner adapter to %s", out)
+        apply_umask(out)
+        logger.info("saved reasoner adapter to %s", final or out)
         return out
 
     # ------------------------------------------------------------------ properties

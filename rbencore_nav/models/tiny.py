@@ -19,6 +19,8 @@ from pathlib import Path
 
 import numpy as np
 
+from rbencore_nav.core.staging import apply_umask
+
 logger = logging.getLogger(__name__)
 
 #: Qwen2/2.5/3 special tokens in Qwen order (real ids start at 151643 with ``<|endoftext|>``).
@@ -241,6 +243,7 @@ def build_tiny_checkpoint(out_dir: str | Path, *, corpus_texts: Sequence[str], h
     tok.save_pretrained(out)
     (out / "chat_template.jinja").write_text(CHAT_TEMPLATE, encoding="utf-8")
     build_image_processor(image_edge).save_pretrained(out)
+    apply_umask(out)  # safetensors writes the weights 0600
     n_params = sum(p.numel() for p in model.parameters())
     logger.info("tiny Qwen3-VL checkpoint at %s: %d parameters, vocab %d", out, n_params, len(tok))
     return out
