@@ -45,7 +45,6 @@ from __future__ import annotations
 import contextlib
 import copy
 import hashlib
-import json
 import logging
 import os
 import time
@@ -61,11 +60,14 @@ import torch
 
 from rbencore_nav.core.provenance import atomic_write_json, env_block
 from rbencore_nav.core.records import Demonstration, PrimitiveType, ReasoningTrace
+from rbencore_nav.core.staging import apply_umask, staged_folder
+from rbencore_nav.core.strict_json import load_json
 from rbencore_nav.encore.refine import Candidate, Proposal
 from rbencore_nav.encore.sequences import KINDS, Sequence, action_segments, action_text, render
 from rbencore_nav.models.loading import DEFAULT_MAX_PIXELS, DEFAULT_MIN_PIXELS, load_base
 from rbencore_nav.models.records import REASONER_FILE, TARGET_REGEX, Generation, ReasonerConfig
 from rbencore_nav.models.training import IGNORE_INDEX, TrainingMixin, target_mask
+from rbencore_nav.models.weights import load_checked_adapter
 
 logger = logging.getLogger(__name__)
 
@@ -290,16 +292,14 @@ class Qwen3VLReasoner(TrainingMixin):
                 same function with one matrix product per projection instead of three, about twice as fast to sample
                 and score on a CPU; such a reasoner cannot train or be saved.
         """
-        from peft import PeftModel
-
         adapter_dir = _find_adapter_dir(Path(run_dir_or_adapter_dir))
-        cfg = ReasonerConfig.from_dict(json.loads((adapter_dir / REASONER_FILE).read_text(encoding="utf-8")))
+        cfg = ReasonerConfig.from_dict(load_json(adapter_dir / REASONER_FILE))
         base = Path(base_path) if base_path is not None else _resolve_from(cfg.base_path, adapter_dir)
         if image_root is None and cfg.image_root is not None:
             image_root = _resolve_from(cfg.image_root, adapter_dir)
         model, processor = load_base(base, device=device, dtype=dtype, min_pixels=cfg.min_pixels,
                                      max_pixels=cfg.max_pixels)
-        pm = PeftModel.from_pretrained(model, str(adapter_dir), is_trainable=trainable)
+        pm = load_checked_adapter(model, adapter_dir, trainable=trainable)
         pm.eval()
         changes: dict[str, Any] = {"base_path": str(base), "device": str(pm.device),
                                    "dtype": str(pm.dtype).replace("torch.", "")}
@@ -323,16 +323,22 @@ class Qwen3VLReasoner(TrainingMixin):
         return self._merged
 
     def save(self, adapter_dir: str | Path) -> Path:
-        """Write the adapter, tokenizer, image processor, chat template and ``reasoner.json`` to ``adapter_dir``."""
+        """Write the adapter, tokenizer, image processor, chat template and ``reasoner.json`` to ``adapter_dir``.
+
+        The folder is written aside and renamed into place when complete (:func:`staged_folder`): a full disk
+        raises ``OSError`` naming ``adapter_dir`` and leaves no partial adapter (an older one stays unchanged).
+        """
         if self.merged:
             raise ValueError("save: this reasoner was loaded for inference (LoRA merged); load it with trainable=True")
         out = Path(adapter_dir)
-        out.mkdir(parents=True, exist_ok=True)
-        self.model.save_pretrained(str(out))
-        return self._save_meta(out)
+        with staged_folder(out) as tmp:
+            self.model.save_pretrained(str(tmp))
+            self._save_meta(tmp, final=out)
+        return out
 
-    def _save_meta(self, out: Path) -> Path:
-        """Everything :meth:`save` writes except the adapter weights."""
+    def _save_meta(self, out: Path, final: Path | None = None) -> Path:
+        """Everything :meth:`save` writes except the adapter weights, into ``out`` (``final``: the folder ``out``
+        becomes, for the log; a sibling, so recorded relative paths are the same); file modes follow the umask."""
         out.mkdir(parents=True, exist_ok=True)
         self.tokenizer.save_pretrained(str(out))
         self.processor.image_processor.save_pretrained(str(out))
@@ -341,7 +347,8 @@ class Qwen3VLReasoner(TrainingMixin):
                       base_path=_relative_to(self.config.base_path, out),
                       image_root=None if self.config.image_root is None else _relative_to(self.config.image_root, out))
         atomic_write_json(out / REASONER_FILE, {**cfg.to_dict(), "env": env_block(cfg.to_dict())})
-        logger.info("saved reasoner adapter to %s", out)
+        apply_umask(out)
+        logger.info("saved reasoner adapter to %s", final or out)
         return out
 
     # ------------------------------------------------------------------ properties

@@ -55,6 +55,8 @@ class DataConfig:
                     "data.train holds every demonstration, the split's train side trains and its test side is "
                     "evaluated (data.val stays empty)")
     eval_gt: str = _f("", "planning eval bundle / reference GT folder, or NaviTrace parquet folder")
+    allow_external_paths: bool = _f(False, "source 'jsonl': accept image paths that resolve outside the JSONL "
+                                    "file's folder (refused by default)")
     primitives: list = _f([], "restrict to these primitive names (empty = all of the domain)", items="str")
     extra_primitives: list = _f([], "user primitives: list of {name, tag, style, description}", items="primitive")
     highway_episodes: int = _f(24, "highway: number of episodes to simulate", ge=1)
@@ -258,6 +260,8 @@ def read_config_file(path: str | Path) -> tuple[dict[str, Any], dict[str, int]]:
         data = yaml.load(text, Loader=_Loader)  # noqa: S506 - _Loader is a SafeLoader
     except yaml.YAMLError as exc:
         raise _yaml_error(where, exc) from None
+    except RecursionError:
+        raise ConfigError(f"{where}: YAML nested too deeply (a recipe config is sections of keys)") from None
     if node is None or data is None:
         return {}, {}
     if not isinstance(data, dict):
@@ -456,6 +460,8 @@ def parse_override(text: str) -> tuple[str, Any]:
     except yaml.YAMLError as exc:
         raise ConfigError(f"{where}: {key}: the value is not valid YAML: "
                           f"{one_line(getattr(exc, 'problem', None) or exc)}") from None
+    except RecursionError:
+        raise ConfigError(f"{where}: {key}: the value is nested too deeply") from None
     return key, value
 
 

@@ -10,6 +10,8 @@ import math
 from dataclasses import dataclass
 from pathlib import Path
 
+from rbencore_nav.core.locks import folder_lock
+from rbencore_nav.core.paths import contained_path
 from rbencore_nav.core.records import Demonstration, PrimitiveType, primitive_set, read_jsonl
 from rbencore_nav.recipe.config import RecipeConfig
 
@@ -43,8 +45,17 @@ class DataBundle:
     eval_samples: tuple[str, ...] = ()
 
 
-def load_demos_jsonl(path: str | Path) -> list[Demonstration]:
-    """Read demonstrations; relative image paths are resolved against the JSONL file's folder."""
+def load_demos_jsonl(path: str | Path, *, allow_external_paths: bool = False) -> list[Demonstration]:
+    """Read demonstrations; image paths are resolved (symlinks followed) against the JSONL file's folder.
+
+    Args:
+        path: The JSONL file.
+        allow_external_paths: Accept image paths that resolve outside the file's folder (``../x``, an absolute
+            path elsewhere, a symlink pointing out); without it they are refused naming file, line and field.
+
+    Returns:
+        The demonstrations, with absolute resolved image paths.
+    """
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"demonstrations file not found: {path}")
@@ -54,8 +65,9 @@ def load_demos_jsonl(path: str | Path) -> list[Demonstration]:
             demo = Demonstration.from_dict(rec)
         except (ValueError, TypeError, KeyError) as exc:
             raise ValueError(f"{path}:{i}: {exc}") from None
-        images = tuple(str((path.parent / p).resolve()) if not Path(p).is_absolute() else p
-                       for p in demo.context.images)
+        images = tuple(str(contained_path(p, path.parent, where=f"{path}:{i}: field 'context.images[{j}]'",
+                                          allow_external=allow_external_paths))
+                       for j, p in enumerate(demo.context.images))
         out.append(dataclasses.replace(demo, context=dataclasses.replace(demo.context, images=images)))
     ids = [d.id for d in out]
     if len(set(ids)) != len(ids):
@@ -183,9 +195,10 @@ def _jsonl(cfg: RecipeConfig) -> DataBundle:
     (then ``eval_samples`` are the split's held-out sample ids)."""
     if not cfg.data.train:
         raise ValueError("config data.source 'jsonl' needs data.train (and data.val or data.split for evaluation)")
-    demos = load_demos_jsonl(cfg.data.train)
+    external = cfg.data.allow_external_paths
+    demos = load_demos_jsonl(cfg.data.train, allow_external_paths=external)
     if not cfg.data.split:
-        val = load_demos_jsonl(cfg.data.val) if cfg.data.val else []
+        val = load_demos_jsonl(cfg.data.val, allow_external_paths=external) if cfg.data.val else []
         return DataBundle(_cap(demos, cfg.data.max_train), _cap(val, cfg.data.max_val), _types(cfg),
                           cfg.data.eval_gt, "jsonl")
     from rbencore_nav.datasets.navitrace.split import read_split, split_demos
@@ -203,17 +216,19 @@ def _jsonl(cfg: RecipeConfig) -> DataBundle:
 
 
 def prepare_data(cfg: RecipeConfig, root: str | Path) -> DataBundle:
-    """Load (generating or converting first when needed) the demonstrations of ``cfg`` under ``root``."""
+    """Load (generating or converting first when needed) the demonstrations of ``cfg`` under ``root``.
+
+    Generated and converted sources are written under ``root/data`` by one process at a time: another process
+    preparing the same root waits for it (:func:`rbencore_nav.core.locks.folder_lock`), then reuses its files.
+    """
     root = Path(root)
-    if cfg.data.source == "highway":
-        return _highway(cfg, root)
-    if cfg.data.source == "nuscenes-sample":
-        return _nuscenes_sample(cfg, root)
-    if cfg.data.source == "navitrace-sample":
-        if cfg.data.domain != "navigation":
-            raise ValueError(f"config data.source 'navitrace-sample' needs data.domain 'navigation', "
-                             f"got {cfg.data.domain!r}")
-        return _navitrace_sample(cfg, root)
+    if cfg.data.source == "navitrace-sample" and cfg.data.domain != "navigation":
+        raise ValueError(f"config data.source 'navitrace-sample' needs data.domain 'navigation', "
+                         f"got {cfg.data.domain!r}")
+    makers = {"highway": _highway, "nuscenes-sample": _nuscenes_sample, "navitrace-sample": _navitrace_sample}
+    if cfg.data.source in makers:
+        with folder_lock(root / "data", what="data cache", wait=True):
+            return makers[cfg.data.source](cfg, root)
     if cfg.data.source == "jsonl":
         return _jsonl(cfg)
     raise ValueError(f"config data.source must be one of {', '.join(map(repr, SOURCES))}, got {cfg.data.source!r}")
