@@ -35,6 +35,8 @@ class ReasonerConfig:
             relative to the adapter folder).
         max_length: Refuse (never truncate) rows longer than this many tokens (None: no limit).
         score_batch_size: Rows per teacher-forced scoring forward pass.
+        max_rows_per_pass: Sequences sampled together in one decode pass of ``propose`` (0: automatic, see
+            :meth:`~rbencore_nav.models.reasoner.Qwen3VLReasoner.rows_per_pass`); the proposals do not depend on it.
         device, dtype: Where the model ran when saved (informational; loading picks the device again).
     """
 
@@ -52,6 +54,7 @@ class ReasonerConfig:
     image_root: str | None = None
     max_length: int | None = None
     score_batch_size: int = 16
+    max_rows_per_pass: int = 0
     device: str = "cpu"
     dtype: str = "float32"
 

@@ -24,10 +24,11 @@ forward does the slicing, so no submodule is called outside the wrapped model.
 
 from __future__ import annotations
 
+import json
 import logging
 import time
 from collections.abc import Sequence as Seq
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -136,31 +137,49 @@ def completion_loss(outputs: Any, labels: torch.Tensor, num_items_in_batch: torc
 class ShuffledLengthGroupedSampler(torch.utils.data.Sampler):
     """Indices in batches of similar length, the batches in random order (module docstring).
 
+    Epoch e's order is a function of ``(seed, e)`` only: one generator seeded with ``seed`` draws the orders of
+    epochs 0, 1, ... in turn, and epoch e replays the draws of the epochs before it. The Trainer calls
+    :meth:`set_epoch` before each epoch, so a run resumed from a checkpoint in epoch e sees the same order as an
+    uninterrupted one (without :meth:`set_epoch`, successive ``__iter__`` calls are successive epochs).
+
     Args:
         lengths: Token length of every row.
         batch_size: Rows per batch (the DataLoader's batch size).
-        generator: Seeded generator; every ``__iter__`` call (one per epoch) draws a new order from it.
+        seed: Seed of the data order.
         mega_batches: Batches per sorted mega-batch (a larger value pads less and mixes less).
     """
 
-    def __init__(self, lengths: Seq[int], batch_size: int, generator: torch.Generator, mega_batches: int = 50) -> None:
+    def __init__(self, lengths: Seq[int], batch_size: int, seed: int, mega_batches: int = 50) -> None:
         self.lengths = torch.as_tensor(list(lengths), dtype=torch.long)
         self.batch_size = int(batch_size)
-        self.generator = generator
+        self.seed = int(seed)
         self.mega = int(mega_batches) * self.batch_size
+        self.epoch: int | None = None
+        self._next_epoch = 0
 
     def __len__(self) -> int:
         return len(self.lengths)
 
-    def __iter__(self):  # noqa: D105
-        perm = torch.randperm(len(self.lengths), generator=self.generator)
+    def set_epoch(self, epoch: int) -> None:
+        """Make the next ``__iter__`` yield epoch ``epoch``'s order."""
+        self.epoch = int(epoch)
+
+    def _draw(self, gen: torch.Generator) -> list[int]:
+        perm = torch.randperm(len(self.lengths), generator=gen)
         batches = []
         for s in range(0, len(perm), self.mega):
             mb = perm[s:s + self.mega]
             mb = mb[torch.argsort(self.lengths[mb], descending=True, stable=True)]
             batches += [mb[i:i + self.batch_size] for i in range(0, len(mb), self.batch_size)]
-        for b in torch.randperm(len(batches), generator=self.generator).tolist():
-            yield from batches[b].tolist()
+        return [i for b in torch.randperm(len(batches), generator=gen).tolist() for i in batches[b].tolist()]
+
+    def __iter__(self):  # noqa: D105
+        epoch = self._next_epoch if self.epoch is None else self.epoch
+        self.epoch, self._next_epoch = None, epoch + 1
+        gen = torch.Generator().manual_seed(self.seed)
+        for _ in range(epoch):
+            self._draw(gen)
+        yield from self._draw(gen)
 
 
 class _CompletionTrainer(Trainer):
@@ -174,9 +193,91 @@ class _CompletionTrainer(Trainer):
     def _get_train_sampler(self, train_dataset: Any = None) -> Any:
         if self._lengths is None:
             return super()._get_train_sampler(train_dataset)
-        gen = torch.Generator().manual_seed(int(self.args.data_seed if self.args.data_seed is not None
-                                                else self.args.seed))
-        return ShuffledLengthGroupedSampler(self._lengths, self.args.per_device_train_batch_size, gen)
+        seed = int(self.args.data_seed if self.args.data_seed is not None else self.args.seed)
+        return ShuffledLengthGroupedSampler(self._lengths, self.args.per_device_train_batch_size, seed)
+
+
+REPORT_TO = ("none", "tensorboard", "wandb")
+"""Trainer integrations ``train.report_to`` accepts (each needs its package: :func:`check_report_to`)."""
+IDENTITY_FILE = "checkpoints.json"
+"""Written next to the Trainer checkpoints: the identity of the training they belong to."""
+
+
+@dataclass(frozen=True)
+class CheckpointPolicy:
+    """Periodic checkpoints and resume of a long training run.
+
+    Attributes:
+        save_steps: Save a Trainer checkpoint (adapter, optimizer, scheduler, RNG states, trainer state) every this
+            many optimizer steps into ``output_dir/checkpoint-<step>`` (0: never, and nothing is resumed).
+        save_total_limit: Keep only the newest this many checkpoints (0: keep all).
+        report_to: ``none``, ``tensorboard`` or ``wandb`` (logs go to the run folder / the wandb project).
+        identity: What the training is (e.g. the stage's config hash), recorded in ``checkpoints.json``; a
+            checkpoint recorded with another identity is never resumed (:func:`resume_checkpoint`).
+        discard_stale: Delete the checkpoints of another identity instead of refusing to start.
+    """
+
+    save_steps: int = 0
+    save_total_limit: int = 0
+    report_to: str = "none"
+    identity: str = ""
+    discard_stale: bool = False
+
+
+def check_report_to(report_to: str) -> None:
+    """Refuse a ``report_to`` that is unknown or whose package is not installed (before any training work).
+
+    Raises:
+        ValueError: An unknown integration.
+        ImportError: Its package is missing (the message says what to install).
+    """
+    import importlib.util
+
+    if report_to not in REPORT_TO:
+        raise ValueError(f"train.report_to must be one of {', '.join(REPORT_TO)}, got {report_to!r}")
+    need = {"tensorboard": ("tensorboard", "tensorboardX"), "wandb": ("wandb",)}.get(report_to, ())
+    if need and not any(importlib.util.find_spec(n) is not None for n in need):
+        raise ImportError(f"train.report_to {report_to!r} needs the {need[0]} package, which is not installed: "
+                          f"pip install {need[0]} (or set train.report_to=none)")
+
+
+def resume_checkpoint(output_dir: Path, policy: CheckpointPolicy, *, is_writer: bool = True) -> str | None:
+    """The latest ``checkpoint-<step>`` of an interrupted run of the same training in ``output_dir``, or None.
+
+    The writer (rank 0) then records ``policy.identity`` in ``output_dir/checkpoints.json``.
+
+    Raises:
+        ValueError: ``output_dir`` holds checkpoints recorded with another identity (another config or other
+            inputs) and ``policy.discard_stale`` is False.
+    """
+    import shutil
+
+    from transformers.trainer_utils import get_last_checkpoint
+
+    if not policy.save_steps:
+        return None
+    last = get_last_checkpoint(str(output_dir)) if output_dir.is_dir() else None
+    marker = output_dir / IDENTITY_FILE
+    recorded = json.loads(marker.read_text(encoding="utf-8")).get("identity") if marker.is_file() else None
+    if last is not None and recorded != policy.identity:
+        if not policy.discard_stale:
+            raise ValueError(f"{output_dir}: holds training checkpoints ({Path(last).name}) of another config or "
+                             "other inputs; pass --overwrite to discard them or use another --run-dir")
+        if is_writer:
+            for old in output_dir.glob("checkpoint-*"):
+                shutil.rmtree(old, ignore_errors=True)
+        last = None
+    if is_writer:
+        atomic_write_json(marker, {"identity": policy.identity})
+    return last
+
+
+def _disable_checkpointing(model: Any) -> None:
+    """Undo the Trainer's activation checkpointing (and its input-gradient hook) after training."""
+    base = model.get_base_model() if hasattr(model, "get_base_model") else model
+    if base.is_activation_checkpointing:
+        base.activation_checkpointing_disable()
+    base.disable_input_require_grads()
 
 
 class TrainingMixin:
@@ -186,7 +287,8 @@ class TrainingMixin:
               batch_size: int = 4, grad_accum: int = 1, max_steps: int = -1, seed: int = 0,
               time_budget_s: float | None = None, logging_steps: int = 10, lr_scheduler_type: str = "linear",
               warmup_steps: int | float = 0, group_by_length: bool = True, save: bool = True,
-              callbacks: Seq[TrainerCallback] = ()) -> TrainReport:
+              callbacks: Seq[TrainerCallback] = (), gradient_checkpointing: bool = False,
+              checkpoints: CheckpointPolicy | None = None) -> TrainReport:
         """Supervised LoRA training on rendered sequences with ``transformers.Trainer``.
 
         The loss is the mean NLL over completion tokens (prompt, prefix and padding are masked and never reach
@@ -208,6 +310,10 @@ class TrainingMixin:
             group_by_length: Batch rows of similar length (``LengthGroupedSampler``) instead of uniform shuffling.
             save: Save the adapter and report at the end (rank 0 only).
             callbacks: Extra ``TrainerCallback`` objects (e.g. progress bars or intermediate evaluations).
+            gradient_checkpointing: Activation checkpointing of every decoder layer (transformers' mechanism,
+                non-reentrant ``torch.utils.checkpoint``; the same loss and gradients for less memory).
+            checkpoints: Periodic Trainer checkpoints in ``output_dir/checkpoint-<step>`` and the automatic resume
+                from the latest one (:class:`CheckpointPolicy`; None: no checkpoints, no resume).
 
         Returns:
             The :class:`TrainReport` (loss curve, steps, runtime, trained tokens).
@@ -219,17 +325,23 @@ class TrainingMixin:
         if not self.trainable_parameters() or getattr(self, "merged", False):
             raise ValueError("train: the reasoner has no trainable parameters (loaded with trainable=False?)")
         out = Path(output_dir)
+        policy = checkpoints or CheckpointPolicy()
+        check_report_to(policy.report_to)
         budget = TimeBudgetCallback(time_budget_s) if time_budget_s is not None else None
         on_cuda = self.device.type == "cuda"
+        saving = {"save_strategy": "steps", "save_steps": policy.save_steps,
+                  "save_total_limit": policy.save_total_limit or None} if policy.save_steps else {"save_strategy": "no"}
         args = TrainingArguments(
             output_dir=str(out), num_train_epochs=epochs, max_steps=max_steps, learning_rate=lr,
             per_device_train_batch_size=batch_size, gradient_accumulation_steps=grad_accum,
             lr_scheduler_type=lr_scheduler_type, warmup_steps=warmup_steps, weight_decay=0.0, seed=seed,
-            data_seed=seed, logging_strategy="steps", logging_steps=logging_steps, save_strategy="no",
-            report_to="none", remove_unused_columns=False, dataloader_num_workers=0, label_names=["labels"],
-            use_cpu=not on_cuda, bf16=on_cuda and self.dtype == torch.bfloat16,
+            data_seed=seed, logging_strategy="steps", logging_steps=logging_steps, **saving,
+            report_to=policy.report_to, remove_unused_columns=False, dataloader_num_workers=0,
+            label_names=["labels"], use_cpu=not on_cuda, bf16=on_cuda and self.dtype == torch.bfloat16,
             disable_tqdm=True, ddp_find_unused_parameters=False,  # the bar: train_progress_callback
-            include_num_input_tokens_seen="non_padding")
+            include_num_input_tokens_seen="non_padding", activation_checkpointing=gradient_checkpointing,
+            activation_checkpointing_kwargs={"use_reentrant": False} if gradient_checkpointing else None)
+        resume = resume_checkpoint(out, policy, is_writer=args.process_index == 0)
         dataset = CompletionDataset(sequences, self.encode, self.row_length)
         callbacks = [LogCallback(), train_progress_callback(), *([budget] if budget else []), *callbacks]
         trainer = _CompletionTrainer(model=self.model, args=args, train_dataset=dataset, data_collator=self.collate,
@@ -237,7 +349,13 @@ class TrainingMixin:
                                      lengths=dataset.lengths() if group_by_length else None)
         trainer.remove_callback(PrinterCallback)  # it prints to stdout; LogCallback logs instead
         t0 = time.perf_counter()
-        result = trainer.train()
+        if resume is not None:
+            logger.info("resuming the interrupted training from %s", resume)
+        try:
+            result = trainer.train(resume_from_checkpoint=resume)
+        finally:
+            if gradient_checkpointing:
+                _disable_checkpointing(self.model)
         runtime = time.perf_counter() - t0
         self.model.eval()
         curve = tuple((int(h["step"]), float(h["loss"])) for h in trainer.state.log_history if "loss" in h)

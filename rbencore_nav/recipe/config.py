@@ -113,6 +113,16 @@ class TrainConfig:
                               ge=0.0)
     group_by_length: bool = _f(True, "batch rows of similar token length (less padding)")
     warmup_steps: float = _f(0.0, "learning-rate warmup steps (< 1: fraction of training)", ge=0.0)
+    gradient_checkpointing: bool = _f(False, "activation checkpointing of every decoder layer (transformers, "
+                                      "non-reentrant): the same loss and gradients, a fraction of the activation "
+                                      "memory, ~30 % more compute; on for the real-model configs")
+    save_steps: int = _f(0, "save a resumable checkpoint (adapter, optimizer, scheduler, RNG state) every this many "
+                         "optimizer steps into RUN_DIR/checkpoint-<step>; re-running an interrupted stage resumes "
+                         "from the latest (0 = no checkpoints)", ge=0)
+    save_total_limit: int = _f(2, "keep only the newest this many checkpoints (0 = all)", ge=0)
+    logging_steps: int = _f(10, "loss logging period in optimizer steps", ge=1)
+    report_to: str = _f("none", "also log to 'tensorboard' (RUN_DIR/runs) or 'wandb' (needs the package installed)",
+                        choices=("none", "tensorboard", "wandb"))
 
 
 @dataclass(frozen=True)
@@ -120,8 +130,12 @@ class RefineConfig:
     k: int = _f(16, "posterior samples per demonstration (paper: AV 16, navigation 4)", ge=1)
     temperature: float = _f(1.0, "posterior sampling temperature (paper: 1.0, navigation 0.7)", gt=0.0)
     max_new_tokens: int = _f(256, "cap on generated reasoning tokens per candidate", ge=1)
-    batch_size: int = _f(16, "demonstrations per batched posterior-sampling call (fixes the batch composition, "
-                         "so it is part of the run's identity)", ge=1)
+    batch_size: int = _f(16, "demonstrations per batched posterior-sampling call (the unit of resume; part of "
+                         "the run's identity)", ge=1)
+    max_rows_per_pass: int = _f(0, "cap on sequences (demos x K) sampled together in one decode pass: the call's "
+                                "batch_size x K rows are split into passes of at most this many, with the same "
+                                "records whatever the split (0 = automatic: all rows on CPU, as many as the free GPU "
+                                "memory holds on CUDA)", ge=0)
     weighting: str = _f("joint", "importance weights: 'joint' (exact, p(Z,A|C)/q(Z|C,A)) or 'action' (ablation: "
                         "log p(A|C,Z) only)", choices=("joint", "action"))
     malformed: str = _f("keep", "malformed candidates: 'keep' (exact SIR, weighed as sampled) or 'reject' "
@@ -132,7 +146,8 @@ class RefineConfig:
 @dataclass(frozen=True)
 class PredictConfig:
     max_new_tokens: int = _f(384, "cap on generated tokens (reasoning + action)", ge=1)
-    batch_size: int = _f(16, "generation batch size", ge=1)
+    batch_size: int = _f(16, "generation batch size (on CUDA lowered to what the free GPU memory holds, logged)",
+                         ge=1)
     action_forcing: bool = _f(False, "also predict with action forcing (answer the action directly)")
 
 

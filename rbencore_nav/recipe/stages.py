@@ -122,10 +122,21 @@ predict, eval, closed loop, baselines, name) never change what a training stage 
 REFINE_SECTIONS = ("seed", "refine")
 
 
+OPERATIONAL_FIELDS = {"train": ("gradient_checkpointing", "save_steps", "save_total_limit", "logging_steps",
+                               "report_to"),
+                     "refine": ("max_rows_per_pass",)}
+"""Fields that change how a stage runs (memory, checkpoints, logs) but not what it produces: not in its identity."""
+
+
 def recipe_sections(cfg: RecipeConfig, names: Sequence[str]) -> dict[str, Any]:
-    """The named top-level parts of the recipe config (what a stage's identity is made of)."""
+    """The named top-level parts of the recipe config (what a stage's identity is made of), without the
+    :data:`OPERATIONAL_FIELDS`."""
     full = cfg.to_dict()
-    return {n: full[n] for n in names}
+    out = {n: full[n] for n in names}
+    for section, keys in OPERATIONAL_FIELDS.items():
+        if section in out:
+            out[section] = {k: v for k, v in out[section].items() if k not in keys}
+    return out
 
 
 def checkpoint_digest(path: Path) -> str:
@@ -261,13 +272,18 @@ def _run_train_stage(cfg: RecipeConfig, stage: str, run_dir: Path, data: DataBun
     seqs, facts = spec.build(cfg, data, refined)
     if not seqs:
         raise ValueError(f"stage {stage!r}: no training sequences (no training demonstrations?)")
+    from rbencore_nav.models.training import CheckpointPolicy
+
     reasoner = create_reasoner(cfg, base, data.types) if parent is None else continue_reasoner(parent, base)
     t = cfg.train
     steps = cfg.warmstart.steps if stage == "warmstart" and cfg.warmstart.steps > 0 else t.max_steps
     report = reasoner.train(seqs, output_dir=run_dir, epochs=t.epochs, lr=t.lr, batch_size=t.batch_size,
                             grad_accum=t.grad_accum, max_steps=steps, seed=cfg.seed,
                             time_budget_s=t.time_budget_s or None, group_by_length=t.group_by_length,
-                            warmup_steps=t.warmup_steps, callbacks=callbacks)
+                            warmup_steps=t.warmup_steps, callbacks=callbacks, logging_steps=t.logging_steps,
+                            gradient_checkpointing=t.gradient_checkpointing,
+                            checkpoints=CheckpointPolicy(t.save_steps, t.save_total_limit, t.report_to,
+                                                         identity=config_hash(resolved), discard_stale=overwrite))
     kinds: dict[str, int] = {}
     for s in seqs:
         kinds[s.kind] = kinds.get(s.kind, 0) + 1
@@ -305,7 +321,8 @@ def _run_refine(cfg: RecipeConfig, warm_dir: str | Path, run_dir: Path, data: Da
     reasoner = Qwen3VLReasoner.load(warm_dir, trainable=False)
     r = cfg.refine
     # the posterior's generation cap for refinement (propose takes the reasoner's default)
-    reasoner.config = dataclasses.replace(reasoner.config, max_new_tokens=r.max_new_tokens)
+    reasoner.config = dataclasses.replace(reasoner.config, max_new_tokens=r.max_new_tokens,
+                                          max_rows_per_pass=r.max_rows_per_pass)
     shard = run_dir / f"refined.rank{dist.rank}-of-{dist.world_size}.jsonl"
     extra = {"max_new_tokens": r.max_new_tokens, "warm_adapter": adapter_digest(warm_dir)}
     rep = refine_to_jsonl(list(data.train), reasoner, r.k, shard, seed=cfg.seed, temperature=r.temperature,
