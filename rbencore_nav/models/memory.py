@@ -156,28 +156,87 @@ def training_memory(arch: ArchSummary, *, frozen: int, trainable: int, batch: in
     return MemoryEstimate("train" + (" with activation checkpointing" if checkpointing else ""), tuple(lines), shape)
 
 
+def prefill_bytes_per_token(arch: ArchSummary, dtype_bytes: int) -> int:
+    """Transient bytes per prompt token while one decoder layer runs the prefill (hidden in / out / residual, the
+    q / k / v projections and the MLP's two intermediates; no activation is kept for backward)."""
+    q, kv = arch.heads * arch.head_dim, arch.kv_heads * arch.head_dim
+    inter = max(arch.intermediate, arch.top_k * arch.moe_intermediate)
+    return (3 * arch.hidden + q + 2 * kv + 2 * inter) * dtype_bytes
+
+
+SAMPLING_LOGIT_BYTES = 12
+"""Per row and vocabulary entry while sampling one token: float32 logits, their log-softmax and the Gumbel noise."""
+RESERVE_GIB = 1.0
+"""Free memory a pass leaves unused at run time (allocator fragmentation, kernel workspaces)."""
+
+
+def generation_row_bytes(arch: ArchSummary, *, prompt_len: int, new_tokens: int, dtype_bytes: int) -> float:
+    """Bytes one generated row adds to a pass: its key/value cache (prompt + cap tokens), its prefill working set
+    (:func:`prefill_bytes_per_token`) and its sampling logits."""
+    return float((prompt_len + new_tokens) * arch.kv_bytes_per_token(dtype_bytes)
+                 + prompt_len * prefill_bytes_per_token(arch, dtype_bytes) + arch.vocab * SAMPLING_LOGIT_BYTES)
+
+
+def max_generation_rows(arch: ArchSummary, *, free_bytes: float, prompt_len: int, new_tokens: int,
+                        dtype_bytes: int) -> int:
+    """Rows of one generation pass that fit ``free_bytes`` (memory not yet used: weights already subtracted),
+    keeping :data:`RESERVE_GIB` unused; 0 when not even one row fits."""
+    row = generation_row_bytes(arch, prompt_len=prompt_len, new_tokens=new_tokens, dtype_bytes=dtype_bytes)
+    return max(0, int((free_bytes - RESERVE_GIB * GIB) // row))
+
+
 def generation_memory(arch: ArchSummary, *, params: int, trainable: int, rows: int, prompt_len: int,
-                      new_tokens: int, score_rows: int, dtype: str, title: str) -> MemoryEstimate:
-    """Per-GPU memory of a batched ``generate`` (refine / predict run data-parallel: a full replica per GPU).
+                      new_tokens: int, dtype: str, title: str) -> MemoryEstimate:
+    """Per-GPU memory of one generation pass (refine / predict run data-parallel: a full replica per GPU).
 
     Args:
         arch: Architecture dimensions.
         params: Base parameter count; trainable: LoRA parameters (float32).
-        rows: Sequences generated together (refine: demos per call x K; predict: batch size).
+        rows: Sequences decoded together (refine: rows per pass of demos x K; predict: the batch).
         prompt_len, new_tokens: Prompt tokens and the generation cap (the KV cache holds both).
-        score_rows: Rows per teacher-forced scoring pass (refine scores the K candidates: its logits).
         dtype: Weight / cache dtype.
-        title: Label (``"refine generate"``, ``"predict generate"``).
+        title: Label (``"refine sample"``, ``"predict generate"``).
     """
     b = DTYPE_BYTES[dtype]
     kv = arch.kv_bytes_per_token(b)
     seq = prompt_len + new_tokens
+    pre = prefill_bytes_per_token(arch, b)
     lines = [MemoryLine("weights", params * b, f"{params:,} x {b} B"),
              MemoryLine("LoRA weights", trainable * 4.0, f"{trainable:,} x 4 B"),
-             MemoryLine("KV cache", rows * seq * kv, f"{rows} rows x {seq:,} tokens x {kv:,} B")]
-    if score_rows:
-        lines.append(MemoryLine("scoring logits", score_rows * new_tokens * arch.vocab * (b + 4.0),
-                                f"{score_rows} rows x {new_tokens:,} x {arch.vocab:,} x ({b} + 4) B"))
-    lines.append(MemoryLine("framework overhead", OVERHEAD_GIB * GIB, f"{OVERHEAD_GIB} GiB assumed"))
-    return MemoryEstimate(title, tuple(lines), f"{rows} rows, {prompt_len:,} prompt + {new_tokens:,} new tokens, "
-                          f"{dtype}")
+             MemoryLine("KV cache", rows * seq * kv, f"{rows} rows x {seq:,} tokens x {kv:,} B"),
+             MemoryLine("prefill working set (one layer)", rows * prompt_len * pre,
+                        f"{rows} rows x {prompt_len:,} tokens x {pre:,} B"),
+             MemoryLine("sampling logits", rows * arch.vocab * float(SAMPLING_LOGIT_BYTES),
+                        f"{rows} rows x {arch.vocab:,} x {SAMPLING_LOGIT_BYTES} B"),
+             MemoryLine("framework overhead", OVERHEAD_GIB * GIB, f"{OVERHEAD_GIB} GiB assumed")]
+    return MemoryEstimate(title, tuple(lines), f"{rows} rows per pass, {prompt_len:,} prompt + {new_tokens:,} new "
+                          f"tokens, {dtype}")
+
+
+def scoring_memory(arch: ArchSummary, *, params: int, trainable: int, rows: int, prompt_len: int,
+                   new_tokens: int, dtype: str, title: str) -> MemoryEstimate:
+    """Per-GPU memory of one teacher-forced scoring pass of ``rows`` candidates after one cached prompt.
+
+    Args:
+        arch: Architecture dimensions.
+        params: Base parameter count; trainable: LoRA parameters (float32).
+        rows: Candidates per pass (``score_batch_size``, at most K).
+        prompt_len, new_tokens: The shared prompt and the scored continuation length (the cap).
+        dtype: Weight / cache dtype.
+        title: Label (``"refine score"``).
+    """
+    b = DTYPE_BYTES[dtype]
+    kv = arch.kv_bytes_per_token(b)
+    seq = prompt_len + new_tokens
+    pre = prefill_bytes_per_token(arch, b)
+    lines = [MemoryLine("weights", params * b, f"{params:,} x {b} B"),
+             MemoryLine("LoRA weights", trainable * 4.0, f"{trainable:,} x 4 B"),
+             MemoryLine("KV cache (prompt copied per row)", (rows + 1) * seq * kv,
+                        f"({rows} rows + the prompt) x {seq:,} tokens x {kv:,} B"),
+             MemoryLine("forward working set (one layer)", max(prompt_len, rows * new_tokens) * pre,
+                        f"max({prompt_len:,}, {rows} x {new_tokens:,}) tokens x {pre:,} B"),
+             MemoryLine("scoring logits", rows * new_tokens * arch.vocab * (b + 4.0),
+                        f"{rows} rows x {new_tokens:,} x {arch.vocab:,} x ({b} + 4) B"),
+             MemoryLine("framework overhead", OVERHEAD_GIB * GIB, f"{OVERHEAD_GIB} GiB assumed")]
+    return MemoryEstimate(title, tuple(lines), f"{rows} rows per pass, {prompt_len:,} prompt + {new_tokens:,} "
+                          f"scored tokens, {dtype}")

@@ -24,9 +24,16 @@ proposal the candidates came from.
 Vision placeholder tokens are never generated (``SUPPRESSED_TOKENS``: suppressed in ``generate`` and
 renormalised away in every score, so log q is that of the sampler that really ran).
 
-Determinism: ``propose`` samples all K candidates of all demonstrations of a call in one ``generate`` under a
-seed derived from the call's per-demo seeds; the result depends on the batch composition (the runner fixes it:
-:mod:`rbencore_nav.encore.runner`). ``generate`` with ``temperature=0`` is greedy.
+Determinism and memory: ``propose`` samples the demos x K candidates of a call in passes of at most
+``max_rows_per_pass`` rows (automatic on CUDA: what the free memory holds), so its peak memory does not grow with
+K x demos. Candidate j of a demonstration draws its Gumbel noise from its own generator, seeded from the
+demonstration's seed and j (:func:`candidate_seed`), and its log q is the teacher-forced score of the sampled ids
+in passes of ``score_batch_size`` candidates of that demonstration (like log p). So a demonstration's proposal
+depends on its own seed, K and the scoring layout only -- not on which demonstrations or candidates shared a
+sampling pass, nor on the pass size: the refined records are the same for any split (tested: 1, 2 and 16 rows per
+pass give byte-identical records). The one caveat is float rounding: the logits of a row can differ in the last
+bits between batch shapes, which changes a sampled token only at a near-tie of two noisy scores (never seen in the
+tests). ``generate`` with ``temperature=0`` is greedy.
 
 Distributed training: :meth:`Qwen3VLReasoner.train` uses ``transformers.Trainer`` and runs unchanged under
 ``torchrun --nproc_per_node N`` or ``accelerate launch`` (DDP; each rank loads the base on ``cuda:$LOCAL_RANK``);
@@ -161,6 +168,11 @@ def combine_seeds(seeds: Seq[int]) -> int:
     """One 63-bit seed from an ordered list of seeds (SHA-256)."""
     blob = ",".join(str(int(s)) for s in seeds).encode()
     return int.from_bytes(hashlib.sha256(blob).digest()[:8], "big") >> 1
+
+
+def candidate_seed(demo_seed: int, j: int) -> int:
+    """The noise seed of candidate ``j`` of a demonstration sampled with ``demo_seed`` (its own stream)."""
+    return combine_seeds([demo_seed, j])
 
 
 def _cat_vision(parts: Seq[_Prompt]) -> dict[str, torch.Tensor]:
@@ -567,13 +579,14 @@ class Qwen3VLReasoner(TrainingMixin):
     @torch.no_grad()
     def propose(self, demos: Seq[Demonstration], k: int, *, temperature: float = 1.0, seeds: Seq[int],
                 max_new_tokens: int | None = None) -> list[Proposal]:
-        """K posterior samples per demonstration (all K x B in one ``generate``) and their exact scores.
+        """K posterior samples per demonstration and their exact scores (module docstring: Determinism).
 
         Args:
             demos: The demonstrations (context and action are used).
             k: Candidates per demonstration (>= 1).
             temperature: Sampling temperature (> 0); log q is scored at this temperature.
-            seeds: One seed per demonstration; the call's sampling seed is :func:`combine_seeds` of them.
+            seeds: One seed per demonstration; candidate j of demonstration i samples with
+                :func:`candidate_seed` ``(seeds[i], j)``.
             max_new_tokens: Generation cap per candidate (default: the reasoner's).
 
         Returns:
@@ -587,32 +600,70 @@ class Qwen3VLReasoner(TrainingMixin):
             raise ValueError(f"propose: {len(seeds)} seeds for {len(demos)} demonstrations")
         if not demos:
             return []
-        samples = self.posterior_samples(demos, k, temperature=temperature, seed=combine_seeds(seeds),
+        samples = self.posterior_samples(demos, k, temperature=temperature, seeds=seeds,
                                          max_new_tokens=max_new_tokens)
         return [self._score_proposal(d, s) for d, s in zip(demos, samples, strict=True)]
 
     @torch.no_grad()
-    def posterior_samples(self, demos: Seq[Demonstration], k: int, *, temperature: float, seed: int,
+    def posterior_samples(self, demos: Seq[Demonstration], k: int, *, temperature: float, seeds: Seq[int],
                           max_new_tokens: int | None = None) -> list[list[tuple[list[int], bool, float]]]:
-        """K raw posterior samples per demonstration: ``(token ids through the end token, ended, log q)``, with
-        log q of exactly those ids at ``temperature`` as the sampler computed it (all K x B rows in one decode
-        loop; deterministic given ``seed`` and the batch)."""
-        post = [self._head(render(d, None, "posterior", self.types)) for d in demos]
-        flat = self._sample(post, k, temperature, seed, max_new_tokens)
-        return [flat[i * k:(i + 1) * k] for i in range(len(demos))]
+        """K raw posterior samples per demonstration: ``(token ids through the end token, ended, log q)``.
 
-    def _sample(self, heads: list[_Prompt], k: int, temperature: float, seed: int,
-                max_new_tokens: int | None) -> list[tuple[list[int], bool, float]]:
-        """``(ids through the end token, ended, log q at T)`` for K samples of each head (rows head-major), from
-        :func:`~rbencore_nav.models.sampling.sample_rows` (exact tempered sampling, finished rows dropped)."""
+        The demos x K rows are sampled in passes of :meth:`rows_per_pass` rows, each row with its own noise stream
+        (:func:`candidate_seed`); log q is the teacher-forced score of exactly the sampled ids at ``temperature``,
+        in passes of ``score_batch_size`` candidates of one demonstration. Neither depends on how the rows were
+        split into passes, so the result is the same for any ``max_rows_per_pass``.
+        """
+        if len(seeds) != len(demos):
+            raise ValueError(f"posterior_samples: {len(seeds)} seeds for {len(demos)} demonstrations")
+        heads = [self._head(render(d, None, "posterior", self.types)) for d in demos]
+        rows = [(h, candidate_seed(s, j)) for h, s in zip(heads, seeds, strict=True) for j in range(k)]
+        cap = int(max_new_tokens or self.config.max_new_tokens)
+        per_pass = self.rows_per_pass(len(rows), max(len(h.input_ids) for h in heads), cap)
+        flat: list[tuple[list[int], bool, float]] = []
+        for s in range(0, len(rows), per_pass):
+            chunk = rows[s:s + per_pass]
+            flat += self._sample([h for h, _ in chunk], [seed for _, seed in chunk], temperature, cap)
+        out, drift = [], 0.0
+        for i, head in enumerate(heads):
+            samples = flat[i * k:(i + 1) * k]
+            log_q, _ = self.score_continuations(head, [ids for ids, _, _ in samples], temperature=temperature)
+            drift = max(drift, float(np.max(np.abs(log_q - [q for _, _, q in samples]))))
+            out.append([(ids, ended, float(q)) for (ids, ended, _), q in zip(samples, log_q, strict=True)])
+        logger.debug("posterior_samples: %d rows in passes of %d; sampler vs teacher-forced log q max |diff| %.2e",
+                     len(rows), per_pass, drift)
+        return out
+
+    def rows_per_pass(self, n_rows: int, prompt_len: int, new_tokens: int) -> int:
+        """Sequences decoded together: ``config.max_rows_per_pass`` when set, else all ``n_rows`` on a CPU and, on
+        CUDA, as many as the device's free memory holds (:func:`~rbencore_nav.models.memory.max_generation_rows`:
+        key/value cache of prompt + cap tokens and the prefill working set per row)."""
+        cap = int(self.config.max_rows_per_pass)
+        if cap > 0:
+            return max(1, min(cap, n_rows))
+        if self.device.type != "cuda":
+            return max(1, n_rows)
+        from rbencore_nav.models.memory import ArchSummary, max_generation_rows
+
+        free, _ = torch.cuda.mem_get_info(self.device)
+        arch = ArchSummary.from_config(self.model.get_base_model().config)
+        fit = max_generation_rows(arch, free_bytes=free, prompt_len=prompt_len, new_tokens=new_tokens,
+                                  dtype_bytes=torch.finfo(self.dtype).bits // 8)
+        if fit < n_rows:
+            logger.info("generation: %d rows in passes of %d (%.1f GiB free on %s)", n_rows, max(fit, 1),
+                        free / 2 ** 30, self.device)
+        return max(1, min(fit, n_rows))
+
+    def _sample(self, heads: list[_Prompt], seeds: list[int], temperature: float, max_new_tokens: int
+                ) -> list[tuple[list[int], bool, float]]:
+        """``(ids through the end token, ended, the sampler's log q at T)`` for one pass of rows (row i drawn with
+        ``seeds[i]``), from :func:`~rbencore_nav.models.sampling.sample_rows`."""
         from rbencore_nav.models.sampling import sample_rows
 
-        rows = [h for h in heads for _ in range(k)]
-        batch, _ = self._batch(rows, [[]] * len(rows), "left")
+        batch, _ = self._batch(heads, [[]] * len(heads), "left")
         self.model.eval()
-        return sample_rows(self.model, batch, self._next_positions(batch), temperature=temperature, seed=seed,
-                           max_new_tokens=int(max_new_tokens or self.config.max_new_tokens),
-                           eos_ids=self._eos_ids, suppress=self._suppress_ids)
+        return sample_rows(self.model, batch, self._next_positions(batch), temperature=temperature, seeds=seeds,
+                           max_new_tokens=max_new_tokens, eos_ids=self._eos_ids, suppress=self._suppress_ids)
 
     def _next_positions(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
         """``(B,)`` M-RoPE position of the first token after each (left-padded) row of ``batch``."""
@@ -746,10 +797,15 @@ class Qwen3VLReasoner(TrainingMixin):
         """
         if kind not in KINDS:
             raise KeyError(f"unknown sequence kind {kind!r}; valid: {', '.join(KINDS)}")
-        gc = self._generation_config(max_new_tokens or self.config.max_new_tokens, temperature)
+        cap = int(max_new_tokens or self.config.max_new_tokens)
+        gc = self._generation_config(cap, temperature)
         results: list[Generation] = []
-        for s in range(0, len(demos), max(1, batch_size)):
-            results += self._generate_batch(list(demos[s:s + batch_size]), kind, gc, seed)
+        size = max(1, batch_size)
+        if demos and self.device.type == "cuda":
+            longest = max(len(self._head(render(d, None, kind, self.types)).input_ids) for d in demos)
+            size = min(size, self.rows_per_pass(size, longest, cap))
+        for s in range(0, len(demos), size):
+            results += self._generate_batch(list(demos[s:s + size]), kind, gc, seed)
         return results
 
     def _generate_batch(self, demos: list[Demonstration], kind: str, gc: Any, seed: int) -> list[Generation]:

@@ -13,10 +13,12 @@ every step).
 The noise comes from its own ``torch.Generator``, seeded per call, so a call's samples depend only on its seed and
 inputs, never on the global RNG. The uniform draws are also cheaper on a CPU than ``torch.multinomial``.
 
-:func:`sample_rows` draws from the same distribution with the same noise stream, but runs its own decode loop on
-the model's forward pass: one prefill, then one token per live row and step, and finished rows are dropped from
-the batch and its key/value cache as they end (``generate`` steps every row until the longest one ends: for K
-posterior candidates of typical length 60 and longest 200 that is three times the row-steps).
+:func:`sample_rows` draws from the same distribution but runs its own decode loop on the model's forward pass: one
+prefill, then one token per live row and step, and finished rows are dropped from the batch and its key/value
+cache as they end (``generate`` steps every row until the longest one ends: for K posterior candidates of typical
+length 60 and longest 200 that is three times the row-steps). Its noise is per ROW (one generator per row), so a
+row's sample does not depend on the rest of its batch: a batch of demos x K candidates can be split into passes
+of any size (the memory bound of :meth:`~rbencore_nav.models.reasoner.Qwen3VLReasoner.propose`).
 """
 
 from __future__ import annotations
@@ -79,23 +81,29 @@ class GumbelSampler(LogitsProcessor):
         return self.log_q
 
 
-def _gumbel_step(logits: torch.Tensor, temperature: float, suppress: torch.Tensor, gen: torch.Generator
+def _gumbel_step(logits: torch.Tensor, temperature: float, suppress: torch.Tensor, gens: Sequence[torch.Generator]
                  ) -> tuple[torch.Tensor, torch.Tensor]:
-    """One exact draw per row from ``softmax(logits / T)`` (suppressed ids excluded): ``(tokens, log-probs)``."""
+    """One exact draw per row from ``softmax(logits / T)`` (suppressed ids excluded): ``(tokens, log-probs)``.
+    Row i's Gumbel noise comes from ``gens[i]`` (one vocabulary-sized uniform draw per row and step)."""
     lg = logits.float() / temperature
     if suppress.numel():
         lg[:, suppress] = -torch.inf
     logp = torch.log_softmax(lg, dim=-1)
-    u = torch.rand(logp.shape, generator=gen, device=logp.device).clamp_(min=1e-12)
+    u = torch.stack([torch.rand(logp.shape[1], generator=g, device=logp.device) for g in gens]).clamp_(min=1e-12)
     tok = torch.argmax(logp - torch.log(-torch.log(u)), dim=-1)
     return tok, logp.gather(-1, tok[:, None])[:, 0].double()
 
 
 @torch.no_grad()
 def sample_rows(model: Any, batch: dict[str, torch.Tensor], next_positions: torch.Tensor, *, temperature: float,
-                seed: int, max_new_tokens: int, eos_ids: Sequence[int], suppress: Sequence[int] = (),
+                seeds: Sequence[int], max_new_tokens: int, eos_ids: Sequence[int], suppress: Sequence[int] = (),
                 compact_frac: float = 0.125) -> list[tuple[list[int], bool, float]]:
     """Sample a continuation of every row of a left-padded batch with a cached decode loop.
+
+    Each row draws its Gumbel noise from its own generator (``seeds[i]``), one draw per step it is decoded, so the
+    noise a row sees does not depend on which other rows share its batch or when they end: the same row sampled
+    in another batch gets the same tokens (up to float rounding of the logits across batch shapes, which flips a
+    token only at a near-tie of two perturbed scores).
 
     Args:
         model: A causal LM (forward with ``cache``, ``position_ids``, ``logits_to_keep``).
@@ -103,7 +111,7 @@ def sample_rows(model: Any, batch: dict[str, torch.Tensor], next_positions: torc
         next_positions: ``(B,)`` position id of each row's first new token (Qwen3-VL: the prompt's last M-RoPE
             position + 1; every new token is text, so the three M-RoPE components are equal).
         temperature: T > 0.
-        seed: Seed of the Gumbel noise.
+        seeds: Seed of each row's Gumbel noise (one per row).
         max_new_tokens: Cap on new tokens per row.
         eos_ids: End tokens (a row ends after drawing one).
         suppress: Token ids that are never drawn.
@@ -113,7 +121,9 @@ def sample_rows(model: Any, batch: dict[str, torch.Tensor], next_positions: torc
         Per row, in order: ``(new ids through the end token, ended, log q of those ids)``.
     """
     dev = batch["input_ids"].device
-    gen = torch.Generator(device=dev).manual_seed(int(seed) % (2 ** 63))
+    if len(seeds) != batch["input_ids"].shape[0]:
+        raise ValueError(f"sample_rows: {len(seeds)} seeds for {batch['input_ids'].shape[0]} rows")
+    gens = [torch.Generator(device=dev).manual_seed(int(s) % (2 ** 63)) for s in seeds]
     banned = torch.as_tensor(sorted(set(suppress)), dtype=torch.long, device=dev)
     eos = torch.as_tensor(sorted(set(eos_ids)), dtype=torch.long, device=dev)
     out = model(**batch, use_cache=True, logits_to_keep=1)
@@ -125,7 +135,7 @@ def sample_rows(model: Any, batch: dict[str, torch.Tensor], next_positions: torc
     rows = torch.arange(n, device=dev)  # original index of each batch row
     live = torch.ones(n, dtype=torch.bool, device=dev)
     for step in range(max_new_tokens):
-        tok, lp = _gumbel_step(logits, temperature, banned, gen)
+        tok, lp = _gumbel_step(logits, temperature, banned, [gens[i] for i in rows.tolist()])
         is_end = torch.isin(tok, eos)
         for i, t, q, e in zip(rows[live].tolist(), tok[live].tolist(), lp[live].tolist(), is_end[live].tolist(),
                               strict=True):

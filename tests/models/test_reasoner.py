@@ -185,7 +185,7 @@ def test_batched_scoring_equals_one_by_one(trained):
 @pytest.mark.parametrize("temperature", [1.0, 0.7])
 def test_sampled_log_q_equals_teacher_forced_rescore_at_the_sampling_temperature(trained, temperature):
     r = trained["r"]
-    samples = r.posterior_samples(DEMOS[:2], 3, temperature=temperature, seed=5, max_new_tokens=10)
+    samples = r.posterior_samples(DEMOS[:2], 3, temperature=temperature, seeds=[5, 6], max_new_tokens=10)
     for demo, per_demo in zip(DEMOS[:2], samples, strict=True):
         ids = [s[0] for s in per_demo]
         tf = r.score_ids(demo, "posterior", ids, temperature=temperature)
@@ -195,12 +195,11 @@ def test_sampled_log_q_equals_teacher_forced_rescore_at_the_sampling_temperature
 
 
 def test_proposal_scores_exactly_what_was_sampled(trained):
-    """propose: log q = the sampler's, log p = teacher-forced sampled reasoning ids + the action, split at the
+    """propose: log q = the teacher-forced score of the sampled ids at T, log p = teacher-forced sampled reasoning ids + the action, split at the
     first action-list token; candidate flags follow the parse / re-render rule."""
     r = trained["r"]
     [prop] = r.propose(DEMOS[:1], 4, temperature=0.7, seeds=[11])
-    [raw] = r.posterior_samples(DEMOS[:1], 4, temperature=0.7, seed=__import__(
-        "rbencore_nav.models.reasoner", fromlist=["combine_seeds"]).combine_seeds([11]))
+    [raw] = r.posterior_samples(DEMOS[:1], 4, temperature=0.7, seeds=[11])
     np.testing.assert_allclose(prop.log_posterior, [s[2] for s in raw], atol=0)
     head = r._head(render(DEMOS[0], None, "prior", TYPES))
     for cand, (ids, ended, _), lp, la in zip(prop.candidates, raw, prop.log_joint, prop.log_action, strict=True):
@@ -227,10 +226,10 @@ def test_sampling_reproducible_and_rng_neutral(trained):
     torch.manual_seed(123)
     expected_next = torch.rand(3)
     torch.manual_seed(123)
-    a = r.posterior_samples(DEMOS[1:2], 3, temperature=1.0, seed=0, max_new_tokens=10)
+    a = r.posterior_samples(DEMOS[1:2], 3, temperature=1.0, seeds=[0], max_new_tokens=10)
     assert torch.equal(torch.rand(3), expected_next)  # the caller's RNG stream is untouched
-    b = r.posterior_samples(DEMOS[1:2], 3, temperature=1.0, seed=0, max_new_tokens=10)
-    c = r.posterior_samples(DEMOS[1:2], 3, temperature=1.0, seed=1, max_new_tokens=10)
+    b = r.posterior_samples(DEMOS[1:2], 3, temperature=1.0, seeds=[0], max_new_tokens=10)
+    c = r.posterior_samples(DEMOS[1:2], 3, temperature=1.0, seeds=[1], max_new_tokens=10)
     assert a == b and [s[0] for s in a[0]] != [s[0] for s in c[0]]
     with pytest.raises(ValueError, match="temperature"):
         r.propose(DEMOS[1:2], 2, temperature=0.0, seeds=[0])
@@ -310,3 +309,55 @@ def test_refine_runs_on_the_reasoner(trained):
         np.testing.assert_allclose(rec.reasoning_term + rec.log_action, rec.log_w)
     for rec in records:
         assert np.all(np.isfinite(rec.log_w)) and rec.weights.sum() == pytest.approx(1.0)
+
+
+def test_refined_records_byte_identical_for_any_rows_per_pass(trained, tmp_path):
+    """3 demos x K 4 = 12 rows sampled in passes of 1, 2 or 16 rows (and with the runner's chunks of 1 or 3 demos)
+    give byte-identical refine records: each candidate has its own noise stream and log q / log p are scored per
+    demonstration."""
+    from dataclasses import replace
+
+    from rbencore_nav.encore.runner import refine_to_jsonl
+
+    r = trained["r"]
+    old = r.config
+    outputs = {}
+    try:
+        for rows, chunk in ((1, 3), (2, 3), (16, 3), (16, 1)):
+            r.config = replace(old, max_rows_per_pass=rows)
+            path = tmp_path / f"rows{rows}_chunk{chunk}.jsonl"
+            refine_to_jsonl(DEMOS, r, 4, path, seed=7, temperature=1.0, batch_size=chunk,
+                            trace_to_dict=lambda t: t.to_dict())
+            outputs[(rows, chunk)] = [json.loads(line) for line in path.read_text().splitlines()]
+    finally:
+        r.config = old
+    strip = [[{k: v for k, v in rec.items() if k != "run"} for rec in recs] for recs in outputs.values()]
+    assert all(s == strip[0] for s in strip[1:])
+    assert len(strip[0]) == 3
+    assert len({c["text"] for rec in strip[0] for c in rec["candidates"]}) > 1  # the candidates differ
+    same_chunk = [(tmp_path / f"rows{rows}_chunk3.jsonl").read_bytes() for rows in (1, 2, 16)]
+    assert same_chunk[0] == same_chunk[1] == same_chunk[2]
+
+
+def test_rows_per_pass_follows_the_config_and_the_free_cuda_memory(trained, monkeypatch):
+    from dataclasses import replace
+
+    from rbencore_nav.models import memory
+
+    r = trained["r"]
+    old = r.config
+    try:
+        r.config = replace(old, max_rows_per_pass=5)
+        assert r.rows_per_pass(12, 100, 10) == 5 and r.rows_per_pass(3, 100, 10) == 3
+        r.config = replace(old, max_rows_per_pass=0)
+        assert r.rows_per_pass(12, 100, 10) == 12  # CPU: one pass
+        arch = memory.ArchSummary.from_config(r.model.get_base_model().config)
+        row = memory.generation_row_bytes(arch, prompt_len=100, new_tokens=10, dtype_bytes=4)
+        free = memory.RESERVE_GIB * memory.GIB + 4.5 * row
+        assert memory.max_generation_rows(arch, free_bytes=free, prompt_len=100, new_tokens=10, dtype_bytes=4) == 4
+        monkeypatch.setattr(type(r), "device", property(lambda self: torch.device("cuda", 0)))
+        monkeypatch.setattr(torch.cuda, "mem_get_info", lambda device=None: (int(free), 80 * 2 ** 30))
+        assert r.rows_per_pass(12, 100, 10) == 4
+        assert r.rows_per_pass(3, 100, 10) == 3
+    finally:
+        r.config = old
