@@ -20,8 +20,11 @@ model:
   min_pixels: 200704                          # our choice: 448x448 minimum
   max_pixels: 1605632                         # our choice: ~1.6 Mpx (1568 visual tokens)
 warmstart: {d: 0.5, m: 8, shuffle: false}
-train: {epochs: 8, lr: 1.0e-4, batch_size: 4, grad_accum: 1}   # per GPU: 4 GPUs x 4 = the paper's batch 16 (1 GPU: grad_accum 4)
-refine: {k: 4, temperature: 0.7, max_new_tokens: 1536}
+train: {epochs: 8, lr: 1.0e-4, batch_size: 2, grad_accum: 2,   # 4 GPUs x 2 x 2 = the paper's batch 16 (1 GPU: grad_accum 8)
+        gradient_checkpointing: true,                      # ~151 GiB per GPU without it (check-model)
+        save_steps: 200, save_total_limit: 2}              # resumable: re-run an interrupted stage to resume
+refine: {k: 4, temperature: 0.7, max_new_tokens: 1536,
+         max_rows_per_pass: 16}                            # 16 demos x K 4 = 64 rows sampled in passes of 16
 predict: {max_new_tokens: 2048, batch_size: 8, action_forcing: false}
 baselines: [noreason, all, random, all_noreason, zeroshot]
 

@@ -17,7 +17,10 @@ model:
   min_pixels: 200704                          # our choice: 448x448 minimum
   max_pixels: 1003520                         # our choice: ~1 Mpx front camera budget
 warmstart: {d: 0.5, m: 32, shuffle: true}
-train: {epochs: 30, lr: 1.0e-4, batch_size: 8, grad_accum: 1}
-refine: {k: 16, temperature: 1.0, max_new_tokens: 768}
+train: {epochs: 30, lr: 1.0e-4, batch_size: 8, grad_accum: 1,   # 4 GPUs x 8 = the paper's global batch 32
+        gradient_checkpointing: true,                      # ~98 GiB per GPU without it (check-model)
+        save_steps: 500, save_total_limit: 2}              # resumable: re-run an interrupted stage to resume
+refine: {k: 16, temperature: 1.0, max_new_tokens: 768,
+         max_rows_per_pass: 64}                            # 16 demos x K 16 = 256 rows sampled in passes of 64
 predict: {max_new_tokens: 1024, batch_size: 16, action_forcing: true}
 baselines: [noreason, all, random, all_noreason, zeroshot]

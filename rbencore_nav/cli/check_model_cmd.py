@@ -10,8 +10,12 @@ Examples:
     rbencore-nav check-model --config configs/navitrace.yaml --lora-experts         # LoRA on the MoE experts too
     rbencore-nav check-model --config configs/nuscenes_av.yaml --set train.batch_size=2 --json
 
-Exit codes: 0 the check passed (vision tower frozen, LoRA matched modules); 1 it failed (the reason is printed);
-2 bad input (config, architecture).
+Every phase is sized as the config gives it (train with or without train.gradient_checkpointing, refine's
+sampling passes of refine.max_rows_per_pass rows and its scoring passes, predict's batch) against --gpu-memory.
+
+Exit codes: 0 the check passed (vision tower frozen, LoRA matched modules, every phase fits --gpu-memory); 1 it
+failed (each reason is printed: a phase that does not fit names the knob that fixes it); 2 bad input (config,
+architecture).
 """
 
 from __future__ import annotations
@@ -85,11 +89,12 @@ def render(result, config: Path) -> list[str]:  # noqa: ANN001 - ModelCheck, imp
         out.append(f"MoE experts: no LoRA (fused expert tensors are not nn.Linear); --lora-experts would add "
                    f"{extra:,} trainable parameters")
     for est in result.estimates:
-        verdict = "fits" if est.total_bytes <= result.shape.gpu_memory_gib * 2 ** 30 else "DOES NOT FIT"
+        verdict = "fits" if result.fits(est) else "DOES NOT FIT"
         out.append(f"memory per GPU, {est.title} [{est.shape}]: {_gib(est.total_bytes).strip()} "
                    f"({verdict} in {result.shape.gpu_memory_gib:g} GiB)")
         out += [f"  {line.name:<32} {_gib(line.bytes)}   {line.formula}" for line in est.lines]
     out.append("assumptions:")
     out += [f"  - {a}" for a in result.assumptions]
-    out += [f"CHECK FAILED: {p}" for p in result.problems] or ["check passed: vision tower frozen, LoRA matched"]
+    out += [f"CHECK FAILED: {p}" for p in result.problems] or [
+        f"check passed: vision tower frozen, LoRA matched, every phase fits {result.shape.gpu_memory_gib:g} GiB"]
     return out

@@ -17,6 +17,46 @@ def add_recipe_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--show-config", action="store_true",
                    help="print every config value as resolved from the defaults, --config and --set, with its "
                         "source, type / range and help, and exit")
+    p.add_argument("--no-memory-check", action="store_true",
+                   help="on CUDA, run even when check-model's estimate of a phase exceeds the GPU's free memory "
+                        "(default: refuse before loading any weights)")
+
+
+def cuda_free_gib() -> float | None:
+    """Free memory of this process's GPU (``LOCAL_RANK``) in GiB, or None without CUDA."""
+    import os
+
+    import torch
+
+    if not torch.cuda.is_available():
+        return None
+    free, _ = torch.cuda.mem_get_info(int(os.environ.get("LOCAL_RANK", "0") or 0))
+    return free / 2 ** 30
+
+
+def memory_check(args: argparse.Namespace, cfg: Any, command: str) -> None:
+    """Refuse (exit 2) a recipe command on CUDA when a phase it runs does not fit the device's free memory,
+    before any weights are loaded; the message names the phase and the knob (``--no-memory-check`` skips it).
+
+    The phases are sized as ``check-model`` sizes them, for the launcher's world size (``WORLD_SIZE``; FSDP when
+    accelerate says so) and bf16.
+    """
+    import os
+
+    from rbencore_nav.recipe.check import memory_preflight
+
+    if getattr(args, "no_memory_check", False):
+        return
+    free = cuda_free_gib()
+    if free is None:
+        return
+    gpus = int(os.environ.get("WORLD_SIZE", "1") or 1)
+    fsdp = os.environ.get("ACCELERATE_USE_FSDP", "").lower() in ("1", "true")
+    strategy = "fsdp" if fsdp else ("ddp" if gpus > 1 else "single")
+    problems = memory_preflight(cfg, command, gpu_memory_gib=free, gpus=gpus, strategy=strategy)
+    if problems:
+        raise SystemExit(f"{command}: the config does not fit this GPU ({free:.1f} GiB free): " + "; ".join(problems)
+                         + " (rbencore-nav check-model --config ... shows every term; --no-memory-check runs anyway)")
 
 
 def load_recipe(args: argparse.Namespace, *, need_base: bool = True) -> tuple[Any, Any, Path | None]:

@@ -16,7 +16,7 @@ import argparse
 import json
 from pathlib import Path
 
-from rbencore_nav.cli.recipe_args import add_recipe_arguments, load_recipe, show_config
+from rbencore_nav.cli.recipe_args import add_recipe_arguments, load_recipe, memory_check, show_config
 
 HELP = "refine reasoning traces by importance resampling (Alg. 2)"
 
@@ -39,7 +39,7 @@ def run(args: argparse.Namespace) -> int:
     from rbencore_nav.recipe.config import load_config
     from rbencore_nav.recipe.stages import adapter_digest, run_refine
 
-    load_config(args.config, args.overrides)  # fail on a bad config before any data or model work
+    memory_check(args, load_config(args.config, args.overrides), "refine")  # a bad config / no fit: before any work
     check_run_dir(args.run_dir)
     if not Path(args.warm_run).is_dir():
         raise FileNotFoundError(f"--warm-run {args.warm_run}: no such run folder (train --stage warmstart first)")

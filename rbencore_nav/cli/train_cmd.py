@@ -22,7 +22,7 @@ import argparse
 import json
 from pathlib import Path
 
-from rbencore_nav.cli.recipe_args import add_recipe_arguments, load_recipe, show_config
+from rbencore_nav.cli.recipe_args import add_recipe_arguments, load_recipe, memory_check, show_config
 
 STAGES = ("warmstart", "bootstrap", "all", "noreason", "all_noreason")
 HELP = "train a stage: warmstart | bootstrap | all | noreason | all_noreason"
@@ -53,7 +53,7 @@ def run(args: argparse.Namespace) -> int:
     from rbencore_nav.cli.outputs import check_inputs, check_run_dir
     from rbencore_nav.recipe.config import load_config
 
-    load_config(args.config, args.overrides)  # fail on a bad config before any data or model work
+    memory_check(args, load_config(args.config, args.overrides), "train")  # a bad config / no fit: before any work
     check_run_dir(args.run_dir)
     check_inputs(refined=args.refined)
     if args.parent is not None and not (Path(args.parent) / "adapter").is_dir():

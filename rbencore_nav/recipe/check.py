@@ -23,13 +23,25 @@ from rbencore_nav.models.arch import (
     resolve_architecture,
 )
 from rbencore_nav.models.loading import PIXELS_PER_TOKEN
-from rbencore_nav.models.memory import ArchSummary, MemoryEstimate, generation_memory, training_memory
+from rbencore_nav.models.memory import (
+    DTYPE_BYTES,
+    GIB,
+    OVERHEAD_GIB,
+    ArchSummary,
+    MemoryEstimate,
+    generation_memory,
+    max_generation_rows,
+    scoring_memory,
+    training_memory,
+)
 from rbencore_nav.models.records import ReasonerConfig
 
 if TYPE_CHECKING:
     from rbencore_nav.recipe.config import RecipeConfig
 
 STRATEGIES = ("single", "ddp", "fsdp")
+PHASES = {"train": ("train",), "refine": ("refine sample", "refine score"), "predict": ("predict generate",)}
+"""The memory phases each recipe command runs (the titles of :attr:`ModelCheck.estimates`)."""
 
 
 @dataclass(frozen=True)
@@ -63,9 +75,12 @@ class ModelCheck:
         build_s: Seconds to build on the meta device and wrap with LoRA.
         inventory: LoRA reach and parameter counts with the recipe's settings.
         experts_option: MoE only: the counts with LoRA on the fused experts too (peft ``target_parameters``).
-        estimates: Per-GPU memory estimates (train, train with checkpointing, refine, predict).
+        estimates: Per-GPU memory estimates of the phases as configured (train, refine sample, refine score,
+            predict generate).
         shape: The assumed run shape; assumptions: Every assumption, in words.
-        problems: Reasons the check fails (vision parameters trainable, nothing matched); empty when it passes.
+        problems: Reasons the check fails (vision parameters trainable, nothing matched, a phase that does not fit
+            ``shape.gpu_memory_gib``, naming the knob that fixes it); empty when it passes.
+        memory_problems: The phase-misfit part of ``problems``, by phase title.
     """
 
     source: ArchSource
@@ -77,13 +92,19 @@ class ModelCheck:
     shape: RunShape
     assumptions: tuple[str, ...]
     problems: tuple[str, ...]
+    memory_problems: tuple[tuple[str, str], ...] = ()
+
+    def fits(self, estimate: MemoryEstimate) -> bool:
+        """True when ``estimate`` fits one GPU of ``shape.gpu_memory_gib``."""
+        return estimate.total_bytes <= self.shape.gpu_memory_gib * GIB
 
     def to_dict(self) -> dict[str, Any]:
         return {"architecture": {"name": self.source.name, "config": str(self.source.path),
                                  "origin": self.source.origin, "class": self.model_class},
                 "build_s": self.build_s, "lora": self.inventory.to_dict(),
                 "experts_option": None if self.experts_option is None else self.experts_option.to_dict(),
-                "memory": [e.to_dict() for e in self.estimates], "shape": self.shape.__dict__,
+                "memory": [{**e.to_dict(), "fits": self.fits(e)} for e in self.estimates],
+                "shape": self.shape.__dict__,
                 "assumptions": list(self.assumptions), "problems": list(self.problems)}
 
 
@@ -130,9 +151,13 @@ def check_model(cfg: RecipeConfig, *, arch: str | None = None, shape: RunShape |
         problems.append(f"{inv.groups['vision'].trainable:,} vision-tower parameters are trainable (must be 0)")
     if not inv.n_matched:
         problems.append("the LoRA target regex matched no module")
-    estimates, assumptions = _estimates(cfg, arch_sum, inv, shape, lora_experts)
+    estimates, fixes, assumptions = _estimates(cfg, arch_sum, inv, shape, lora_experts)
+    budget = shape.gpu_memory_gib * GIB
+    misfits = tuple((e.title, f"phase '{e.title}' needs {e.total_bytes / GIB:.1f} GiB per GPU, more than "
+                              f"{shape.gpu_memory_gib:g} GiB: {fix}")
+                    for e, fix in zip(estimates, fixes, strict=True) if e.total_bytes > budget)
     return ModelCheck(source, type(pm.get_base_model()).__name__, build_s, inv, option, estimates, shape,
-                      assumptions, tuple(problems))
+                      assumptions, tuple(problems) + tuple(m for _, m in misfits), misfits)
 
 
 def _tokens(cfg: RecipeConfig, shape: RunShape) -> tuple[int, int, int]:
@@ -142,35 +167,72 @@ def _tokens(cfg: RecipeConfig, shape: RunShape) -> tuple[int, int, int]:
 
 
 def _estimates(cfg: RecipeConfig, arch: ArchSummary, inv: LoraInventory, shape: RunShape, experts: bool
-               ) -> tuple[tuple[MemoryEstimate, ...], tuple[str, ...]]:
+               ) -> tuple[tuple[MemoryEstimate, ...], tuple[str, ...], tuple[str, ...]]:
+    """The phases' estimates as configured, the knob that fixes each when it does not fit, and the assumptions."""
     image, prompt, completion = _tokens(cfg, shape)
     gpus = 1 if shape.strategy == "single" else shape.gpus
     frozen, trainable = inv.total.frozen, inv.total.trainable
-    train = {"frozen": frozen, "trainable": trainable, "batch": cfg.train.batch_size, "seq_len": prompt + completion,
+    t, r = cfg.train, cfg.refine
+    train = {"frozen": frozen, "trainable": trainable, "batch": t.batch_size, "seq_len": prompt + completion,
              "completion_len": completion, "dtype": shape.dtype, "strategy": shape.strategy, "gpus": gpus,
              "expert_lora": experts}
-    score_rows = min(ReasonerConfig.score_batch_size, cfg.refine.k)
-    estimates = (
-        training_memory(arch, **train),
-        training_memory(arch, **train, checkpointing=True),
-        generation_memory(arch, params=frozen, trainable=trainable, rows=cfg.refine.batch_size * cfg.refine.k,
-                          prompt_len=prompt, new_tokens=cfg.refine.max_new_tokens, score_rows=score_rows,
-                          dtype=shape.dtype, title="refine generate"),
-        generation_memory(arch, params=frozen, trainable=trainable, rows=cfg.predict.batch_size, prompt_len=prompt,
-                          new_tokens=cfg.predict.max_new_tokens, score_rows=0, dtype=shape.dtype,
-                          title="predict generate"))
-    global_batch = cfg.train.batch_size * cfg.train.grad_accum * gpus
+    trained = training_memory(arch, **train, checkpointing=t.gradient_checkpointing)
+    other = training_memory(arch, **train, checkpointing=not t.gradient_checkpointing)
+    b = DTYPE_BYTES[shape.dtype]
+    free = shape.gpu_memory_gib * GIB - frozen * b - trainable * 4.0 - OVERHEAD_GIB * GIB
+    fit_r = max_generation_rows(arch, free_bytes=free, prompt_len=prompt, new_tokens=r.max_new_tokens, dtype_bytes=b)
+    fit_p = max_generation_rows(arch, free_bytes=free, prompt_len=prompt, new_tokens=cfg.predict.max_new_tokens,
+                                dtype_bytes=b)
+    n_rows = r.batch_size * r.k
+    rows = min(n_rows, r.max_rows_per_pass) if r.max_rows_per_pass else max(1, min(n_rows, fit_r))
+    pred_rows = max(1, min(cfg.predict.batch_size, fit_p))
+    score_rows = min(ReasonerConfig.score_batch_size, r.k)
+    gen = {"params": frozen, "trainable": trainable, "prompt_len": prompt, "dtype": shape.dtype}
+    estimates = (trained,
+                 generation_memory(arch, **gen, rows=rows, new_tokens=r.max_new_tokens, title="refine sample"),
+                 scoring_memory(arch, **gen, rows=score_rows, new_tokens=r.max_new_tokens, title="refine score"),
+                 generation_memory(arch, **gen, rows=pred_rows, new_tokens=cfg.predict.max_new_tokens,
+                                   title="predict generate"))
+    if t.gradient_checkpointing:
+        train_fix = ("lower train.batch_size and raise train.grad_accum to keep the global batch, or train with "
+                     "--strategy fsdp")
+    else:
+        train_fix = (f"set train.gradient_checkpointing=true ({other.total_bytes / GIB:.1f} GiB), or lower "
+                     "train.batch_size and raise train.grad_accum to keep the global batch")
+    too_long = "lower refine.max_new_tokens or model.max_pixels (not even one row fits)"
+    refine_fix = (too_long if fit_r < 1 else f"set refine.max_rows_per_pass to at most {fit_r} (0 = automatic)")
+    fixes = (train_fix, refine_fix, "lower refine.max_new_tokens (the scored candidates' logits)",
+             too_long.replace("refine.", "predict.") if fit_p < 1 else f"lower predict.batch_size to {fit_p}")
+    global_batch = t.batch_size * t.grad_accum * gpus
+    split = (f"refine.max_rows_per_pass {r.max_rows_per_pass}" if r.max_rows_per_pass else
+             f"refine.max_rows_per_pass 0: automatic, {fit_r:,} rows fit the {shape.gpu_memory_gib:g} GiB")
     assumptions = (
         f"tokens per row: {image:,} image (model.max_pixels {cfg.model.max_pixels:,} / {PIXELS_PER_TOKEN} px, the "
         f"largest image the budget allows) + {shape.prompt_tokens:,} prompt text (assumed) + {completion:,} "
         f"completion (refine.max_new_tokens unless --completion-tokens)",
         f"weights and activations {shape.dtype}; LoRA adapters float32 (peft's upcast) with AdamW",
-        "activations: SDPA / flash attention (no L x L scores), no activation checkpointing (the recipe has no "
-        "switch for it; the checkpointed line shows what it would save); formulas in rbencore_nav/models/memory.py",
+        f"activations: SDPA / flash attention (no L x L scores), train.gradient_checkpointing "
+        f"{str(t.gradient_checkpointing).lower()} (the other setting: {other.total_bytes / GIB:.1f} GiB); formulas "
+        "in rbencore_nav/models/memory.py",
         "the frozen vision tower keeps no activations for backward; its transient forward peak is not counted",
-        f"global batch = train.batch_size {cfg.train.batch_size} x grad_accum {cfg.train.grad_accum} x {gpus} GPU(s) "
+        f"global batch = train.batch_size {t.batch_size} x grad_accum {t.grad_accum} x {gpus} GPU(s) "
         f"= {global_batch}",
-        f"refine: {cfg.refine.batch_size} demos x K {cfg.refine.k} sampled together, scored {score_rows} rows per "
-        "pass; refine and predict run data-parallel (a full replica per GPU, whatever the training strategy)",
+        f"refine: {r.batch_size} demos x K {r.k} = {n_rows:,} rows per call, sampled {rows:,} rows per pass ({split}),"
+        f" scored {score_rows} candidates per pass; refine and predict run data-parallel (a full replica per GPU, "
+        "whatever the training strategy)",
+        f"predict: predict.batch_size {cfg.predict.batch_size}, {pred_rows} per pass on the GPU (capped to what fits)",
         "framework overhead 2 GiB; expect the real peak within about +-25 % of the total")
-    return estimates, assumptions
+    return estimates, fixes, assumptions
+
+
+def memory_preflight(cfg: RecipeConfig, command: str, *, gpu_memory_gib: float, gpus: int = 1,
+                     strategy: str = "single") -> list[str]:
+    """The misfit messages of the phases ``command`` (:data:`PHASES`) runs, against ``gpu_memory_gib`` per GPU
+    (a recipe command on CUDA passes the device's free memory; empty: everything fits, or nothing to size for the
+    tiny model of an empty ``model.base_path``)."""
+    if not cfg.model.base_path:
+        return []
+    shape = RunShape(strategy=strategy, gpus=gpus, gpu_memory_gib=gpu_memory_gib)
+    result = check_model(cfg, shape=shape)
+    return [m for title, m in result.memory_problems
+            if any(title == t or title.startswith(t + " with ") for t in PHASES[command])]

@@ -105,22 +105,98 @@ def test_memory_terms(checks) -> None:
     # per token and layer: 2H + 3q + 3kv (attention) + 2H + 4I (SwiGLU), in elements
     assert arch.activation_elems() == 2 * 2560 + 3 * 4096 + 3 * 1024 + 2 * 2560 + 4 * 9728 == 64_512
     assert arch.kv_bytes_per_token(2) == 2 * 36 * 8 * 128 * 2
-    train, train_ckpt, refine, predict = checks["4b"].estimates
-    lines = {x.name: x.bytes for x in train.lines}
+    train_ckpt, refine, score, predict = checks["4b"].estimates  # nuscenes_av: checkpointing on
+    assert [e.title for e in checks["4b"].estimates] == ["train with activation checkpointing", "refine sample",
+                                                          "refine score", "predict generate"]
+    lines = {x.name: x.bytes for x in train_ckpt.lines}
     assert lines["base weights (frozen)"] == 4_437_815_808 * 2
-    assert lines["activations"] == 8 * (980 + 512 + 768) * 36 * 64_512 * 2  # batch 8, 2,260 tokens
+    assert lines["activations (checkpointed)"] == 8 * 2260 * (36 * 2560 * 2 + 64_512 * 2)  # batch 8, 2,260 tokens
     assert lines["logits at trained positions"] == 8 * 768 * 151_936 * 10
-    assert train_ckpt.total_bytes < train.total_bytes
-    assert dict((x.name, x.bytes) for x in refine.lines)["KV cache"] == 16 * 16 * 2260 * 147_456
+    plain = check_model(load_config(REPO / "configs" / "nuscenes_av.yaml",
+                                    ["train.gradient_checkpointing=false"])).estimates[0]
+    assert plain.title == "train"
+    assert dict((x.name, x.bytes) for x in plain.lines)["activations"] == 8 * (980 + 512 + 768) * 36 * 64_512 * 2
+    assert train_ckpt.total_bytes < plain.total_bytes
+    refine_lines = dict((x.name, x.bytes) for x in refine.lines)
+    assert refine_lines["KV cache"] == 64 * 2260 * 147_456  # refine.max_rows_per_pass 64 of 16 demos x K 16
+    # prefill working set per token: (3 H + q + 2 kv + 2 I) x 2 B
+    assert refine_lines["prefill working set (one layer)"] == 64 * 1492 * (3 * 2560 + 4096 + 2048 + 2 * 9728) * 2
+    assert dict((x.name, x.bytes) for x in score.lines)["scoring logits"] == 16 * 768 * 151_936 * 6
     fsdp = {x.name: x.bytes for x in checks["30b"].estimates[0].lines}
     assert fsdp["base weights (frozen)"] == 31_070_754_032 * 2 / 4
+
+
+@pytest.mark.parametrize("name", ["nuscenes_av", "navitrace", "navitrace_weather"])
+def test_shipped_paper_configs_fit_80_gib_in_every_phase(cli_run, name: str) -> None:
+    cfg = load_config(REPO / "configs" / f"{name}.yaml")
+    res = check_model(cfg)
+    assert not res.problems and all(res.fits(e) for e in res.estimates) and len(res.estimates) == 4
+    assert all(e.total_bytes <= 80 * 2 ** 30 for e in res.estimates)
+    assert cfg.train.gradient_checkpointing
+    assert cfg.train.batch_size * cfg.train.grad_accum * 4 == {"nuscenes_av": 32}.get(name, 16)  # paper batches
+    rc, out = cli_run("check-model", "--config", REPO / "configs" / f"{name}.yaml")
+    assert rc == 0 and "DOES NOT FIT" not in out and "every phase fits 80 GiB" in out
+
+
+def test_a_phase_that_does_not_fit_fails_naming_phase_and_knob(cli_run) -> None:
+    cfg = REPO / "configs" / "nuscenes_av.yaml"
+    rc, out = cli_run("check-model", "--config", cfg, "--set", "train.gradient_checkpointing=false")
+    assert rc == 1
+    assert "CHECK FAILED: phase 'train' needs 97.8 GiB per GPU, more than 80 GiB: set " \
+           "train.gradient_checkpointing=true (24.9 GiB)" in out
+    rc, out = cli_run("check-model", "--config", cfg, "--set", "refine.max_rows_per_pass=256")
+    assert rc == 1 and "phase 'refine sample'" in out and "set refine.max_rows_per_pass to at most" in out
+    rc, out = cli_run("check-model", "--config", cfg, "--gpu-memory", "20")
+    assert rc == 1 and "phase 'train with activation checkpointing' needs 24.9 GiB" in out
+    assert "lower train.batch_size and raise train.grad_accum" in out
+
+
+def test_automatic_rows_per_pass_fill_the_gpu(cli_run) -> None:
+    from rbencore_nav.models.memory import generation_row_bytes
+
+    cfg = load_config(REPO / "configs" / "nuscenes_av.yaml", ["refine.max_rows_per_pass=0"])
+    res = check_model(cfg)
+    refine = res.estimates[1]
+    rows = int(refine.shape.split(" rows per pass")[0])
+    assert 64 < rows < 256 and res.fits(refine)
+    arch = ArchSummary.from_config(type("C", (), {"text_config": type("T", (), _cfg("Qwen3-VL-4B-Instruct")[
+        "text_config"])})())
+    row = generation_row_bytes(arch, prompt_len=1492, new_tokens=768, dtype_bytes=2)
+    assert refine.total_bytes + row > (80 - 1) * 2 ** 30  # one more row would break the 1 GiB reserve
+
+
+def test_recipe_preflight_refuses_a_config_that_does_not_fit_the_free_memory(cli_run, monkeypatch, tmp_path) -> None:
+    """train / refine on CUDA size their phases against the device's free memory before loading anything
+    (a fake free-memory value here; no GPU needed)."""
+    import rbencore_nav.cli.recipe_args as recipe_args
+    from rbencore_nav.recipe.check import memory_preflight
+
+    cfg = load_config(REPO / "configs" / "nuscenes_av.yaml")
+    assert memory_preflight(cfg, "train", gpu_memory_gib=80.0) == []
+    [msg] = memory_preflight(cfg, "train", gpu_memory_gib=20.0)
+    assert msg.startswith("phase 'train with activation checkpointing' needs 24.7 GiB per GPU, more than 20 GiB")
+    assert memory_preflight(cfg, "refine", gpu_memory_gib=20.0) != []
+    assert memory_preflight(load_config(None), "train", gpu_memory_gib=0.001) == []  # the tiny model: nothing
+
+    monkeypatch.setattr(recipe_args, "cuda_free_gib", lambda: 20.0)
+    argv = ["train", "--stage", "warmstart", "--config", REPO / "configs" / "nuscenes_av.yaml",
+            "--run-dir", tmp_path / "warm", "--data-root", tmp_path / "cache"]
+    rc, out = cli_run(*argv)
+    assert rc == 2 and "does not fit this GPU (20.0 GiB free)" in out and "phase 'train with activation" in out
+    assert "--no-memory-check" in out and not (tmp_path / "warm").exists()
+    rc, out = cli_run(*argv, "--no-memory-check")
+    assert rc == 2 and "does not fit" not in out  # past the check: now the missing data is the error
+    monkeypatch.setattr(recipe_args, "cuda_free_gib", lambda: 80.0)
+    rc, out = cli_run(*argv)
+    assert rc == 2 and "does not fit" not in out
 
 
 def test_cli_prints_counts_units_and_assumptions(cli_run) -> None:
     rc, out = cli_run("check-model", "--config", REPO / "configs" / "nuscenes_av.yaml", "--set", "train.batch_size=1")
     assert rc == 0
     assert "4,437,815,808" in out and "33,030,144" in out and "vision" in out
-    assert "memory per GPU, train [ddp x 4 GPU(s), bfloat16, batch 1/GPU" in out and " GiB" in out
+    assert "memory per GPU, train with activation checkpointing [ddp x 4 GPU(s), bfloat16, batch 1/GPU" in out
+    assert " GiB" in out
     assert "assumptions:" in out and "check passed" in out
     rc, out = cli_run("check-model", "--config", REPO / "configs" / "nuscenes_av.yaml", "--lora-experts")
     assert rc == 2 and "needs a MoE architecture" in out
