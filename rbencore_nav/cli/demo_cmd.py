@@ -17,6 +17,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from rbencore_nav.cli.contract import bounded_int
+
 HELP = "run the whole recipe on embedded data with the tiny model"
 
 
@@ -30,6 +32,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.KEY=VALUE",
                    help="override a config value (repeatable)")
     p.add_argument("--no-closed-loop", action="store_true", help="skip the closed-loop run")
+    p.add_argument("--workers", type=bounded_int(1), default=3, help="seeds trained at once, one process each (default 3; every "
+                   "seed runs single-threaded, so the numbers do not depend on it)")
 
 
 def _seeds(text: str) -> tuple[int, ...]:
@@ -48,7 +52,7 @@ def run(args: argparse.Namespace) -> int:
     out = args.out or Path("runs/miniature" if args.long else "runs/demo")
     seeds = args.seeds if args.seeds is not None else ((0, 1, 2) if args.long else (0,))
     s = run_miniature(out, long=args.long, config=args.config, overrides=args.overrides, seeds=seeds,
-                      closed_loop=not args.no_closed_loop and not args.long)
+                      closed_loop=not args.no_closed_loop and not args.long, workers=args.workers)
     t = s["tables_markdown"]
     print(f"\nR&B-EnCoRe driving miniature: {s['n_train']} training scenes; {s['eval_split']} split "
           f"{s['n_eval']} scenes from {s['n_eval_episodes']} episodes; seeds {s['seeds']} (UniAD: L2 in m, collision "

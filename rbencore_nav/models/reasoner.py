@@ -817,7 +817,7 @@ class Qwen3VLReasoner(TrainingMixin):
         results: list[Generation] = []
         size = max(1, batch_size)
         if demos and self.device.type == "cuda":
-            longest = max(len(self._head(render(d, None, kind, self.types)).input_ids) for d in demos)
+            longest = max(len(self._head(self._render(d, None, kind)).input_ids) for d in demos)
             size = min(size, self.rows_per_pass(size, longest, cap))
         for s in range(0, len(demos), size):
             results += self._generate_batch(list(demos[s:s + size]), kind, gc, seed)

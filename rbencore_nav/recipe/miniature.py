@@ -311,9 +311,24 @@ def _plot(freq: Sequence[Mapping[str, Any]], seed_summaries: Sequence[Mapping[st
     return path
 
 
+def _seed_job(job: tuple[str, bool, str | None, list[str], bool, int]) -> tuple[dict[str, Any], float]:
+    """One training seed of the miniature, single-threaded (torch intra-op threads = 1): ``(summary, wall s)``."""
+    import torch
+
+    from rbencore_nav.recipe.demo import run_demo
+
+    out, long, config, overrides, closed_loop, seed = job
+    torch.set_num_threads(1)
+    log.info("miniature: seed %d", seed)
+    t0 = time.perf_counter()
+    summary = run_demo(Path(out) / f"seed{seed}", long=long, config=config, overrides=overrides,
+                       closed_loop=closed_loop, data_root=out)
+    return summary, round(time.perf_counter() - t0, 1)
+
+
 def run_miniature(out_dir: str | Path = "runs/miniature", *, long: bool = True, config: str | Path | None = None,
                   overrides: Sequence[str] | None = None, seeds: Sequence[int] = SEEDS,
-                  closed_loop: bool = False) -> dict[str, Any]:
+                  closed_loop: bool = False, workers: int = 1) -> dict[str, Any]:
     """Run the miniature (module docstring); returns the summary (also ``out_dir/miniature.json``).
 
     Args:
@@ -325,10 +340,12 @@ def run_miniature(out_dir: str | Path = "runs/miniature", *, long: bool = True, 
         overrides: ``section.key=value`` overrides (``data.eval_split=test`` scores the test split).
         seeds: Training seeds.
         closed_loop: Also run the short closed loop (first seed only; its table is printed, not pooled).
+        workers: Seeds run at once, each in its own process (every seed runs single-threaded whatever this is, so
+            the numbers do not depend on it or on the machine's core count).
     """
     from rbencore_nav.evaluation.reference_files import load_planning_gt
+    from rbencore_nav.recipe.base import resolve_base
     from rbencore_nav.recipe.data import prepare_data
-    from rbencore_nav.recipe.demo import run_demo
     from rbencore_nav.sim.texts import PRIMITIVE_ROLES
 
     if len(seeds) < 1:
@@ -338,13 +355,20 @@ def run_miniature(out_dir: str | Path = "runs/miniature", *, long: bool = True, 
     cfg = demo_config(long, config, base_over)
     t0 = time.perf_counter()
     summaries, walls = [], {}
-    for i, s in enumerate(seeds):
-        log.info("miniature: seed %d of %s", s, list(seeds))
-        ts = time.perf_counter()
-        summaries.append(run_demo(out / f"seed{s}", long=long, config=config, overrides=[*base_over, f"seed={s}"],
-                                  closed_loop=closed_loop and i == 0, data_root=out))
-        walls[f"seed{s}"] = round(time.perf_counter() - ts, 1)
-    data = prepare_data(cfg, out)
+    data = prepare_data(cfg, out)  # generated (and the base built) once, before any seed runs
+    resolve_base(cfg, out, data.train, data.types)
+    jobs = [(str(out), long, None if config is None else str(config), [*base_over, f"seed={s}"],
+             closed_loop and i == 0, s) for i, s in enumerate(seeds)]
+    if workers > 1 and len(jobs) > 1:
+        import multiprocessing as mp
+        from concurrent.futures import ProcessPoolExecutor
+
+        with ProcessPoolExecutor(min(workers, len(jobs)), mp_context=mp.get_context("spawn")) as pool:
+            results = list(pool.map(_seed_job, jobs))
+    else:
+        results = [_seed_job(j) for j in jobs]
+    summaries = [r for r, _ in results]
+    walls = {f"seed{s}": w for s, (_, w) in zip(seeds, results, strict=True)}
     metric = cfg.eval.metrics[0]
     gt = load_planning_gt(data.eval_gt).subset([d.id for d in data.val])
     scenes = _scene_metrics(summaries, gt, metric)
