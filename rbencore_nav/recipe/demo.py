@@ -82,17 +82,19 @@ def demo_config(long: bool = False, path: str | Path | None = None, overrides: l
     return load_config(cfg_path, overrides)
 
 
-def _train_all(cfg: RecipeConfig, out: Path, data: Any, base: Path, timer: StageTimer) -> dict[str, Any]:
-    from rbencore_nav.recipe.stages import run_refine, run_train_stage
+def _train_baselines(cfg: RecipeConfig, out: Path, data: Any, base: Path, single_thread: bool = False
+                     ) -> tuple[dict[str, Any], dict[str, float]]:
+    """The trained baselines (no reasoning, all primitives, all + no-reasoning post-training), in order:
+    ``(records, wall times)``. They depend on nothing of the R&B-EnCoRe chain, so the demo runs them in a second
+    process beside it (``single_thread``: torch intra-op threads = 1 there, as in the first)."""
+    from rbencore_nav.recipe.stages import run_train_stage
 
+    if single_thread:
+        import torch
+
+        torch.set_num_threads(1)
+    timer = StageTimer()
     records = {}
-    with timer("warmstart"):
-        records["warmstart"] = run_train_stage(cfg, "warmstart", out / "warmstart", data, base, overwrite=True)
-    with timer("refine"):
-        records["refine"] = run_refine(cfg, out / "warmstart", out / "refine", data, overwrite=True)
-    with timer("bootstrap"):
-        records["bootstrap"] = run_train_stage(cfg, "bootstrap", out / "bootstrap", data, base, overwrite=True,
-                                               refined=str(out / "refine" / "refined.jsonl"))
     for name in ("noreason", "all", "all_noreason"):
         if name in cfg.baselines:
             parent = out / "all" if name == "all_noreason" else None
@@ -100,7 +102,37 @@ def _train_all(cfg: RecipeConfig, out: Path, data: Any, base: Path, timer: Stage
                 raise ValueError("baseline all_noreason continues the all run: list 'all' in baselines too")
             with timer(f"baseline {name}"):
                 records[name] = run_train_stage(cfg, name, out / name, data, base, parent=parent, overwrite=True)
-    return records
+    return records, timer.times
+
+
+def _train_all(cfg: RecipeConfig, out: Path, data: Any, base: Path, timer: StageTimer, parallel: bool = False
+               ) -> dict[str, Any]:
+    """Warm start -> refine -> bootstrap, and the trained baselines (in a second process when ``parallel``; each
+    stage writes only its own folder, so the two never share one)."""
+    from rbencore_nav.recipe.stages import run_refine, run_train_stage
+
+    pool = future = None
+    if parallel:
+        import multiprocessing as mp
+        from concurrent.futures import ProcessPoolExecutor
+
+        pool = ProcessPoolExecutor(1, mp_context=mp.get_context("spawn"))
+        future = pool.submit(_train_baselines, cfg, out, data, base, True)
+    try:
+        records = {}
+        with timer("warmstart"):
+            records["warmstart"] = run_train_stage(cfg, "warmstart", out / "warmstart", data, base, overwrite=True)
+        with timer("refine"):
+            records["refine"] = run_refine(cfg, out / "warmstart", out / "refine", data, overwrite=True)
+        with timer("bootstrap"):
+            records["bootstrap"] = run_train_stage(cfg, "bootstrap", out / "bootstrap", data, base, overwrite=True,
+                                                   refined=str(out / "refine" / "refined.jsonl"))
+        base_records, times = future.result() if future is not None else _train_baselines(cfg, out, data, base)
+    finally:
+        if pool is not None:
+            pool.shutdown(cancel_futures=True)
+    timer.times.update(times)
+    return {**records, **base_records}
 
 
 def method_enabled(m: Method, cfg: RecipeConfig) -> bool:
@@ -309,8 +341,8 @@ def _plot(rows: list[dict[str, Any]], refine: dict[str, Any], warm: dict[str, An
 
 
 def run_demo(out_dir: str | Path = "runs/demo", *, long: bool = False, config: str | Path | None = None,
-             overrides: list[str] | None = None, closed_loop: bool = True, data_root: str | Path | None = None
-             ) -> dict[str, Any]:
+             overrides: list[str] | None = None, closed_loop: bool = True, data_root: str | Path | None = None,
+             parallel: bool = False) -> dict[str, Any]:
     """Run the whole recipe; returns the summary (also written to ``out_dir/summary.json``).
 
     Args:
@@ -320,6 +352,7 @@ def run_demo(out_dir: str | Path = "runs/demo", *, long: bool = False, config: s
         overrides: ``section.key=value`` overrides.
         closed_loop: Run the short closed loop (highway data only).
         data_root: Where the data is generated / cached (default ``out_dir``; the miniature's seeds share one).
+        parallel: Train the baselines in a second (single-threaded) process beside the R&B-EnCoRe chain.
     """
     from rbencore_nav.evaluation.reference_files import load_planning_gt
     from rbencore_nav.recipe.base import base_report, resolve_base
@@ -333,7 +366,7 @@ def run_demo(out_dir: str | Path = "runs/demo", *, long: bool = False, config: s
         data = prepare_data(cfg, Path(data_root) if data_root is not None else out)
     with timer("base model"):
         base = resolve_base(cfg, Path(data_root) if data_root is not None else out, data.train, data.types)
-    records = _train_all(cfg, out, data, base, timer)
+    records = _train_all(cfg, out, data, base, timer, parallel)
     methods = _predict_all(cfg, out, data, base, timer)
     metrics = tuple(cfg.eval.metrics)
     with timer("open-loop eval"):

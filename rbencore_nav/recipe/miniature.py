@@ -312,7 +312,8 @@ def _plot(freq: Sequence[Mapping[str, Any]], seed_summaries: Sequence[Mapping[st
 
 
 def _seed_job(job: tuple[str, bool, str | None, list[str], bool, int]) -> tuple[dict[str, Any], float]:
-    """One training seed of the miniature, single-threaded (torch intra-op threads = 1): ``(summary, wall s)``."""
+    """One training seed of the miniature, single-threaded (torch intra-op threads = 1), its trained baselines in a
+    second single-threaded process: ``(summary, wall s)``."""
     import torch
 
     from rbencore_nav.recipe.demo import run_demo
@@ -322,7 +323,7 @@ def _seed_job(job: tuple[str, bool, str | None, list[str], bool, int]) -> tuple[
     log.info("miniature: seed %d", seed)
     t0 = time.perf_counter()
     summary = run_demo(Path(out) / f"seed{seed}", long=long, config=config, overrides=overrides,
-                       closed_loop=closed_loop, data_root=out)
+                       closed_loop=closed_loop, data_root=out, parallel=True)
     return summary, round(time.perf_counter() - t0, 1)
 
 
