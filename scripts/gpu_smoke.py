@@ -1,10 +1,13 @@
 """GPU smoke test of the recipe on the real Qwen3-VL-4B architecture with random weights (no checkpoint needed).
 
 Builds the shipped Qwen3-VL-4B-Instruct architecture (rbencore_nav/data/model_configs) in bf16 with random weights on
-one GPU, wraps it with the nuscenes_av LoRA, and runs a few warmstart steps, one refine batch (K posterior samples
-per demonstration, exactly scored) and one predict batch on the bundled nuScenes-format demonstrations with
-nuScenes-sized (1600 x 900) front images. Prints tokens/s and the peak GPU memory of each phase, next to the
-check-model estimate of the training step. The tokenizer is our small offline BPE (the real one is not shipped), so
+one GPU, wraps it with the nuscenes_av LoRA, and runs a few warmstart steps without and with activation
+checkpointing (the second also writes a resumable Trainer checkpoint), one refine batch (K posterior samples per
+demonstration, exactly scored) sampled twice -- in one pass and in passes of ``--rows-per-pass`` rows (the bounded
+sampler; the candidates must agree) -- and one predict batch, on the bundled nuScenes-format demonstrations with
+nuScenes-sized (1600 x 900) front images. Prints tokens/s and the peak GPU memory of each phase next to the
+estimate of rbencore_nav/models/memory.py for the same shape (the measured token lengths), so a first GPU run
+validates the estimator check-model uses. The tokenizer is our small offline BPE (the real one is not shipped), so
 the special-token ids of the config are replaced by the tokenizer's; every tensor shape is the real model's.
 
 ``--tiny`` runs the same phases with the tiny model on CPU in seconds (what the test suite runs).
@@ -24,8 +27,10 @@ import time
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
-FULL = {"steps": 4, "batch_size": 2, "refine_demos": 4, "k": 4, "new_tokens": 64, "predict_batch": 8}
-TINY = {"steps": 2, "batch_size": 2, "refine_demos": 2, "k": 2, "new_tokens": 8, "predict_batch": 2}
+FULL = {"steps": 4, "batch_size": 2, "refine_demos": 4, "k": 4, "new_tokens": 64, "predict_batch": 8,
+        "rows_per_pass": 4}
+TINY = {"steps": 2, "batch_size": 2, "refine_demos": 2, "k": 2, "new_tokens": 8, "predict_batch": 2,
+        "rows_per_pass": 1}
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
@@ -37,6 +42,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--k", type=int, default=None, help="posterior samples per demonstration (4; tiny 2)")
     p.add_argument("--new-tokens", type=int, default=None, help="generated tokens per sequence (64; tiny 8)")
     p.add_argument("--predict-batch", type=int, default=None, help="demonstrations in the predict batch (8; tiny 2)")
+    p.add_argument("--rows-per-pass", type=int, default=None,
+                   help="rows per sampling pass of the bounded refine run (4; tiny 1)")
     p.add_argument("--json", type=Path, default=None, help="also write the results to this JSON file")
     args = p.parse_args(argv)
     defaults = TINY if args.tiny else FULL
@@ -135,10 +142,13 @@ class Phase:
 
 
 def run(args: argparse.Namespace, work: Path) -> dict:
+    import dataclasses
+
     import numpy as np
     import torch
 
     from rbencore_nav.encore.dropout import build_warmstart
+    from rbencore_nav.models.training import CheckpointPolicy
 
     if not args.tiny and not torch.cuda.is_available():
         raise SystemExit("gpu_smoke: no CUDA device (use --tiny for the CPU version)")
@@ -149,40 +159,76 @@ def run(args: argparse.Namespace, work: Path) -> dict:
         reasoner = build_reasoner(types, args.tiny, lo, hi)
     n_params = sum(p.numel() for p in reasoner.model.parameters())
     seqs = build_warmstart(demos, types, 0.5, 2, 0).to_sequences(demos)
-    with Phase("warmstart") as warm:
-        report = reasoner.train(seqs, output_dir=work / "warm", max_steps=args.steps, lr=1e-4,
-                                batch_size=args.batch_size, logging_steps=1, save=False, group_by_length=False)
-    with Phase("refine") as refine:
-        props = reasoner.propose(demos[:args.refine_demos], args.k, temperature=1.0,
-                                 seeds=list(range(args.refine_demos)), max_new_tokens=args.new_tokens)
-    refine_tokens = sum(c.n_tokens for p in props for c in p.candidates)
-    assert all(np.isfinite(p.log_joint).all() and np.isfinite(p.log_posterior).all() for p in props)
+    phases, reports = {}, {}
+    for name, ckpt in (("warmstart", False), ("warmstart_ckpt", True)):
+        policy = CheckpointPolicy(save_steps=max(1, args.steps // 2), identity="gpu_smoke") if ckpt else None
+        with Phase(name) as ph:
+            rep = reasoner.train(seqs, output_dir=work / name, max_steps=args.steps, lr=1e-4,
+                                 batch_size=args.batch_size, logging_steps=1, save=False, group_by_length=False,
+                                 gradient_checkpointing=ckpt, checkpoints=policy)
+        reports[name] = rep
+        saved = sorted(p.name for p in (work / name).glob("checkpoint-*"))
+        phases[name] = {"s": ph.seconds, "peak_gib": ph.peak_gib, "steps": rep.steps, "batch_size": args.batch_size,
+                        "tokens": rep.n_tokens, "tokens_per_s": rep.tokens_per_s, "checkpointing": ckpt,
+                        "loss": [v for _, v in rep.loss_curve], **({"saved": saved} if ckpt else {})}
+    passes = {}
+    for name, rows in (("refine_one_pass", args.refine_demos * args.k), ("refine", args.rows_per_pass)):
+        reasoner.config = dataclasses.replace(reasoner.config, max_rows_per_pass=rows)
+        with Phase(name) as ph:
+            props = reasoner.propose(demos[:args.refine_demos], args.k, temperature=1.0,
+                                     seeds=list(range(args.refine_demos)), max_new_tokens=args.new_tokens)
+        assert all(np.isfinite(p.log_joint).all() and np.isfinite(p.log_posterior).all() for p in props)
+        passes[name] = props
+        tokens = sum(c.n_tokens for p in props for c in p.candidates)
+        phases[name] = {"s": ph.seconds, "peak_gib": ph.peak_gib, "demos": args.refine_demos, "k": args.k,
+                        "rows_per_pass": rows, "generated_tokens": tokens, "tokens_per_s": tokens / ph.seconds}
+    one, split = passes["refine_one_pass"], passes["refine"]
+    same = sum(a.text == b.text for p, q in zip(one, split, strict=True)
+               for a, b in zip(p.candidates, q.candidates, strict=True))
+    phases["refine"]["same_candidates_as_one_pass"] = f"{same}/{args.refine_demos * args.k}"
+    phases["refine"]["max_abs_log_q_diff"] = max(float(np.max(np.abs(p.log_posterior - q.log_posterior)))
+                                                 for p, q in zip(one, split, strict=True))
     with Phase("predict") as predict:
         gens = reasoner.generate(demos[:args.predict_batch], "prior", max_new_tokens=args.new_tokens,
                                  batch_size=args.predict_batch)
     predict_tokens = sum(g.n_new_tokens for g in gens)
+    phases["predict"] = {"s": predict.seconds, "peak_gib": predict.peak_gib, "rows": len(gens),
+                         "generated_tokens": predict_tokens, "tokens_per_s": predict_tokens / predict.seconds}
+    add_estimates(phases, reasoner, seqs, demos, types, args)
     rows = len(reasoner.encode(seqs[0])["input_ids"])
     return {"model": "tiny" if args.tiny else "Qwen3-VL-4B (random weights, bf16)", "parameters": n_params,
-            "trainable": report.trainable_params, "tokens_per_row_example": rows,
-            "phases": {
-                "build": {"s": build.seconds, "peak_gib": build.peak_gib},
-                "warmstart": {"s": warm.seconds, "peak_gib": warm.peak_gib, "steps": report.steps,
-                              "batch_size": args.batch_size, "tokens": report.n_tokens,
-                              "tokens_per_s": report.tokens_per_s,
-                              "loss": [v for _, v in report.loss_curve]},
-                "refine": {"s": refine.seconds, "peak_gib": refine.peak_gib, "demos": args.refine_demos, "k": args.k,
-                           "generated_tokens": refine_tokens, "tokens_per_s": refine_tokens / refine.seconds},
-                "predict": {"s": predict.seconds, "peak_gib": predict.peak_gib, "rows": len(gens),
-                            "generated_tokens": predict_tokens, "tokens_per_s": predict_tokens / predict.seconds}}}
+            "trainable": reports["warmstart"].trainable_params, "tokens_per_row_example": rows,
+            "phases": {"build": {"s": build.seconds, "peak_gib": build.peak_gib}, **phases}}
 
 
-def estimate_gib(batch_size: int) -> float:
-    """check-model's training-step estimate for this shape (nuscenes_av, single GPU, the given batch)."""
-    from rbencore_nav.recipe.check import RunShape, check_model
-    from rbencore_nav.recipe.config import load_config
+def add_estimates(phases: dict, reasoner, seqs, demos, types, args: argparse.Namespace) -> None:  # noqa: ANN001
+    """The memory.py estimate of each phase for the shapes it ran (the longest row of the data, one GPU)."""
+    from rbencore_nav.encore.sequences import render
+    from rbencore_nav.models.memory import ArchSummary, generation_memory, scoring_memory, training_memory
 
-    cfg = load_config(REPO / "configs" / "nuscenes_av.yaml", [f"train.batch_size={batch_size}"])
-    return check_model(cfg, shape=RunShape(strategy="single", gpus=1)).estimates[0].total_bytes / 2 ** 30
+    arch = ArchSummary.from_config(reasoner.model.get_base_model().config)
+    dtype = str(reasoner.dtype).replace("torch.", "")
+    trainable = sum(reasoner.trainable_parameters().values())
+    frozen = sum(p.numel() for p in reasoner.model.parameters()) - trainable
+    longest = max(reasoner.row_length(q) for q in seqs)
+    completion = max(len(reasoner.completion_ids(q)) for q in seqs)
+    prompt = max(len(reasoner._head(render(d, None, "posterior", types)).input_ids) for d in demos)
+    train = {"frozen": frozen, "trainable": trainable, "batch": args.batch_size, "seq_len": longest,
+             "completion_len": completion, "dtype": dtype, "strategy": "single", "gpus": 1}
+    gen = {"params": frozen, "trainable": trainable, "prompt_len": prompt, "dtype": dtype}
+    est = {"warmstart": training_memory(arch, **train),
+           "warmstart_ckpt": training_memory(arch, **train, checkpointing=True)}
+    score = scoring_memory(arch, **gen, rows=min(reasoner.config.score_batch_size, args.k),
+                           new_tokens=args.new_tokens, title="refine score")
+    for name in ("refine_one_pass", "refine"):
+        sample = generation_memory(arch, **gen, rows=phases[name]["rows_per_pass"], new_tokens=args.new_tokens,
+                                   title="refine sample")
+        est[name] = max(sample, score, key=lambda e: e.total_bytes)
+    est["predict"] = generation_memory(arch, **gen, rows=args.predict_batch, new_tokens=args.new_tokens,
+                                       title="predict generate")
+    for name, e in est.items():
+        phases[name]["estimate_gib"] = e.total_bytes / 2 ** 30
+        phases[name]["estimate_shape"] = f"{e.title}: {e.shape}"
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -191,15 +237,15 @@ def main(argv: list[str] | None = None) -> int:
     with tempfile.TemporaryDirectory(prefix="gpu_smoke_") as tmp:
         res = run(args, Path(tmp))
     res["total_s"] = time.perf_counter() - t0
-    if not args.tiny:
-        res["check_model_train_estimate_gib"] = estimate_gib(args.batch_size)
     print(f"gpu_smoke: {res['model']}, {res['parameters']:,} parameters ({res['trainable']:,} trainable)")
     for name, ph in res["phases"].items():
         rate = f", {ph['tokens_per_s']:,.0f} tokens/s" if "tokens_per_s" in ph else ""
-        print(f"  {name:<10} {ph['s']:8.1f} s{rate}, peak GPU memory {ph['peak_gib']:.2f} GiB")
-    if "check_model_train_estimate_gib" in res:
-        print(f"  check-model estimate of the training step (batch {args.batch_size}, up to 2,260 tokens/row, "
-              f"no checkpointing): {res['check_model_train_estimate_gib']:.2f} GiB")
+        est = f", estimate {ph['estimate_gib']:.2f} GiB ({ph['estimate_shape']})" if "estimate_gib" in ph else ""
+        print(f"  {name:<16} {ph['s']:8.1f} s{rate}, peak GPU memory {ph['peak_gib']:.2f} GiB{est}")
+    r = res["phases"]["refine"]
+    print(f"  bounded sampler: {r['rows_per_pass']} rows per pass vs one pass: {r['same_candidates_as_one_pass']} "
+          f"candidates identical, max |log q diff| {r['max_abs_log_q_diff']:.2e}; warmstart_ckpt saved "
+          f"{', '.join(res['phases']['warmstart_ckpt']['saved']) or 'no checkpoint'}")
     print(f"gpu_smoke: done in {res['total_s']:.1f} s")
     if args.json:
         args.json.write_text(json.dumps(res, indent=1))
