@@ -120,7 +120,7 @@ def training_memory(arch: ArchSummary, *, frozen: int, trainable: int, batch: in
         strategy: ``"single"``, ``"ddp"`` (full replica per GPU) or ``"fsdp"`` (weights, LoRA and optimizer state
             fully sharded over ``gpus``).
         gpus: GPUs sharing the job.
-        checkpointing: Estimate with activation checkpointing (the recipe does not enable it).
+        checkpointing: Estimate with activation checkpointing (``train.gradient_checkpointing``).
         expert_lora: LoRA on the fused MoE experts (peft ``target_parameters``): peft adds the low-rank delta to
             each bf16 expert stack in every forward, and the merged stack (E x 3 I_moe x H) is kept for backward.
     """

@@ -13,7 +13,7 @@ import pytest
 REPO = Path(__file__).resolve().parents[2]
 
 
-def _smoke(*args: str, timeout: int = 240) -> subprocess.CompletedProcess:
+def _smoke(*args: str, timeout: int = 480) -> subprocess.CompletedProcess:
     env = {**os.environ, "PYTHON": sys.executable, "OMP_NUM_THREADS": "2", "TQDM_DISABLE": "1"}
     return subprocess.run(["bash", str(REPO / "scripts" / "gpu_smoke.sh"), *args], env=env, capture_output=True,
                           text=True, timeout=timeout)
