@@ -74,6 +74,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--refuse-changed", action="store_true",
                    help="refuse (exit 2) instead of re-running a cell step whose config or inputs changed")
     p.add_argument("--show-config", action="store_true", help="print every config field with its help and exit")
+    p.add_argument("--no-memory-check", action="store_true",
+                   help="on CUDA, run even when a cell's train / refine phase exceeds the GPU's free memory")
 
 
 def format_table(report: Any, metrics: list[str]) -> str:
@@ -105,10 +107,13 @@ def run(args: argparse.Namespace) -> int:
     if missing:
         print(f"rbencore-nav ablate: error: {', '.join(missing)} required", file=sys.stderr)
         return 2
+    from rbencore_nav.cli.recipe_args import memory_check
     from rbencore_nav.recipe.config import load_config
-    from rbencore_nav.recipe.study import aggregate_metrics, run_study
+    from rbencore_nav.recipe.study import REFINE_SEED, aggregate_metrics, check_values, run_study, with_value
 
     cfg = load_config(args.config, args.overrides)
+    for value in check_values(cfg, args.param, args.values):  # every cell's train / refine phases, before any work
+        memory_check(args, cfg if args.param == REFINE_SEED else with_value(cfg, args.param, value), "train", "refine")
     report = run_study(cfg, args.out, param=args.param, values=args.values, seeds=args.seeds,
                        data_root=args.data_root, fit_metric=args.fit_metric, n_boot=args.n_boot,
                        baselines=not args.no_baselines, warmstart_per_seed=args.warmstart_per_seed,

@@ -34,7 +34,7 @@ def cuda_free_gib() -> float | None:
     return free / 2 ** 30
 
 
-def memory_check(args: argparse.Namespace, cfg: Any, command: str) -> None:
+def memory_check(args: argparse.Namespace, cfg: Any, *commands: str) -> None:
     """Refuse (exit 2) a recipe command on CUDA when a phase it runs does not fit the device's free memory,
     before any weights are loaded; the message names the phase and the knob (``--no-memory-check`` skips it).
 
@@ -53,9 +53,11 @@ def memory_check(args: argparse.Namespace, cfg: Any, command: str) -> None:
     gpus = int(os.environ.get("WORLD_SIZE", "1") or 1)
     fsdp = os.environ.get("ACCELERATE_USE_FSDP", "").lower() in ("1", "true")
     strategy = "fsdp" if fsdp else ("ddp" if gpus > 1 else "single")
-    problems = memory_preflight(cfg, command, gpu_memory_gib=free, gpus=gpus, strategy=strategy)
+    problems = [m for c in commands for m in memory_preflight(cfg, c, gpu_memory_gib=free, gpus=gpus,
+                                                                strategy=strategy)]
     if problems:
-        raise SystemExit(f"{command}: the config does not fit this GPU ({free:.1f} GiB free): " + "; ".join(problems)
+        raise SystemExit(f"{'/'.join(commands)}: the config does not fit this GPU ({free:.1f} GiB free): "
+                         + "; ".join(dict.fromkeys(problems))
                          + " (rbencore-nav check-model --config ... shows every term; --no-memory-check runs anyway)")
 
 

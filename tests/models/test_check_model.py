@@ -186,6 +186,11 @@ def test_recipe_preflight_refuses_a_config_that_does_not_fit_the_free_memory(cli
     assert "--no-memory-check" in out and not (tmp_path / "warm").exists()
     rc, out = cli_run(*argv, "--no-memory-check")
     assert rc == 2 and "does not fit" not in out  # past the check: now the missing data is the error
+    ablate = ["ablate", "--config", REPO / "configs" / "nuscenes_av.yaml", "--param", "refine.k", "--values", "8,32",
+              "--out", tmp_path / "study"]
+    rc, out = cli_run(*ablate)
+    assert rc == 2 and "train/refine: the config does not fit this GPU (20.0 GiB free)" in out
+    assert not (tmp_path / "study").exists()
     monkeypatch.setattr(recipe_args, "cuda_free_gib", lambda: 80.0)
     rc, out = cli_run(*argv)
     assert rc == 2 and "does not fit" not in out
