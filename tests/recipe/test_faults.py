@@ -89,7 +89,7 @@ def test_predict_on_a_full_disk_leaves_no_partial_results(tiny_recipe: dict, tmp
     monkeypatch.setattr(predict_mod, "atomic_write_text", write_then_full)
     capsys.readouterr()
     rc = main(["predict", "--run-dir", str(tiny_recipe["warm_dir"]), "--demos", str(demos), "--out", str(out),
-               "--max-new-tokens", "8"])
+               "--max-new-tokens", "8", "--allow-external-paths"])  # the demos point at the data cache's images
     err = capsys.readouterr().err
     last = err.strip().splitlines()[-1]
     assert rc == 2 and "Traceback" not in err and err.count("error:") == 1
