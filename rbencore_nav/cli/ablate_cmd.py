@@ -55,7 +55,8 @@ def _int_list(text: str) -> list[int]:
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     """Options of ``rbencore-nav ablate``."""
-    p.add_argument("--config", type=Path, help="recipe YAML (configs/*.yaml); defaults apply when omitted")
+    p.add_argument("--config", type=Path, help="recipe YAML: a path, or a shipped config by name (e.g. nuscenes_av, "
+                   "tiny_driving); defaults apply when omitted")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.KEY=VALUE",
                    help="override a config value, e.g. --set train.max_steps=50 (repeatable)")
     p.add_argument("--param", help="config field to sweep (refine.k, warmstart.d, refine.temperature, ...) or "

@@ -26,7 +26,8 @@ HELP = "size the recipe's model on the meta device: LoRA modules, trainable/froz
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--config", type=Path, required=True, help="recipe YAML (configs/*.yaml)")
+    p.add_argument("--config", type=Path, required=True,
+                   help="recipe YAML: a path, or a shipped config by name (e.g. nuscenes_av)")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.KEY=VALUE",
                    help="override a config value (repeatable)")
     p.add_argument("--arch", default=None, help="architecture: a shipped name or a config.json / checkpoint folder")

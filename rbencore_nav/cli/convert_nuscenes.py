@@ -12,7 +12,7 @@ absolute), ``OUT/report.json`` (per-primitive present/absent counts, skipped rec
 
 Every record needs a non-empty ``token``, a non-empty text ``ego`` (the context: current state and history)
 and a planned trajectory (``planning_target`` or ``ego_fut_traj``). Exit codes: 1 when the skipped fraction
-exceeds ``--max-invalid-fraction``; 2 on a malformed record without ``--skip-invalid`` (the message names the
+exceeds ``--max-invalid-frac``; 2 on a malformed record without ``--skip-invalid`` (the message names the
 file, token and field), an empty annotation list, a split that selects no record, or an unusable ``--out``.
 """
 
@@ -39,7 +39,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--skip-invalid", action="store_true", help="skip and count malformed records")
     parser.add_argument("--limit", type=bounded_int(1), default=None, help="convert a seeded random subset of N records")
     parser.add_argument("--seed", type=bounded_int(0), default=0, help="seed of the --limit subset (default: 0)")
-    parser.add_argument("--max-invalid-fraction", type=unit_fraction, default=0.05,
+    parser.add_argument("--max-invalid-frac", type=unit_fraction, default=0.05,
                         help="exit 1 when more than this fraction of records is skipped (default: 0.05)")
     parser.add_argument("--json", action="store_true", help="print the full report as JSON")
 
@@ -59,9 +59,9 @@ def run(args: argparse.Namespace) -> int:
         _print_summary(report)
     attempted = report.n_converted + report.n_skipped  # records without a valid token are never "selected"
     frac = report.n_skipped / max(attempted, 1)
-    if frac > args.max_invalid_fraction:
+    if frac > args.max_invalid_frac:
         print(f"rbencore-nav convert nuscenes: {report.n_skipped} of {attempted} records skipped "
-              f"({frac:.1%} > --max-invalid-fraction {args.max_invalid_fraction:.1%})", file=sys.stderr)
+              f"({frac:.1%} > --max-invalid-frac {args.max_invalid_frac:.1%})", file=sys.stderr)
         return 1
     return 0
 

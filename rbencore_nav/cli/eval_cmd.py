@@ -2,12 +2,16 @@
 
 Examples:
     rbencore-nav eval                                   # the bundled samples: uniad + stp3 + navitrace tables
-    rbencore-nav eval --metric uniad --metric stp3 --pred preds.json --gt runs/nusc_val/eval_bundle --out res/
-    rbencore-nav eval --metric uniad --pred mine=preds.jsonl --pred agent_driver=pred_trajs_dict.pkl \\
-        --gt data/metrics/ --allow-pickle --out results.json
-    rbencore-nav eval --metric navitrace --nav-pred model.jsonl --nav-gt navitrace/ --allow-missing
-    rbencore-nav eval --metric navitrace --pred model.jsonl --gt navitrace/   # same flags, NaviTrace only
-    rbencore-nav eval --metric navitrace --nav-pred model.jsonl --nav-gt navitrace/ --sample-ids runs/nt/split.json
+    rbencore-nav eval --metric uniad --metric stp3 --gt rbencore_nav/data/samples/nuscenes/eval_bundle \\
+        --pred noisy=rbencore_nav/data/samples/nuscenes/preds/noisy_gt.json --out runs/eval
+    rbencore-nav eval --metric uniad --gt rbencore_nav/data/samples/nuscenes/metrics --allow-pickle \\
+        --pred cv=rbencore_nav/data/samples/nuscenes/preds/constant_velocity.json --out runs/eval_ref
+    rbencore-nav eval --metric navitrace --nav-pred runs/nt/pred/predictions.jsonl --nav-gt data/navitrace \\
+        --allow-missing --max-missing-frac 0.5     # predict --limit: missing rows counted, at most half
+    rbencore-nav eval --metric navitrace --pred rbencore_nav/data/samples/navitrace/preds/noisy_gt.jsonl \\
+        --gt rbencore_nav/data/samples/navitrace  # NaviTrace only: --pred/--gt mean --nav-pred/--nav-gt
+    rbencore-nav eval --metric navitrace --nav-pred runs/nt/pred/predictions.jsonl --nav-gt data/navitrace \\
+        --sample-ids runs/navitrace/split.json
     rbencore-nav eval --list-metrics
 
 Inputs:
@@ -27,12 +31,16 @@ non-finite values, planning waypoints beyond 1e4 m, NaviTrace points beyond 1e6 
 NaviTrace traces. A corrupt GT npz, an unreadable pickle or parquet is an error naming the file.
 
 Counting: GT rows without a prediction are an error unless --allow-missing (then counted as n_missing and
-excluded from the planning table / scored NaN in NaviTrace). Exit codes: 0 ok; 1 when (n_invalid + n_missing)
-/ n_samples exceeds --max-invalid-frac (in [0, 1]) for any table; 2 on bad input or an unusable --out
+excluded from the planning table / scored NaN in NaviTrace). Two fractions, two flags:
+    invalid fraction  (n_invalid + n_fallback) / (n_samples - n_missing): of the rows that have a prediction,
+                      how many carry no answer of the model; checked against --max-invalid-frac
+    missing fraction  n_missing / n_samples; checked against --max-missing-frac (default 1: --allow-missing
+                      alone never fails on missing rows, e.g. after `predict --limit 16`)
+Exit codes: 0 ok; 1 when a fraction exceeds its flag for any table; 2 on bad input or an unusable --out
 (checked before any work); 3 on an internal error.
 
-Outputs (--out DIR, or --out FILE.json for FILE.json / FILE.csv / FILE.md), written to a temporary folder and
-moved into place together at the end (a failure leaves the previous files untouched):
+Outputs (--out DIR, always a folder), written to a temporary folder and moved into place together at the end
+(a failure leaves the previous files untouched):
     summary.json   preset name + parameters + version, counts, aggregates, the resolved config (paths as
                    given), package versions, git SHA and a config hash that leaves out --out
     summary.csv    tidy, one value per row: metric, kind, method, group (all | overall | embodiment:NAME |
@@ -75,15 +83,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="score only these NaviTrace scenarios: a split.json from `convert navitrace --holdout` "
                              "(its test side; SPLIT.json:train for the train side), a file with one id per line, or "
                              "comma-separated ids; predictions for other scenarios count as n_extra")
-    parser.add_argument("--out", type=Path, default=None, metavar="DIR_OR_FILE.json",
-                        help="write summary.json, summary.csv, summary.md + per-sample CSVs (see Outputs)")
+    parser.add_argument("--out", type=Path, default=None, metavar="DIR",
+                        help="output folder: summary.json, summary.csv, summary.md + per-sample CSVs (see Outputs)")
     parser.add_argument("--allow-pickle", action="store_true",
                         help="allow pickle inputs (reference GT/predictions); unpickling can run code")
     parser.add_argument("--allow-missing", action="store_true",
                         help="count GT rows without a prediction instead of failing")
     parser.add_argument("--max-invalid-frac", type=unit_fraction, default=DEFAULT_MAX_INVALID_FRAC, metavar="F",
-                        help=f"exit 1 when (invalid + missing) / samples > F, F in [0, 1] "
+                        help=f"exit 1 when (invalid + fallback) / predicted rows > F, F in [0, 1] "
                              f"(default: {DEFAULT_MAX_INVALID_FRAC})")
+    parser.add_argument("--max-missing-frac", type=unit_fraction, default=1.0, metavar="F",
+                        help="with --allow-missing: exit 1 when missing / samples > F, F in [0, 1] (default: 1)")
     parser.add_argument("--samples-root", type=Path, default=None,
                         help="folder laid out like rbencore_nav/data/samples (used when no inputs are given)")
     parser.add_argument("--list-metrics", action="store_true", help="list the metric presets and exit")
@@ -162,8 +172,9 @@ def check_out(out: Path | None) -> None:
 
     if out is None:
         return
-    if out.suffix == ".json" and out.is_dir():
-        raise ValueError(f"--out {out}: is a folder; give a folder without the .json suffix or a file path")
+    if out.suffix.lower() in (".json", ".csv", ".md"):
+        raise ValueError(f"--out {out}: is a folder (summary.json, summary.csv, summary.md go into it); "
+                         f"e.g. --out {out.with_suffix('')}")
     check_output_dir(output_names(out)[0])
 
 
@@ -188,14 +199,19 @@ def run(args: argparse.Namespace) -> int:
     print(render_tables(reports))
     if args.out:
         print(f"wrote {write_results(reports, args.out, config)}")
-    bad = [r for r in reports if r.invalid_fraction > args.max_invalid_frac]
-    for r in bad:
-        print(f"rbencore-nav eval: {r.metric}/{r.pred_name}: invalid fraction {r.invalid_fraction:.3f} "
-              f"(n_invalid={r.counts['n_invalid']}, n_missing={r.counts['n_missing']}, "
-              f"n_fallback={r.counts.get('n_fallback', 0)}, "
-              f"n_samples={r.counts['n_samples']}) exceeds --max-invalid-frac {args.max_invalid_frac}",
-              file=sys.stderr)
-    return 1 if bad else 0
+    failed = False
+    for r in reports:
+        counts = (f"n_invalid={r.counts['n_invalid']}, n_fallback={r.counts.get('n_fallback', 0)}, "
+                  f"n_missing={r.counts['n_missing']}, n_samples={r.counts['n_samples']}")
+        if r.invalid_fraction > args.max_invalid_frac:
+            failed = True
+            print(f"rbencore-nav eval: {r.metric}/{r.pred_name}: invalid fraction {r.invalid_fraction:.3f} of the "
+                  f"predicted rows ({counts}) exceeds --max-invalid-frac {args.max_invalid_frac}", file=sys.stderr)
+        if r.missing_fraction > args.max_missing_frac:
+            failed = True
+            print(f"rbencore-nav eval: {r.metric}/{r.pred_name}: missing fraction {r.missing_fraction:.3f} "
+                  f"({counts}) exceeds --max-missing-frac {args.max_missing_frac}", file=sys.stderr)
+    return 1 if failed else 0
 
 
 def _check_csv_names(inputs: dict[str, Any]) -> None:
@@ -215,5 +231,6 @@ def _config(args: argparse.Namespace, inputs: dict[str, Any]) -> dict[str, Any]:
             "nav_pred": {n: str(p) for n, p in inputs["nav_pred"]},
             "nav_gt": None if inputs["nav_gt"] is None else str(inputs["nav_gt"]), "split": args.split,
             "allow_pickle": args.allow_pickle, "allow_missing": args.allow_missing,
-            "max_invalid_frac": args.max_invalid_frac, "out": None if args.out is None else str(args.out),
+            "max_invalid_frac": args.max_invalid_frac, "max_missing_frac": args.max_missing_frac,
+            "out": None if args.out is None else str(args.out),
             "sample_ids": args.sample_ids}

@@ -1,14 +1,17 @@
 """``rbencore-nav``: one console script with subcommands.
 
-Examples:
+Examples (from the root of a clone; the inputs ship in rbencore_nav/data/samples):
     rbencore-nav demo                                  # the whole recipe on embedded data (tiny model, CPU)
     rbencore-nav eval                                  # score the bundled samples (UniAD, ST-P3, NaviTrace)
-    rbencore-nav eval --metric uniad --pred preds.json --gt data/metrics/ --out results.json
+    rbencore-nav eval --metric uniad --gt rbencore_nav/data/samples/nuscenes/eval_bundle \\
+        --pred rbencore_nav/data/samples/nuscenes/preds/noisy_gt.json --out runs/eval
     rbencore-nav list-metrics
-    rbencore-nav fit-scaling k_vs_collision.csv --plot fit.png
-    rbencore-nav convert nuscenes --annotations data_samples_val.json --out runs/nusc_val
-    rbencore-nav train --stage warmstart --config configs/tiny_driving.yaml
-    rbencore-nav check-model --config configs/nuscenes_av.yaml   # real model sizes and memory, no weights
+    rbencore-nav fit-scaling rbencore_nav/data/samples/k_vs_collision.csv --y-col collision --plot --out runs/fit
+    rbencore-nav convert nuscenes --annotations rbencore_nav/data/samples/nuscenes/data_samples_val.json \\
+        --images-dir rbencore_nav/data/samples/nuscenes/images --out runs/nusc_val
+    rbencore-nav train --stage warmstart --config tiny_driving --run-dir runs/nus_warm   # configs by name
+    rbencore-nav check-model --config nuscenes_av      # real model sizes and memory, no weights
+    python -m rbencore_nav --version
 
 Each subcommand lives in its own module exposing ``HELP``, ``add_arguments(parser)`` and ``run(args) -> int``.
 Heavy imports (torch, transformers, highway-env) happen inside ``run`` so ``--help`` stays fast.
@@ -72,9 +75,41 @@ def build_parser() -> argparse.ArgumentParser:
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("-v", "--verbose", action="count", default=0,
                         help="more logging and tracebacks (-vv for debug); accepted anywhere")
+    parser.add_argument("--version", action="version", version=f"%(prog)s {_version()}")
     add_module_subparsers(parser.add_subparsers(dest="command", metavar="COMMAND"), SUBCOMMANDS, "_run")
     _add_verbose_everywhere(parser)
     return parser
+
+
+def _version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("rbencore-nav")
+    except PackageNotFoundError:  # a source tree on the path without an install
+        return "(not installed)"
+
+
+def chosen_parser(parser: argparse.ArgumentParser, args: argparse.Namespace) -> argparse.ArgumentParser:
+    """The deepest (sub)parser the parsed ``args`` went through (e.g. ``plot bev``'s), for its usage line."""
+    while True:
+        subs = [a for a in parser._actions if isinstance(a, argparse._SubParsersAction)]
+        name = getattr(args, subs[0].dest, None) if subs else None
+        if name is None or name not in subs[0].choices:
+            return parser
+        parser = subs[0].choices[name]
+
+
+def parse_args(parser: argparse.ArgumentParser, argv: list[str] | None) -> argparse.Namespace:
+    """Parse ``argv``; an unrecognised argument is reported by the subcommand it was given to (its usage line),
+    with ``--set KEY=VALUE`` suggested for a bare ``section.key=value``."""
+    args, extra = parser.parse_known_args(argv)
+    if extra:
+        hint = ""
+        if any("=" in e and "." in e.split("=", 1)[0] and not e.startswith("-") for e in extra):
+            hint = " (config overrides are given as --set section.key=value)"
+        chosen_parser(parser, args).error(f"unrecognized arguments: {' '.join(extra)}{hint}")
+    return args
 
 
 def verbosity(args: argparse.Namespace) -> int:
@@ -142,7 +177,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     """
     os.environ.setdefault("MPLBACKEND", "Agg")  # the one backend choice: files only, never a window
     parser = build_parser()
-    args = parser.parse_args(list(argv) if argv is not None else None)
+    args = parse_args(parser, list(argv) if argv is not None else None)
     verbose = verbosity(args)
     args.verbose = verbose
     _configure_logging(verbose)

@@ -9,7 +9,8 @@ from typing import Any
 
 def add_recipe_arguments(p: argparse.ArgumentParser) -> None:
     """``--config``, ``--set``, ``--data-root`` and ``--show-config``."""
-    p.add_argument("--config", type=Path, help="recipe YAML (configs/*.yaml); defaults apply when omitted")
+    p.add_argument("--config", type=Path, help="recipe YAML: a path, or a shipped config by name (e.g. nuscenes_av, "
+                   "tiny_driving); defaults apply when omitted")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.KEY=VALUE",
                    help="override a config value, e.g. --set refine.k=8 (repeatable; the value is read as YAML)")
     p.add_argument("--data-root", type=Path, default=Path("runs/data_cache"),

@@ -1,11 +1,12 @@
 """Train one stage of the recipe (or a baseline) into a run directory.
 
-Examples:
+Examples (``--config`` takes a path or a shipped config's name: tiny_highway, tiny_driving, nuscenes_av, ...):
+    rbencore-nav train --stage warmstart --config tiny_driving --run-dir runs/warm --set train.max_steps=50
     rbencore-nav train --stage warmstart --config configs/tiny_highway.yaml --run-dir runs/warm
     rbencore-nav train --stage bootstrap --config configs/tiny_highway.yaml --run-dir runs/boot \\
         --refined runs/refine/refined.jsonl
     rbencore-nav train --stage noreason --config configs/tiny_highway.yaml --run-dir runs/noreason
-    rbencore-nav train --stage all_noreason --config configs/tiny_highway.yaml --run-dir runs/all_noreason \
+    rbencore-nav train --stage all_noreason --config configs/tiny_highway.yaml --run-dir runs/all_noreason \\
         --parent runs/all               # the all-primitives run post-trained without reasoning
     torchrun --nproc_per_node=4 -m rbencore_nav.cli.main train --stage warmstart --config configs/nuscenes_av.yaml \\
         --run-dir runs/av_warm          # DDP through the HF Trainer; FSDP: configs/accelerate_fsdp.yaml

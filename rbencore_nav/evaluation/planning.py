@@ -13,7 +13,8 @@ Counting rules (both kinds):
 * Planning tables are computed over the ``n_valid`` scored tokens only (every rate divides by that number);
   invalid and missing tokens are excluded and their counts are printed beside the table. NaviTrace invalid and
   missing rows are NaN rows, dropped from every mean as in the reference, and counted.
-* ``invalid_fraction = (n_invalid + n_missing) / n_samples`` is what ``eval --max-invalid-frac`` checks.
+* ``invalid_fraction = (n_invalid + n_fallback) / (n_samples - n_missing)`` is what ``eval --max-invalid-frac``
+  checks; ``missing_fraction = n_missing / n_samples`` is what ``eval --max-missing-frac`` checks.
 * NaviTrace ``sample_ids`` restricts the GT to those scenarios (e.g. a held-out subset of the validation
   split): every row of a selected sample counts as above, unselected samples are not GT rows at all (their
   predictions count in ``n_extra``). Unlike ``allow_missing`` this keeps ``n_missing`` honest.

@@ -45,17 +45,26 @@ class EvalReport:
 
     @property
     def invalid_fraction(self) -> float:
-        """``(n_invalid + n_missing + n_fallback) / n_samples`` (1.0 for an empty GT): the share of rows whose
-        number is not the model's own answer."""
+        """``(n_invalid + n_fallback) / (n_samples - n_missing)``: the share of the predicted rows whose number is
+        not the model's own answer (1.0 when no row has a prediction). Missing rows are counted apart
+        (:attr:`missing_fraction`)."""
+        n = int(self.counts["n_samples"]) - int(self.counts["n_missing"])
+        bad = int(self.counts["n_invalid"]) + int(self.counts.get("n_fallback", 0))
+        return bad / n if n > 0 else 1.0
+
+    @property
+    def missing_fraction(self) -> float:
+        """``n_missing / n_samples``: the GT rows without a prediction (only non-zero under ``--allow-missing``;
+        1.0 for an empty GT)."""
         n = int(self.counts["n_samples"])
-        bad = int(self.counts["n_invalid"]) + int(self.counts["n_missing"]) + int(self.counts.get("n_fallback", 0))
-        return bad / n if n else 1.0
+        return int(self.counts["n_missing"]) / n if n else 1.0
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready dict (without the per-sample rows, which go to the CSV)."""
         return {"metric": self.metric, "kind": self.kind, "pred_name": self.pred_name,
                 "metric_version": self.spec.get("version"), "spec": dict(self.spec), "counts": dict(self.counts),
-                "invalid_fraction": self.invalid_fraction, "summary": dict(self.summary),
+                "invalid_fraction": self.invalid_fraction, "missing_fraction": self.missing_fraction,
+                "summary": dict(self.summary),
                 "inputs": dict(self.inputs), "notes": list(self.notes)}
 
 

@@ -760,7 +760,7 @@ class Qwen3VLReasoner(TrainingMixin):
         t0 = time.perf_counter()
         with _seeded(seed, self.device):
             out = self.model.generate(**batch, generation_config=gc)
-        latency = time.perf_counter() - t0
+        latency = (time.perf_counter() - t0) / max(len(demos), 1)  # the per-sample share of the batched call
         results = []
         for i, (d, s) in enumerate(zip(demos, seqs, strict=True)):
             ids, ended = self._cut(out[i, batch["input_ids"].shape[1]:].tolist())

@@ -81,7 +81,8 @@ class Generation:
         demo_id: The demonstration id.
         text: Decoded text (special tokens removed); for ``forced`` it starts with the given prefix.
         n_new_tokens: Generated tokens, including the end-of-turn token when one was produced.
-        latency_s: Wall time of the batched ``generate`` call that produced it (seconds).
+        latency_s: Per-sample share of the batched ``generate`` call that produced it: its wall time divided by
+            the batch size (seconds), so that the sum over samples is the generation time.
         hit_cap: Generation stopped at the token budget without an end token.
     """
 

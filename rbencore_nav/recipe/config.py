@@ -227,6 +227,43 @@ def _key_lines(node: yaml.Node, path: str, where: str, lines: dict[str, int]) ->
         _key_lines(value_node, dotted, where, lines)
 
 
+SHIPPED_CONFIG_SUBDIR = ("share", "rbencore-nav", "configs")  # where a wheel installs configs/ (pyproject data-files)
+
+
+def shipped_config_dirs() -> list[Path]:
+    """Folders holding the shipped configs: ``configs/`` of the source tree (a clone or an editable install),
+    then ``<prefix>/share/rbencore-nav/configs`` of an installed wheel; only the existing ones."""
+    import sys
+    import sysconfig
+
+    here = Path(__file__).resolve()
+    candidates = [here.parents[2] / "configs",
+                  *(Path(p).joinpath(*SHIPPED_CONFIG_SUBDIR) for p in (sysconfig.get_path("data"), sys.prefix))]
+    return [d for d in dict.fromkeys(candidates) if d.is_dir()]
+
+
+def find_config(value: str | Path) -> Path:
+    """The config file ``value`` names: an existing path as given, else a shipped config by name.
+
+    ``nuscenes_av``, ``nuscenes_av.yaml`` and ``configs/nuscenes_av.yaml`` (outside a clone) all find the shipped
+    ``nuscenes_av.yaml`` (:func:`shipped_config_dirs`). A value that is neither is returned as given, so reading
+    it fails with a message naming it (and listing the shipped names).
+    """
+    path = Path(value)
+    if path.exists() or path.parent not in (Path("."), Path("configs")):
+        return path
+    name = path.name if path.suffix in (".yaml", ".yml") else f"{path.name}.yaml"
+    for folder in shipped_config_dirs():
+        if (folder / name).is_file():
+            return folder / name
+    return path
+
+
+def shipped_config_names() -> list[str]:
+    """Names of the shipped recipe configs (for messages and ``--help``)."""
+    return sorted({p.stem for d in shipped_config_dirs() for p in d.glob("*.yaml") if p.stem != "accelerate_fsdp"})
+
+
 def read_config_file(path: str | Path) -> tuple[dict[str, Any], dict[str, int]]:
     """The raw mapping of a recipe YAML and the line of every dotted key.
 
@@ -235,12 +272,14 @@ def read_config_file(path: str | Path) -> tuple[dict[str, Any], dict[str, int]]:
             non-text key, or is not a mapping.
     """
     where = str(path)
+    path = find_config(path)
     try:
         text = Path(path).read_text(encoding="utf-8")
     except UnicodeDecodeError as exc:
         raise ConfigError(f"{where}: not UTF-8 text (byte {exc.start}); a recipe config is a YAML file") from None
     except OSError as exc:
-        raise ConfigError(f"{where}: cannot read the config: {exc.strerror or exc}") from None
+        hint = f" (shipped configs by name: {', '.join(shipped_config_names())})" if shipped_config_names() else ""
+        raise ConfigError(f"{where}: cannot read the config: {exc.strerror or exc}{hint}") from None
     try:
         node = yaml.compose(text, Loader=_Loader)
         data = yaml.load(text, Loader=_Loader)  # noqa: S506 - _Loader is a SafeLoader

@@ -41,7 +41,7 @@ class Prediction:
         reason: Parse-failure reason ("" when parsed).
         text: The generated text.
         n_tokens: Generated tokens.
-        latency_s: Latency of the batched generate call.
+        latency_s: Per-sample latency: the batched generate call's wall time over its batch size (seconds).
         primitives: Primitive names found in the generated reasoning.
         hit_cap: Generation stopped at the token budget.
     """
@@ -119,7 +119,8 @@ def write_predictions(preds: Sequence[Prediction], demos: Sequence[Demonstration
     summary = {"n_samples": len(preds), "n_parse_failed": sum(p.parse_failed for p in preds),
                "n_hit_cap": sum(p.hit_cap for p in preds),
                "mean_tokens": sum(p.n_tokens for p in preds) / n,
-               "mean_latency_s": sum(p.latency_s for p in preds) / n, **meta}
+               "mean_latency_s": sum(p.latency_s for p in preds) / n,
+               "total_generate_s": sum(p.latency_s for p in preds), **meta}
     atomic_write_json(out / "predict.json", {**summary, "env": env_block(meta)})
     return summary
 

@@ -1,7 +1,7 @@
 """Bad-input corpus of ``rbencore-nav convert nuscenes``: malformed records, annotation files, split files, options.
 
 A malformed record is an error (exit 2) naming the file, the token and the field, or with ``--skip-invalid`` a
-skipped record counted in ``report.json`` with its token and field (exit 1 past ``--max-invalid-fraction``).
+skipped record counted in ``report.json`` with its token and field (exit 1 past ``--max-invalid-frac``).
 """
 
 from __future__ import annotations
@@ -84,8 +84,8 @@ def test_malformed_record_is_counted_with_skip_invalid(cli, tmp_path: Path, reco
     ann = _annotations(tmp_path, [record, _rec("good")])
     args = ("convert", "nuscenes", "--annotations", ann, "--out", tmp_path / "o", "--skip-invalid")
     res = cli(*args)
-    assert res.rc == 1 and "1 of " in res.err and "--max-invalid-fraction" in res.err  # 1 skipped > 5 %
-    assert cli(*args, "--max-invalid-fraction", "1").rc == 0
+    assert res.rc == 1 and "1 of " in res.err and "--max-invalid-frac" in res.err  # 1 skipped > 5 %
+    assert cli(*args, "--max-invalid-frac", "1").rc == 0
     report = json.loads((tmp_path / "o" / "report.json").read_text())
     (item,) = report["skipped"]
     assert item["field"] == field and message in item["reason"] and str(ann) in item["reason"]
@@ -98,8 +98,8 @@ def test_duplicate_token_is_an_error_or_skipped(cli, tmp_path: Path) -> None:
     res = cli("convert", "nuscenes", "--annotations", ann, "--out", tmp_path / "o")
     assert res.rc == 2 and f"{ann}: record 1: field 'token' 'good' repeated" in res.err
     res = cli("convert", "nuscenes", "--annotations", ann, "--out", tmp_path / "o", "--skip-invalid",
-              "--max-invalid-fraction", "0.4")
-    assert res.rc == 1 and "1 of 2 records skipped (50.0% > --max-invalid-fraction 40.0%)" in res.err
+              "--max-invalid-frac", "0.4")
+    assert res.rc == 1 and "1 of 2 records skipped (50.0% > --max-invalid-frac 40.0%)" in res.err
     assert json.loads((tmp_path / "o" / "report.json").read_text())["n_skipped"] == 1
 
 
@@ -151,8 +151,8 @@ def test_split_file_errors(cli, tmp_path: Path, content: str, expect: list[str])
 @pytest.mark.parametrize("value", ["-0.1", "1.01", "inf"])
 def test_max_invalid_fraction_range(cli, tmp_path: Path, value: str) -> None:
     ann = _annotations(tmp_path, [_rec("good")])
-    res = cli("convert", "nuscenes", "--annotations", ann, "--out", tmp_path / "o", "--max-invalid-fraction", value)
-    assert res.rc == 2 and "argument --max-invalid-fraction: must be in [0, 1]" in res.err
+    res = cli("convert", "nuscenes", "--annotations", ann, "--out", tmp_path / "o", "--max-invalid-frac", value)
+    assert res.rc == 2 and "argument --max-invalid-frac: must be in [0, 1]" in res.err
 
 
 def test_out_under_a_regular_file(cli, tmp_path: Path) -> None:

@@ -64,7 +64,7 @@ def test_skip_invalid_threshold(samples, tmp_path, capsys):
     args = ["convert", "nuscenes", "--annotations", str(path), "--out", str(tmp_path / "o"), "--skip-invalid"]
     assert main(args) == 1  # 1 of 4 skipped > 5 %
     assert f"skipped {token} [planning_target]" in capsys.readouterr().out
-    assert main([*args, "--max-invalid-fraction", "0.5"]) == 0
+    assert main([*args, "--max-invalid-frac", "0.5"]) == 0
     assert len(list(read_jsonl(tmp_path / "o" / "demos.jsonl"))) == 3
 
 
