@@ -5,7 +5,7 @@ same name (rbencore_nav/data/model_configs: Qwen3-VL-4B-Instruct, Qwen3-VL-30B-A
 is built on the meta device (no weights, seconds on a CPU) and wrapped with the recipe's LoRA settings.
 
 Examples:
-    rbencore-nav check-model --config configs/nuscenes_av.yaml                      # DDP on 4 GPUs, bf16
+    rbencore-nav check-model --config nuscenes_av                                   # DDP on 4 GPUs, bf16
     rbencore-nav check-model --config configs/navitrace.yaml --strategy fsdp --gpus 4
     rbencore-nav check-model --config configs/navitrace.yaml --lora-experts         # LoRA on the MoE experts too
     rbencore-nav check-model --config configs/nuscenes_av.yaml --set train.batch_size=2 --json

@@ -1,8 +1,9 @@
 """``rbencore-nav convert SOURCE ...``: convert an external dataset into demonstrations.
 
 Examples:
-    rbencore-nav convert nuscenes --annotations data_samples_val.json --split-file split.json --split val \\
-        --images-dir samples/images --out runs/nusc_val
+    rbencore-nav convert nuscenes --annotations rbencore_nav/data/samples/nuscenes/data_samples_val.json \\
+        --split-file rbencore_nav/data/samples/nuscenes/split.json --split val \\
+        --images-dir rbencore_nav/data/samples/nuscenes/images --out runs/nusc_val
     rbencore-nav convert navitrace --help
     rbencore-nav convert highway --help
 

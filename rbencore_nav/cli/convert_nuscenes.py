@@ -1,8 +1,9 @@
 """``rbencore-nav convert nuscenes``: Agent-Driver ``data_samples_*.json`` -> demos.jsonl + report + eval bundle.
 
 Examples:
-    rbencore-nav convert nuscenes --annotations data_samples_val.json --split-file split.json --split val \\
-        --images-dir images/ --out runs/nusc_val
+    rbencore-nav convert nuscenes --annotations rbencore_nav/data/samples/nuscenes/data_samples_val.json \\
+        --split-file rbencore_nav/data/samples/nuscenes/split.json --split val \\
+        --images-dir rbencore_nav/data/samples/nuscenes/images --out runs/nusc_val
     rbencore-nav convert nuscenes --annotations data_samples_val.json --dataroot /data/nuscenes \\
         --version v1.0-trainval --out runs/nusc_val --skip-invalid --limit 500
 

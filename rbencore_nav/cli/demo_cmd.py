@@ -4,6 +4,7 @@ Examples:
     rbencore-nav demo                       # <= 10 minutes on 2 cores; writes runs/demo/summary.{json,md}
     rbencore-nav demo --long                # a stronger run (configs/tiny_highway_long.yaml)
     rbencore-nav demo --set refine.k=8 --out runs/demo_k8
+    rbencore-nav demo --config tiny_driving --out runs/demo_driving   # the bundled nuScenes-format sample
 
 Stages: highway-env expert data -> warmstart (reasoning dropout) -> refine (K posterior samples, SIR) ->
 bootstrap; baselines no-reasoning, all-primitives, random-primitives (the warmstarted prior) and constant

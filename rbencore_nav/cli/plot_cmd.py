@@ -5,11 +5,11 @@ Examples:
         --pred noisy=rbencore_nav/data/samples/nuscenes/preds/noisy_gt.json --first 4 --out plots/bev
     rbencore-nav plot bev --gt rbencore_nav/data/samples/nuscenes/eval_bundle --grid --out plots/bev_grid \\
         --pred noisy=rbencore_nav/data/samples/nuscenes/preds/noisy_gt.json \\
-        --pred straight=rbencore_nav/data/samples/nuscenes/preds/straight_forward.json
+        --pred cv=rbencore_nav/data/samples/nuscenes/preds/constant_velocity.json
     rbencore-nav plot navitrace --gt rbencore_nav/data/samples/navitrace --penalty-mask --out plots/nav \\
         --pred noisy=rbencore_nav/data/samples/navitrace/preds/noisy_gt.jsonl
-    rbencore-nav plot study runs/abl_k                     # the figures of an ablation study (ablation.json)
-    rbencore-nav plot refined --run highway=runs/demo --run nuscenes=runs/nusc --out plots/refined
+    rbencore-nav plot study docs/figures/ablation_tiny --out plots/study   # a study's figures from its ablation.json
+    rbencore-nav plot refined --run highway=runs/demo --run nuscenes=runs/demo_driving --out plots/refined
 
 Every figure is written as ``.png`` and ``.pdf``; ``--out`` is always a folder. ``bev`` writes one
 ``<token>.png`` per token (or one ``bev_grid.png`` with --grid); colliding steps come from

@@ -5,7 +5,8 @@ Examples:
     rbencore-nav sim closed-loop --run-dir runs/tiny_driving --action-forcing --episodes 20 --out runs/cl_model
 
 ContinuousAction at 10 Hz, pure-pursuit tracking, replanning every 0.5 s, all live episodes batched per tick.
-Writes ``closed_loop.json`` (one report per planner, with params, counts and the env block) and prints a table.
+Writes ``closed_loop.json`` (one report per planner, with params, counts and the env block), ``closed_loop.csv``
+(one row per planner; rates in %, as the printed table) and prints a table.
 Plans replaced by the constant-velocity fallback (unparseable or non-finite model output) are counted per planner
 (``counts.n_fallback``, the table's "fallback (CV)" column) and warned about on the console.
 """
@@ -53,11 +54,13 @@ def _model_planner(run_dir: str, forced: bool):  # noqa: ANN202
 def run(args: argparse.Namespace) -> int:
     if getattr(args, "sim_command", None) != "closed-loop":
         raise SystemExit("usage: rbencore-nav sim closed-loop --planner NAME --out DIR (see --help)")
+    import csv
+    import io
     from pathlib import Path
 
-    from rbencore_nav.core.provenance import atomic_write_json, env_block
+    from rbencore_nav.core.provenance import atomic_write_json, atomic_write_text, env_block
     from rbencore_nav.core.staging import check_output_dir
-    from rbencore_nav.sim.closed_loop import fallback_warnings, format_table, run_closed_loop
+    from rbencore_nav.sim.closed_loop import CSV_COLUMNS, csv_rows, fallback_warnings, format_table, run_closed_loop
     from rbencore_nav.sim.planners import get_planner
 
     check_output_dir(args.out)
@@ -74,8 +77,13 @@ def run(args: argparse.Namespace) -> int:
               "seed": args.seed, "env_id": args.env_id}
     atomic_write_json(out / "closed_loop.json", {"config": config, "reports": [r.to_dict() for r in reports],
                                                  "env": env_block(config)})
+    buf = io.StringIO()
+    writer = csv.DictWriter(buf, fieldnames=CSV_COLUMNS, lineterminator="\n")
+    writer.writeheader()
+    writer.writerows(csv_rows(reports))
+    atomic_write_text(out / "closed_loop.csv", buf.getvalue())
     print(format_table(reports))
     for line in fallback_warnings(reports):
         log.warning("%s", line)
-    print(f"results: {out / 'closed_loop.json'}")
+    print(f"results: {out / 'closed_loop.json'}, {out / 'closed_loop.csv'} (rates in %)")
     return 0

@@ -107,8 +107,63 @@ def tables(reports: Sequence[EvalReport]) -> list[TableData]:
             for reps in group_by_metric(reports).values()]
 
 
-def render_rich(data: TableData) -> str:
-    """A table as rich box-drawing text; no header or cell is wrapped, truncated or ellipsised."""
+def terminal_width() -> int | None:
+    """The width of the terminal stdout writes to, or None when stdout is not a terminal (a file, a pipe)."""
+    import shutil
+    import sys
+
+    try:
+        return shutil.get_terminal_size().columns if sys.stdout.isatty() else None
+    except (AttributeError, ValueError, OSError):
+        return None
+
+
+def render_rich(data: TableData, width: int | None = None) -> str:
+    """A table as rich box-drawing text that fits ``width`` columns; no header or cell is wrapped, truncated or
+    ellipsised.
+
+    ``width`` defaults to :func:`terminal_width`. Output that is not a terminal (a file, a log) gets the whole
+    table. A table wider than the terminal is split into column groups drawn one below the other, each repeating
+    the label columns (the title says "continued").
+    """
+    width = terminal_width() if width is None else width
+    text = _render(data)
+    if width is None or _text_width(text) <= width:
+        return text
+    parts = []
+    groups = _column_groups(data, width)
+    for k, cols in enumerate(groups):
+        keep = list(range(data.left)) + cols
+        part = TableData(data.title if k == 0 else f"{data.title} (continued)",
+                         tuple(data.headers[i] for i in keep), data.left,
+                         tuple(tuple(row[i] for i in keep) for row in data.rows),
+                         data.notes if k == len(groups) - 1 else ())
+        parts.append(_render(part))
+    return "".join(parts)
+
+
+def _text_width(text: str) -> int:
+    return max(map(len, text.splitlines()), default=0)
+
+
+def _column_groups(data: TableData, width: int) -> list[list[int]]:
+    """The value columns split into groups that fit ``width`` beside the label columns (at least one each)."""
+    def col_width(i: int) -> int:
+        return max([len(data.headers[i]), *(len(r[i]) for r in data.rows)]) + 3  # padding and a border
+
+    base = 1 + sum(col_width(i) for i in range(data.left))
+    groups: list[list[int]] = [[]]
+    used = base
+    for i in range(data.left, len(data.headers)):
+        if groups[-1] and used + col_width(i) > width:
+            groups.append([])
+            used = base
+        groups[-1].append(i)
+        used += col_width(i)
+    return groups
+
+
+def _render(data: TableData) -> str:
     from rich.console import Console
     from rich.table import Table
 

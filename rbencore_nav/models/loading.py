@@ -145,5 +145,5 @@ def load_base(path: str | Path, *, device: str | torch.device | None = None, dty
     if dev.type != "cuda":
         model = model.to(dev)
     model.eval()
-    logger.info("loaded %s (%s) from %s on %s as %s", type(model).__name__, model_type, path, dev, dt)
+    logger.debug("loaded %s (%s) from %s on %s as %s", type(model).__name__, model_type, path, dev, dt)
     return model, processor

@@ -25,9 +25,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from rbencore_nav.core.progress import train_progress_callback
 from rbencore_nav.models.loading import load_base
-from rbencore_nav.models.training import LogCallback
+from rbencore_nav.models.train_console import TrainConsoleCallback
 
 logger = logging.getLogger(__name__)
 _COPY = ("tokenizer.json", "tokenizer_config.json", "special_tokens_map.json", "chat_template.jinja",
@@ -129,8 +128,8 @@ def pretrain_checkpoint(base_dir: str | Path, out_dir: str | Path, texts: Sequen
         lr_scheduler_type="linear", warmup_steps=warmup_steps, weight_decay=0.0, seed=seed, data_seed=seed,
         logging_strategy="steps", logging_steps=max(1, steps // 10), save_strategy="no", report_to="none",
         remove_unused_columns=False, dataloader_num_workers=0, use_cpu=not on_cuda,
-        bf16=on_cuda and model.dtype == torch.bfloat16, disable_tqdm=True)  # the bar: train_progress_callback
-    trainer = Trainer(model=model, args=args, train_dataset=_Blocks(blocks), callbacks=[LogCallback(), train_progress_callback()])
+        bf16=on_cuda and model.dtype == torch.bfloat16, disable_tqdm=True)  # the bar: TrainConsoleCallback
+    trainer = Trainer(model=model, args=args, train_dataset=_Blocks(blocks), callbacks=[TrainConsoleCallback("pretrain")])
     trainer.remove_callback(PrinterCallback)
     t0 = time.perf_counter()
     result = trainer.train()

@@ -34,10 +34,10 @@ from typing import Any
 import torch
 from transformers import PrinterCallback, Trainer, TrainerCallback
 
-from rbencore_nav.core.progress import train_progress_callback
 from rbencore_nav.core.provenance import atomic_write_json, env_block
 from rbencore_nav.encore.sequences import Sequence
 from rbencore_nav.models.records import TrainReport
+from rbencore_nav.models.train_console import TrainConsoleCallback
 
 logger = logging.getLogger(__name__)
 IGNORE_INDEX = -100
@@ -231,7 +231,7 @@ class TrainingMixin:
             disable_tqdm=True, ddp_find_unused_parameters=False,  # the bar: train_progress_callback
             include_num_input_tokens_seen="non_padding")
         dataset = CompletionDataset(sequences, self.encode, self.row_length)
-        callbacks = [LogCallback(), train_progress_callback(), *([budget] if budget else []), *callbacks]
+        callbacks = [TrainConsoleCallback(out.name), *([budget] if budget else []), *callbacks]
         trainer = _CompletionTrainer(model=self.model, args=args, train_dataset=dataset, data_collator=self.collate,
                                      callbacks=callbacks, compute_loss_func=completion_loss,
                                      lengths=dataset.lengths() if group_by_length else None)

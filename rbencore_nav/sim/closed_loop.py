@@ -252,27 +252,48 @@ def summarize(name: str, params: Mapping[str, Any], outcomes: Sequence[EpisodeOu
     return ClosedLoopReport(name, dict(params), tuple(outcomes), summary, counts, env_block(dict(params)))
 
 
-def format_table(reports: Sequence[ClosedLoopReport]) -> str:
-    """A plain-text table with one row per planner."""
-    from io import StringIO
+CSV_COLUMNS = ("planner", "n_episodes", "crash_pct", "offroad_pct", "survival_s", "progress_m", "mean_speed_mps",
+               "mean_abs_jerk_mps3", "n_plans", "n_parse_failures", "n_fallback", "latency_ms", "n_tokens", "wall_s")
+"""Columns of ``closed_loop.csv``: rates in percent (as in the table), one row per planner."""
 
-    from rich.console import Console
-    from rich.table import Table
 
-    table = Table(title="closed loop (highway-env)")
-    for col in ("planner", "episodes", "crash %", "off-road %", "survival s", "progress m", "speed m/s",
-                "|jerk| m/s3", "parse fail", "fallback (CV)", "latency ms", "tokens"):
-        table.add_column(col, justify="right", no_wrap=True)
+def csv_rows(reports: Sequence[ClosedLoopReport]) -> list[dict[str, Any]]:
+    """One :data:`CSV_COLUMNS` row per planner (rates in %, latency in ms, as the table shows them)."""
+    rows = []
     for r in reports:
         s, c = r.summary, r.counts
-        table.add_row(r.planner, str(c["n_episodes"]), f"{100 * s['crash_rate']:.1f}", f"{100 * s['offroad_rate']:.1f}",
-                      f"{s['survival_s']:.1f}", f"{s['progress_m']:.1f}", f"{s['mean_speed']:.1f}",
-                      f"{s['mean_abs_jerk']:.2f}", f"{c['n_parse_failures']}/{c['n_plans']}",
-                      f"{c.get('n_fallback', 0)}/{c['n_plans']}",
-                      f"{1000 * s['latency_s']:.1f}", f"{s['n_tokens']:.0f}")
-    buf = StringIO()
-    Console(file=buf, width=180, force_terminal=False).print(table)
-    return buf.getvalue()
+        rows.append({"planner": r.planner, "n_episodes": c["n_episodes"], "crash_pct": 100 * s["crash_rate"],
+                     "offroad_pct": 100 * s["offroad_rate"], "survival_s": s["survival_s"],
+                     "progress_m": s["progress_m"], "mean_speed_mps": s["mean_speed"],
+                     "mean_abs_jerk_mps3": s["mean_abs_jerk"], "n_plans": c["n_plans"],
+                     "n_parse_failures": c["n_parse_failures"], "n_fallback": c.get("n_fallback", 0),
+                     "latency_ms": 1000 * s["latency_s"], "n_tokens": s["n_tokens"], "wall_s": s["wall_s"]})
+    return rows
+
+
+def closed_loop_table(reports: Sequence[ClosedLoopReport]) -> Any:
+    """The closed-loop results as a :class:`~rbencore_nav.evaluation.tables.TableData` (rates in %)."""
+    from rbencore_nav.evaluation.tables import TableData
+
+    rows = []
+    for r in reports:
+        s, c = r.summary, r.counts
+        rows.append((r.planner, str(c["n_episodes"]), f"{100 * s['crash_rate']:.1f}", f"{100 * s['offroad_rate']:.1f}",
+                     f"{s['survival_s']:.1f}", f"{s['progress_m']:.1f}", f"{s['mean_speed']:.1f}",
+                     f"{s['mean_abs_jerk']:.2f}", f"{c['n_parse_failures']}/{c['n_plans']}",
+                     f"{c.get('n_fallback', 0)}/{c['n_plans']}", f"{1000 * s['latency_s']:.1f}",
+                     f"{s['n_tokens']:.0f}"))
+    headers = ("planner", "episodes", "crash %", "off-road %", "survival s", "progress m", "speed m/s",
+               "|jerk| m/s3", "parse fail", "fallback (CV)", "latency ms", "tokens")
+    return TableData("closed loop (highway-env)", headers, 1, tuple(rows), ())
+
+
+def format_table(reports: Sequence[ClosedLoopReport]) -> str:
+    """The closed-loop table as text, one row per planner, sized to the terminal
+    (:func:`rbencore_nav.evaluation.tables.render_rich`)."""
+    from rbencore_nav.evaluation.tables import render_rich
+
+    return render_rich(closed_loop_table(reports))
 
 
 def fallback_warnings(reports: Sequence[ClosedLoopReport]) -> list[str]:
