@@ -44,12 +44,12 @@ CSV_ERRORS = [
 def test_csv_errors(cli, tmp_path: Path, content: str | bytes, expect: list[str]) -> None:
     path = tmp_path / "d.csv"
     path.write_bytes(content if isinstance(content, bytes) else content.encode())
-    res = cli("fit-scaling", path, "--out", tmp_path / "fit.json")
+    res = cli("fit-scaling", path, "--out", tmp_path / "fit")
     assert res.rc == 2, res.err
     assert res.err.startswith(f"rbencore-nav fit-scaling: error: {path}") and res.err.count("\n") == 1
     for part in expect:
         assert part in res.err
-    assert not (tmp_path / "fit.json").exists()
+    assert not (tmp_path / "fit" / "fit.json").exists()
 
 
 def test_missing_csv_and_bad_ci(cli, tmp_path: Path) -> None:
@@ -60,13 +60,16 @@ def test_missing_csv_and_bad_ci(cli, tmp_path: Path) -> None:
     assert res.rc == 2 and f"{tmp_path / 'd.csv'}: ci must be in (0, 1), got 1.5" in res.err
 
 
-@pytest.mark.parametrize("flag", ["--out", "--plot"])
-def test_output_under_a_regular_file_is_refused_before_fitting(cli, tmp_path: Path, flag: str) -> None:
+def test_output_under_a_regular_file_is_refused_before_fitting(cli, tmp_path: Path) -> None:
     (tmp_path / "d.csv").write_text(PAPER)
     (tmp_path / "file").write_text("x")
-    res = cli("fit-scaling", tmp_path / "d.csv", flag, tmp_path / "file" / "fit.out")
-    assert res.rc == 2 and f"{flag} {tmp_path / 'file'}: is a regular file, not a folder" in res.err
+    res = cli("fit-scaling", tmp_path / "d.csv", "--out", tmp_path / "file" / "fit")
+    assert res.rc == 2 and f"--out {tmp_path / 'file'}: is a regular file, not a folder" in res.err
     assert res.out == ""  # nothing was fitted or printed
+    res = cli("fit-scaling", tmp_path / "d.csv", "--out", tmp_path / "fit.json")  # --out is a folder
+    assert res.rc == 2 and "is a folder (fit.json and the plot go into it)" in res.err
+    res = cli("fit-scaling", tmp_path / "d.csv", "--plot")
+    assert res.rc == 2 and "--plot writes into --out DIR" in res.err
 
 
 DEGENERATE = [
@@ -81,13 +84,14 @@ DEGENERATE = [
 def test_degenerate_fit_exits_1_with_strict_json(cli, tmp_path: Path, content: str, flags: list[str],
                                                  r2_null: bool) -> None:
     (tmp_path / "d.csv").write_text(content)
-    res = cli("fit-scaling", tmp_path / "d.csv", "--out", tmp_path / "fit.json", "--plot", tmp_path / "fit.png")
+    res = cli("fit-scaling", tmp_path / "d.csv", "--out", tmp_path / "fit", "--plot")
     assert res.rc == 1
     assert res.err == (f"rbencore-nav fit-scaling: degenerate fit of {tmp_path / 'd.csv'}: {', '.join(flags)} "
                        "(see `rbencore-nav fit-scaling --help`)\n")
-    fit = _strict((tmp_path / "fit.json").read_text())["fit"]
+    fit = _strict((tmp_path / "fit" / "fit.json").read_text())["fit"]
     assert fit["degenerate"] == flags and (fit["r2"] is None) == r2_null
-    assert (tmp_path / "fit.png").stat().st_size > 1000
+    assert (tmp_path / "fit" / "k_scaling.png").stat().st_size > 1000
+    assert (tmp_path / "fit" / "k_scaling.pdf").is_file()
 
 
 def test_no_convergence_is_a_flagged_result(cli, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
@@ -98,16 +102,16 @@ def test_no_convergence_is_a_flagged_result(cli, tmp_path: Path, monkeypatch: py
 
     monkeypatch.setattr(scaling, "_curve_fit", fail)
     (tmp_path / "d.csv").write_text(PAPER)
-    res = cli("fit-scaling", tmp_path / "d.csv", "--out", tmp_path / "fit.json", "--plot", tmp_path / "fit.png")
+    res = cli("fit-scaling", tmp_path / "d.csv", "--out", tmp_path / "fit", "--plot")
     assert res.rc == 1 and "degenerate fit" in res.err and "no_convergence" in res.err
-    fit = _strict((tmp_path / "fit.json").read_text())["fit"]
+    fit = _strict((tmp_path / "fit" / "fit.json").read_text())["fit"]
     assert (fit["a"], fit["b"], fit["c"], fit["r2"], fit["degenerate"]) == (None, None, None, None, ["no_convergence"])
-    assert fit["n_points"] == 5 and fit["n_k"] == 5 and not (tmp_path / "fit.png").exists()
+    assert fit["n_points"] == 5 and fit["n_k"] == 5 and not (tmp_path / "fit" / "k_scaling.png").exists()
 
 
 def test_sound_fit_exits_0_without_flags(cli, tmp_path: Path) -> None:
     (tmp_path / "d.csv").write_text(PAPER)
-    res = cli("fit-scaling", tmp_path / "d.csv", "--out", tmp_path / "fit.json")
+    res = cli("fit-scaling", tmp_path / "d.csv", "--out", tmp_path / "fit")
     assert res.rc == 0 and res.err == ""
-    fit = _strict((tmp_path / "fit.json").read_text())["fit"]
+    fit = _strict((tmp_path / "fit" / "fit.json").read_text())["fit"]
     assert fit["degenerate"] == [] and fit["a"] == pytest.approx(3.65, abs=1e-6) and fit["r2"] == pytest.approx(1.0)

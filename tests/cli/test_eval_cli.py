@@ -78,18 +78,25 @@ def test_missing_invalid_and_threshold(tmp_path, capsys):
     (tmp_path / "half.json").write_text(json.dumps({"a": [[0.0, 0.0]] * 6, "zzz": [[0.0, 0.0]] * 6}))
     assert main(["eval", "--pred", str(tmp_path / "half.json"), "--gt", str(gt)]) == 2
     assert "1 of 2 GT tokens have no prediction (first: ['b'])" in capsys.readouterr().err
-    assert main(["eval", "--pred", str(tmp_path / "half.json"), "--gt", str(gt), "--allow-missing"]) == 1
-    assert "invalid fraction 0.500" in capsys.readouterr().err
-    out = tmp_path / "res.json"
+    # --allow-missing: the missing row is counted apart; the one predicted row is valid (invalid fraction 0)
+    assert main(["eval", "--pred", str(tmp_path / "half.json"), "--gt", str(gt), "--allow-missing"]) == 0
+    capsys.readouterr()
+    assert main(["eval", "--pred", str(tmp_path / "half.json"), "--gt", str(gt), "--allow-missing",
+                 "--max-missing-frac", "0.4"]) == 1
+    err = capsys.readouterr().err
+    assert "missing fraction 0.500" in err and "exceeds --max-missing-frac 0.4" in err and "invalid fraction" not in err
+    out_dir = tmp_path / "res"
+    out = out_dir / "summary.json"
     assert main(["eval", "--metric", "uniad", "--pred", str(tmp_path / "half.json"), "--gt", str(gt),
-                 "--allow-missing", "--max-invalid-frac", "0.5", "--out", str(out)]) == 0
+                 "--allow-missing", "--out", str(out_dir)]) == 0
     r = json.loads(out.read_text())["results"][0]
     assert (r["counts"]["n_valid"], r["counts"]["n_missing"], r["counts"]["n_extra"]) == (1, 1, 1)
-    assert (tmp_path / r["per_sample_csv"]).exists()
+    assert (r["invalid_fraction"], r["missing_fraction"]) == (0.0, 0.5)
+    assert (out_dir / r["per_sample_csv"]).exists()
     rows = [{"token": "a", "trajectory": None, "parse_failed": True}, {"token": "b", "trajectory": [[0, 0]] * 6}]
     (tmp_path / "p.jsonl").write_text("".join(json.dumps(x) + "\n" for x in rows))
     assert main(["eval", "--metric", "uniad", "--pred", str(tmp_path / "p.jsonl"), "--gt", str(gt),
-                 "--max-invalid-frac", "0.5", "--out", str(out)]) == 0
+                 "--max-invalid-frac", "0.5", "--out", str(out_dir)]) == 0
     r = json.loads(out.read_text())["results"][0]
     assert (r["counts"]["n_valid"], r["counts"]["n_invalid"]) == (1, 1)
 
@@ -174,13 +181,12 @@ def test_fit_scaling_cli(tmp_path, capsys):
     k = [1, 2, 4, 8, 12, 16, 32]
     rows = ["K,y"] + [f"{v},{(3.65 / v) ** 1.65 + 0.25!r}" for v in k]
     (tmp_path / "k.csv").write_text("\n".join(rows) + "\n")
-    rc = main(["fit-scaling", str(tmp_path / "k.csv"), "--out", str(tmp_path / "fit.json"),
-               "--plot", str(tmp_path / "fit.png")])
+    rc = main(["fit-scaling", str(tmp_path / "k.csv"), "--out", str(tmp_path / "fit"), "--plot"])
     out = capsys.readouterr().out
     assert rc == 0 and "a = 3.65" in out and "b = 1.65" in out
-    fit = json.loads((tmp_path / "fit.json").read_text())
+    fit = json.loads((tmp_path / "fit" / "fit.json").read_text())
     assert fit["fit"]["a"] == pytest.approx(3.65, abs=1e-6) and "git_sha" in fit["env"]
-    assert (tmp_path / "fit.png").stat().st_size > 1000
+    assert (tmp_path / "fit" / "k_scaling.png").stat().st_size > 1000
     assert main(["fit-scaling", str(tmp_path / "k.csv"), "--y-col", "collision"]) == 2
     assert "no column 'collision'" in capsys.readouterr().err
 

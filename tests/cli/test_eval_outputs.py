@@ -125,7 +125,7 @@ def test_out_under_a_regular_file_fails_before_work(cli, case: dict[str, Path], 
     assert res.rc == 2 and "is a regular file, not a folder" in res.err
     (tmp_path / "d.json").mkdir()
     res = _eval(cli, case, tmp_path / "d.json")
-    assert res.rc == 2 and "is a folder; give a folder without the .json suffix" in res.err
+    assert res.rc == 2 and "is a folder (summary.json, summary.csv, summary.md go into it)" in res.err
 
 
 @pytest.mark.skipif(os.geteuid() == 0, reason="root ignores directory permissions")

@@ -21,19 +21,18 @@ def _tidy(tmp_path: Path) -> Path:
 
 def test_metric_selects_rows_and_defaults_k_y(cli, tmp_path: Path) -> None:
     path = _tidy(tmp_path)
-    res = cli("fit-scaling", path, "--metric", "uniad.collision.avg", "--out", tmp_path / "fit.json",
-              "--plot", tmp_path / "fit.png")
+    res = cli("fit-scaling", path, "--metric", "uniad.collision.avg", "--out", tmp_path / "fit", "--plot")
     assert res.rc == 0, res.err
-    fit = json.loads((tmp_path / "fit.json").read_text())
+    fit = json.loads((tmp_path / "fit" / "fit.json").read_text())
     assert fit["fit"]["a"] == pytest.approx(4.0, rel=1e-6) and fit["fit"]["c"] == pytest.approx(0.5, abs=1e-6)
     assert fit["fit"]["n_points"] == 4 and fit["config"]["metric"] == "uniad.collision.avg"
-    assert (tmp_path / "fit.png").stat().st_size > 1000
+    assert (tmp_path / "fit" / "k_scaling.png").stat().st_size > 1000
 
 
 def test_metric_flat_rows_are_refused_with_exit_1(cli, tmp_path: Path) -> None:
-    res = cli("fit-scaling", _tidy(tmp_path), "--metric", "uniad.l2.avg", "--out", tmp_path / "fit.json")
+    res = cli("fit-scaling", _tidy(tmp_path), "--metric", "uniad.l2.avg", "--out", tmp_path / "fit")
     assert res.rc == 1 and "zero_variance" in res.err
-    assert json.loads((tmp_path / "fit.json").read_text())["fit"]["a"] is None
+    assert json.loads((tmp_path / "fit" / "fit.json").read_text())["fit"]["a"] is None
 
 
 @pytest.mark.parametrize(("args", "match"), [
