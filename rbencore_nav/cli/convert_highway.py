@@ -4,15 +4,18 @@ Examples:
     rbencore-nav convert highway --out runs/highway --episodes 40 --steps 80 --seed 0 --workers 2
     rbencore-nav convert highway --out runs/hw_small --episodes 4 --steps 20 --env-id highway-fast-v0
 
-Writes ``demos.jsonl`` / ``train.jsonl`` / ``dev.jsonl`` / ``test.jsonl``, ``images/``, ``eval_bundle/`` (for
-``rbencore-nav eval --metric uniad --metric stp3 --gt DIR/eval_bundle --pred preds.json``) and ``report.json``.
+Writes ``demos.jsonl`` / ``train.jsonl`` / ``dev.jsonl`` / ``test.jsonl``, ``images/``, ``eval_bundle/`` (the
+held-out episodes' planning GT, for ``rbencore-nav eval --metric uniad --metric stp3 --gt DIR/eval_bundle --pred
+preds.json``) and ``report.json``. A split without a held-out or a training episode is refused before any work
+(exit 2, the message says how many episodes are needed).
 """
 
 from __future__ import annotations
 
 import argparse
+import sys
 
-from rbencore_nav.cli.contract import bounded_int, unit_fraction
+from rbencore_nav.cli.contract import EXIT_INPUT, bounded_int, unit_fraction
 
 HELP = "record highway-env expert demonstrations (embedded driving data)"
 
@@ -34,7 +37,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from rbencore_nav.core.staging import check_output_dir
     from rbencore_nav.core.strict_json import loads
-    from rbencore_nav.sim.highway_data import generate_highway_demos
+    from rbencore_nav.sim.highway_data import generate_highway_demos, val_episodes
 
     config = loads(args.env_config, "--env-config", one_line=True) if args.env_config else None
     if config is not None and not isinstance(config, dict):
@@ -59,6 +62,11 @@ def run(args: argparse.Namespace) -> int:
     for name, counts in report.label_distribution.items():
         total = sum(counts.values()) or 1
         print(f"  {name}: " + ", ".join(f"{k} {100 * v / total:.1f}%" for k, v in counts.items()))
-    print(f"eval bundle: {report.bundle or report.bundle_note}")
     print(f"report: {report.out_dir}/report.json")
+    if report.n_val == 0 or report.bundle is None:
+        print(f"rbencore-nav convert highway: error: no eval_bundle/ ({report.bundle_note or 'no val demonstrations'}"
+              f"): the {len(val_episodes(args.episodes, args.val_fraction))} held-out episode(s) gave no "
+              f"demonstration; give more --episodes (or a larger --val-fraction)", file=sys.stderr)
+        return EXIT_INPUT
+    print(f"eval bundle: {report.bundle}")
     return 0

@@ -5,6 +5,7 @@ Examples:
     rbencore-nav demo --long                # the full driving miniature, 3 seeds, <= 60 min (configs/miniature_highway.yaml)
     rbencore-nav demo --long --set data.eval_split=test --out runs/miniature_test   # the test split, once
     rbencore-nav demo --set refine.k=8 --out runs/demo_k8
+    rbencore-nav demo --config tiny_driving --out runs/demo_driving   # the bundled nuScenes-format sample
 
 Stages: highway-env expert data -> warmstart (reasoning dropout) -> refine (K posterior samples, SIR) ->
 bootstrap; baselines no-reasoning, all-primitives, random-primitives (the warmstarted prior) and constant
