@@ -168,7 +168,7 @@ def _predict_all(cfg: RecipeConfig, out: Path, data: Any, base: Path, timer: Sta
             else:
                 res = predict_run(out / m.run, list(data.val), pdir, mode=m.mode, max_new_tokens=p.max_new_tokens,
                                   batch_size=p.batch_size)
-        results[m.label] = {**res, "dir": str(pdir), "trained": m.run != "zeroshot",
+        results[m.label] = {**res, "dir": str(pdir), "trained": m.run != "zeroshot", "reasoning": m.mode == "reason",
                             "answer_primitives": _answer_primitives(pdir, names)}
     results.update(reference_predictions(data, out / "predict"))
     return results

@@ -155,6 +155,7 @@ def method_table_rows(seed_summaries: Sequence[Mapping[str, Any]], metric: str) 
         row["n_rows"] = sum(int(e["counts"]["n_samples"]) for e in evs)
         row["tokens"] = _mean([m.get("mean_tokens") for m in ms])
         row["trained"] = bool(ms[0].get("trained"))
+        row["reasoning"] = bool(ms[0].get("reasoning"))
         rows.append(row)
     return rows
 
@@ -235,7 +236,7 @@ def miniature_checks(rows: Sequence[Mapping[str, Any]], diffs: Sequence[PairedDi
     by = {r["method"]: r for r in rows}
     checks = []
     for r in rows:
-        if r["trained"] and r["method"] != "No reasoning" and "forced" not in r["method"]:
+        if r["trained"] and r["reasoning"]:  # the trained methods that reason before they answer
             rate = 1 - r["n_fallback"] / max(r["n_rows"], 1)
             checks.append(Check(f"{r['method']}: answers parsed", f"{rate:.1%}", ">= 97 %", rate >= 0.97))
     n_c = sum(int(s["refine_diagnostics"]["n_candidates"]) for s in seed_summaries)

@@ -58,14 +58,19 @@ def test_frequency_rows_pool_counts_over_seeds():
 
 
 def test_checks_read_the_pooled_numbers():
-    rows = [{"method": "All primitives", "trained": True, "n_fallback": 1, "n_rows": 100, "l2_avg": 2.0, "tokens": 200.0},
-            {"method": "R&B-EnCoRe", "trained": True, "n_fallback": 5, "n_rows": 100, "l2_avg": 1.9, "tokens": 100.0},
-            {"method": "Constant velocity", "trained": False, "n_fallback": 0, "n_rows": 100, "l2_avg": 3.0,
-             "tokens": None}]
+    rows = [{"method": "All primitives", "trained": True, "reasoning": True, "n_fallback": 1, "n_rows": 100,
+             "l2_avg": 2.0, "tokens": 200.0},
+            {"method": "R&B-EnCoRe", "trained": True, "reasoning": True, "n_fallback": 5, "n_rows": 100, "l2_avg": 1.9,
+             "tokens": 100.0},
+            {"method": "R&B-EnCoRe, action forcing", "trained": True, "reasoning": False, "n_fallback": 50,
+             "n_rows": 100, "l2_avg": 1.9, "tokens": 60.0},
+            {"method": "Constant velocity", "trained": False, "reasoning": False, "n_fallback": 0, "n_rows": 100,
+             "l2_avg": 3.0, "tokens": None}]
     summaries = [_summary({"Mission Goal": 0.7, "Weather": 0.3})]
     freq = frequency_rows(summaries, {"Mission Goal": "informative", "Weather": "distractor"}, 0.5)
     checks = {c.name: c for c in miniature_checks(rows, [], freq, summaries, 0.5, 1.0)}
     assert checks["All primitives: answers parsed"].passed and not checks["R&B-EnCoRe: answers parsed"].passed
+    assert "R&B-EnCoRe, action forcing: answers parsed" not in checks  # answers without reasoning
     assert checks["All primitives L2 avg vs constant velocity"].passed  # 2.0 vs 3.0: 33 % lower
     assert checks["R&B-EnCoRe L2 avg vs constant velocity"].passed  # 1.9 vs 3.0
     assert checks["R&B-EnCoRe tokens / All-primitives tokens"].value == "50%"
