@@ -28,7 +28,7 @@ export MPLBACKEND := Agg
 HYPOTHESIS_PROFILE ?= ci
 export HYPOTHESIS_PROFILE
 
-.PHONY: setup demo eval test bench lint clean devkit-venv lock check-lock
+.PHONY: setup demo miniature eval test bench lint clean devkit-venv lock check-lock
 
 $(STAMP): pyproject.toml $(LOCK)
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
@@ -78,6 +78,10 @@ check-lock: $(STAMP)
 
 demo: $(STAMP)
 	$(BIN)/rbencore-nav demo $(ARGS)
+
+# The full driving miniature (docs/miniature.md): three training seeds, the dev split; <= 60 min on 2 cores.
+miniature: $(STAMP)
+	$(BIN)/rbencore-nav demo --long $(ARGS)
 
 eval: $(STAMP)
 	$(BIN)/rbencore-nav eval $(ARGS)

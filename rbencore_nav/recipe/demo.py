@@ -319,6 +319,7 @@ def _plot(rows: list[dict[str, Any]], refine: dict[str, Any], warm: dict[str, An
     import matplotlib.pyplot as plt
 
     from rbencore_nav.viz.primitives import FrequencySeries, plot_primitive_frequencies
+    from rbencore_nav.viz.style import save_figure
 
     names = [r["primitive"] for r in rows]
     s = refine["primitive_stats"]
@@ -330,12 +331,11 @@ def _plot(rows: list[dict[str, Any]], refine: dict[str, Any], warm: dict[str, An
     if rows and rows[0]["answer_freq"] is not None:
         series.append(FrequencySeries(f"{RBE} answers (held out)", {r["primitive"]: r["answer_freq"] for r in rows},
                                       n_answers))
-    title = (f"Primitive frequencies: d = {cfg.warmstart.d}, K = {cfg.refine.k}, T = {cfg.refine.temperature}, "
-             f"{s['n_demos']} training demos, weights '{cfg.refine.weighting}'")
+    title = (f"Primitive frequency, seed {cfg.seed}: d = {cfg.warmstart.d}, K = {cfg.refine.k}, "
+             f"T = {cfg.refine.temperature}, {s['n_demos']} training scenes; 95 % Wilson intervals")
     fig, _ = plot_primitive_frequencies(names, series, title=title, reference=1.0 - cfg.warmstart.d,
                                         reference_label="nominal 1 - d")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path)
+    save_figure(fig, path)
     plt.close(fig)
     return path
 

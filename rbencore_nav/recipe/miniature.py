@@ -295,6 +295,7 @@ def _plot(freq: Sequence[Mapping[str, Any]], seed_summaries: Sequence[Mapping[st
     import matplotlib.pyplot as plt
 
     from rbencore_nav.viz.primitives import FrequencySeries, plot_primitive_frequencies
+    from rbencore_nav.viz.style import save_figure
 
     names = [r["primitive"] for r in freq]
     n_cand = sum(int(s["refine_diagnostics"]["n_candidates"]) for s in seed_summaries)
@@ -306,8 +307,7 @@ def _plot(freq: Sequence[Mapping[str, Any]], seed_summaries: Sequence[Mapping[st
     title = (f"Primitive frequency, pooled over {len(seed_summaries)} seeds (d = {d}, K = {k}); "
              "95 % Wilson intervals")
     fig, _ = plot_primitive_frequencies(names, series, title=title, reference=1 - d, reference_label="1 - d")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path)
+    save_figure(fig, path)
     plt.close(fig)
     return path
 
