@@ -30,7 +30,7 @@ model:
   min_pixels: 1024
   max_pixels: 4096
 pretrain: {steps: 500, batch_size: 16, lr: 3.0e-3, block_size: 256, paired_primitives: [Mission Goal, Driving Plan]}
-warmstart: {d: 0.5, m: 4, shuffle: false, steps: 1500}
+warmstart: {d: 0.5, m: 4, shuffle: false, steps: 1000}
 train: {epochs: 100, max_steps: 600, lr: 5.0e-3, batch_size: 8, warmup_steps: 0.05, group_by_length: false, time_budget_s: 0}
 refine: {k: 8, temperature: 1.0, max_new_tokens: 192, batch_size: 32, weighting: joint, malformed: keep}
 predict: {max_new_tokens: 320, batch_size: 32, action_forcing: true}

@@ -357,6 +357,9 @@ def run_miniature(out_dir: str | Path = "runs/miniature", *, long: bool = True, 
     cfg = demo_config(long, config, base_over)
     t0 = time.perf_counter()
     summaries, walls = [], {}
+    import torch
+
+    torch.set_num_threads(1)  # the base is built here, single-threaded like every seed
     data = prepare_data(cfg, out)  # generated (and the base built) once, before any seed runs
     resolve_base(cfg, out, data.train, data.types)
     jobs = [(str(out), long, None if config is None else str(config), [*base_over, f"seed={s}"],
