@@ -46,10 +46,11 @@ def trained(tiny_ckpt, image_dir, tmp_path_factory):
                                max_new_tokens=12, max_pixels=64 * 64)
     before = _snapshot(r.model)
     seqs = [render(d, FULL, k, TYPES) for d in DEMOS[:2] for k in ("prior", "posterior", "forced")]
+    log_joint_before = [float(r.log_joint(d, [FULL])[0]) for d in DEMOS[:2]]  # the trained prior sequences
     run = tmp_path_factory.mktemp("run")
     report = r.train(seqs, output_dir=run, max_steps=6, lr=1e-2, batch_size=3, logging_steps=1, seed=0,
                      lr_scheduler_type="constant")
-    return {"r": r, "before": before, "report": report, "run": run}
+    return {"r": r, "before": before, "report": report, "run": run, "log_joint_before": log_joint_before}
 
 
 def test_protocol_and_lora_targets(trained):
@@ -102,7 +103,13 @@ def test_training_moves_adapter_only(trained):
     r, before, report = trained["r"], trained["before"], trained["report"]
     assert report.steps == 6 and [s for s, _ in report.loss_curve] == [1, 2, 3, 4, 5, 6]
     losses = [v for _, v in report.loss_curve]
-    assert losses[-1] < losses[0] - 0.1, losses
+    assert all(np.isfinite(losses)), losses
+    # Training raises the teacher-forced log-likelihood of the very sequences it was trained on (measured before
+    # and after, in eval mode, on the same rows): a relation between two evaluations, not one step's loss on one
+    # batch against another's.
+    lj_after = [float(r.log_joint(d, [FULL])[0]) for d in DEMOS[:2]]
+    # Observed: -772.5 -> -709.2 and -770.1 -> -703.2 nats (6 steps, lr 1e-2); 10 nats is a sixth of that.
+    assert all(a > b + 10.0 for a, b in zip(lj_after, trained["log_joint_before"], strict=True))
     after = _snapshot(r.model)
     lora_b = [n for n in r.trainable_parameters() if "lora_B" in n]
     assert all(before[n].abs().sum() == 0 and after[n].abs().sum() > 0 for n in lora_b)
