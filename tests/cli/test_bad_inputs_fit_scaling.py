@@ -64,7 +64,7 @@ def test_output_under_a_regular_file_is_refused_before_fitting(cli, tmp_path: Pa
     (tmp_path / "d.csv").write_text(PAPER)
     (tmp_path / "file").write_text("x")
     res = cli("fit-scaling", tmp_path / "d.csv", "--out", tmp_path / "file" / "fit")
-    assert res.rc == 2 and f"--out {tmp_path / 'file'}: is a regular file, not a folder" in res.err
+    assert res.rc == 2 and f"is under the regular file {tmp_path / 'file'}, not a folder" in res.err
     assert res.out == ""  # nothing was fitted or printed
     res = cli("fit-scaling", tmp_path / "d.csv", "--out", tmp_path / "fit.json")  # --out is a folder
     assert res.rc == 2 and "is a folder (fit.json and the plot go into it)" in res.err

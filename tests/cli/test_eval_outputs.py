@@ -82,16 +82,16 @@ def test_navitrace_summary_rows(cli, tmp_path: Path) -> None:
 
 def test_config_hash_ignores_the_output_folder(cli, case: dict[str, Path], tmp_path: Path) -> None:
     assert _eval(cli, case, tmp_path / "one").rc == 0
-    assert _eval(cli, case, tmp_path / "two" / "res.json").rc == 0
+    assert _eval(cli, case, tmp_path / "two" / "res").rc == 0
     assert _eval(cli, case, tmp_path / "three", "--allow-missing").rc == 0
     one, two, three = (json.loads(p.read_text()) for p in (tmp_path / "one" / "summary.json",
-                                                            tmp_path / "two" / "res.json",
+                                                            tmp_path / "two" / "res" / "summary.json",
                                                             tmp_path / "three" / "summary.json"))
     assert one["config"]["out"] != two["config"]["out"]
     assert one["env"]["config_hash"] == two["env"]["config_hash"]
     assert one["env"]["config_hash"] != three["env"]["config_hash"]  # a real config change still changes it
-    assert sorted(p.name for p in (tmp_path / "two").iterdir()) == ["per_sample_uniad_shift.csv", "res.csv",
-                                                                    "res.json", "res.md"]
+    assert sorted(p.name for p in (tmp_path / "two" / "res").iterdir()) == [
+        "per_sample_uniad_shift.csv", "summary.csv", "summary.json", "summary.md"]
 
 
 def test_run_metadata_keeps_relative_paths(cli, case: dict[str, Path], tmp_path: Path,
