@@ -89,11 +89,11 @@ def test_convert_highway_module(tmp_path, capsys):
         assert z["occ"].shape == (3, 6, 200, 200) and set(np.unique(z["occ"]).tolist()) <= {0, 1}
 
 
-def test_convert_highway_via_dispatcher(tmp_path):
+def test_convert_highway_via_dispatcher(tmp_path, capsys):
+    # a single episode is never held out: no validation demonstrations, no eval bundle -> refused before any work
     rc = main(["convert", "highway", "--out", str(tmp_path), "--episodes", "1", "--steps", "2", "--workers", "1"])
-    assert rc == 0
-    rows = [json.loads(x) for x in (tmp_path / "demos.jsonl").read_text().splitlines()]
-    # a single episode is never held out: both steps are train, so there is no eval bundle
-    assert [(r["meta"]["step"], r["meta"]["split"]) for r in rows] == [(0, "train"), (1, "train")]
-    report = json.loads((tmp_path / "report.json").read_text())
-    assert (report["n_demos"], report["n_val"], report["bundle"]) == (2, 0, None)
+    assert rc == 2
+    err = capsys.readouterr().err
+    assert "holds out no episode" in err and "give --episodes 2 or more" in err
+    assert not (tmp_path / "demos.jsonl").exists() and not (tmp_path / "report.json").exists()
+
