@@ -59,11 +59,8 @@ def run(args: argparse.Namespace) -> int:
           f"{s['n_eval']} scenes from {s['n_eval_episodes']} episodes; seeds {s['seeds']} (UniAD: L2 in m, collision "
           "in %)\n")
     print(t["methods"])
-    print("\nR&B-EnCoRe minus each baseline (paired over scenes, seeds averaged; 95 % bootstrap CI):\n")
-    print(t["differences"])
-    print("\nPrimitives (refined frequency pooled over seeds, 95 % Wilson CI):\n")
-    print(t["frequencies"])
-    print("\nChecks:\n")
+    print("\nChecks (R&B-EnCoRe minus each baseline with 95 % paired bootstrap CIs, and the per-primitive table with "
+          f"roles, Wilson CIs, ΔI and the log-w terms: {out}/miniature.md):\n")
     print(t["checks"])
     if s["closed_loop"]:
         print("\nClosed loop (first seed; a harness check, not a result):\n")

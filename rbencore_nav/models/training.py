@@ -62,14 +62,6 @@ class TimeBudgetCallback(TrainerCallback):
         return control
 
 
-class LogCallback(TrainerCallback):
-    """Forwards the Trainer's log dicts to this module's logger (instead of stdout)."""
-
-    def on_log(self, args, state, control, logs=None, **kwargs):  # noqa: D102
-        if logs and state.is_world_process_zero:
-            logger.info("step %d/%d: %s", state.global_step, state.max_steps, format_logs(logs))
-
-
 def format_logs(logs: dict[str, Any]) -> str:
     """One readable line of a Trainer log dict: ``loss 0.8841, grad_norm 0.849, learning_rate 1.59e-03``."""
     def fmt(v: Any) -> str:
@@ -347,7 +339,7 @@ class TrainingMixin:
         trainer = _CompletionTrainer(model=self.model, args=args, train_dataset=dataset, data_collator=self.collate,
                                      callbacks=callbacks, compute_loss_func=completion_loss,
                                      lengths=dataset.lengths() if group_by_length else None)
-        trainer.remove_callback(PrinterCallback)  # it prints to stdout; LogCallback logs instead
+        trainer.remove_callback(PrinterCallback)  # it prints to stdout; TrainConsoleCallback reports instead
         t0 = time.perf_counter()
         if resume is not None:
             logger.info("resuming the interrupted training from %s", resume)

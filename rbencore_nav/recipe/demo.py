@@ -30,7 +30,6 @@ from rbencore_nav.core.provenance import atomic_write_json, atomic_write_text, e
 from rbencore_nav.recipe.config import RecipeConfig, load_config
 
 log = logging.getLogger(__name__)
-CONFIG_DIR = Path(__file__).resolve().parents[2] / "configs"
 CAVEAT = ("A tiny model (a few hundred thousand parameters, language-pretrained for minutes on the training texts, "
           "then trained for minutes per stage on CPU) in a simulator with perfect perception exercises the whole "
           "method; its numbers are a miniature of the paper's question, not driving results. Real results need real "
@@ -76,9 +75,11 @@ RBE = "R&B-EnCoRe"
 def demo_config(long: bool = False, path: str | Path | None = None, overrides: list[str] | None = None) -> RecipeConfig:
     """The demo's recipe config (``configs/tiny_highway.yaml``, or ``configs/miniature_highway.yaml`` with ``long``,
     unless ``path`` is given)."""
-    cfg_path = Path(path) if path else CONFIG_DIR / ("miniature_highway.yaml" if long else "tiny_highway.yaml")
+    from rbencore_nav.recipe.config import find_config
+
+    cfg_path = find_config(path if path else ("miniature_highway" if long else "tiny_highway"))
     if not cfg_path.is_file():
-        raise FileNotFoundError(f"demo config {cfg_path} not found (run from a source checkout or pass --config)")
+        raise FileNotFoundError(f"demo config {cfg_path} not found (pass --config)")
     return load_config(cfg_path, overrides)
 
 
@@ -256,7 +257,7 @@ def summary_table(methods: dict[str, dict[str, Any]], closed: dict[str, Any], me
     """Markdown table in the layout of the paper's Table III (preset ``metric``), plus the L2 over the answers that
     parsed, the fallback (parse-failure) count, generated tokens and the closed-loop crash rate."""
     head = (f"| Method ({metric}) | L2 1s | L2 2s | L2 3s | L2 Avg | L2 Avg (parsed) | Col 1s | Col 2s | Col 3s "
-            "| Col Avg | parse fail | tokens | crash rate |")
+            "| Col Avg | parse fail | tokens | crash % |")
     lines = [head, "|" + "---|" * 13]
     for name, m in methods.items():
         ev = m["eval"][metric]
@@ -267,7 +268,8 @@ def summary_table(methods: dict[str, dict[str, Any]], closed: dict[str, Any], me
         lines.append("| " + " | ".join([
             name, *(_fmt(l2.get(k)) for k in ("1s", "2s", "3s", "avg")), _fmt(parsed),
             *(_fmt(col.get(k)) for k in ("1s", "2s", "3s", "avg")),
-            f"{ev['counts']['n_fallback']}/{n}", _fmt(m.get("mean_tokens"), 0), _fmt(crash)]) + " |")
+            f"{ev['counts']['n_fallback']}/{n}", _fmt(m.get("mean_tokens"), 0),
+            _fmt(None if crash is None else 100 * crash, 1)]) + " |")
     return "\n".join(lines)
 
 

@@ -23,7 +23,7 @@ def test_demo_runs_every_stage_and_writes_the_summary(tmp_path: Path, capsys: py
     assert main(argv) == 0
     text = capsys.readouterr().out
     for name in ("No reasoning", "All primitives", "Random primitives", "R&B-EnCoRe", "Constant velocity",
-                 "Ridge on the context", "Weather", "distractor", "Checks:", "Closed loop"):
+                 "Ridge on the context", "Weather", "distractor", "Checks (", "Closed loop"):
         assert name in text
     s = json.loads((out / "summary.json").read_text())
     assert set(s["methods"]) == {"Zero-shot (base, native CoT)", "No reasoning", "All primitives",
