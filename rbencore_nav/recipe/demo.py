@@ -44,7 +44,7 @@ class StageTimer:
 
     @contextmanager
     def __call__(self, name: str) -> Iterator[None]:
-        log.info("demo: %s ...", name)
+        log.debug("demo: %s ...", name)
         t0 = time.perf_counter()
         yield
         self.times[name] = round(time.perf_counter() - t0, 2)
