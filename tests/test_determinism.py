@@ -100,8 +100,13 @@ def decoded_equal(suffix: str, a: bytes, b: bytes) -> bool:
     raise ValueError(f"no decoded comparison for {suffix!r}: it must match byte for byte")
 
 
+NOT_GENERATED = {"k_vs_collision.csv"}
+"""Shipped sample inputs that scripts/make_samples.py does not write (the fit-scaling example CSV)."""
+
+
 def _files(root: Path) -> dict[str, Path]:
-    return {p.relative_to(root).as_posix(): p for p in sorted(root.rglob("*")) if p.is_file()}
+    return {p.relative_to(root).as_posix(): p for p in sorted(root.rglob("*"))
+            if p.is_file() and p.relative_to(root).as_posix() not in NOT_GENERATED}
 
 
 def test_regenerating_the_bundled_samples_reproduces_the_shipped_files(tmp_path: Path,

@@ -42,7 +42,8 @@ def test_public_api_has_docstrings(package: str) -> None:
 
 
 # Markdown files the package may name: its own docs, and the result files it writes.
-KNOWN_MD = {"docs/metrics.md", "docs/architecture.md", "docs/testing.md", "summary.md", "FILE.md", "{stem}.md"}
+KNOWN_MD = {"docs/metrics.md", "docs/architecture.md", "docs/testing.md", "docs/miniature.md", "summary.md", "miniature.md",
+            "{out}/miniature.md", "FILE.md", "{stem}.md"}
 
 
 def test_no_pointer_to_notes_outside_the_repository() -> None:

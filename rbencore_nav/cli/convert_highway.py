@@ -37,13 +37,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from rbencore_nav.core.staging import check_output_dir
     from rbencore_nav.core.strict_json import loads
-    from rbencore_nav.sim.highway_data import generate_highway_demos, val_episodes
+    from rbencore_nav.sim.highway_data import generate_highway_demos, split_episodes
 
     config = loads(args.env_config, "--env-config", one_line=True) if args.env_config else None
     if config is not None and not isinstance(config, dict):
         raise SystemExit("--env-config must be a JSON object")
-    from rbencore_nav.sim.highway_data import split_episodes
-
     try:
         split_episodes(args.episodes, args.dev_fraction, args.test_fraction)
     except ValueError as exc:
@@ -63,10 +61,11 @@ def run(args: argparse.Namespace) -> int:
         total = sum(counts.values()) or 1
         print(f"  {name}: " + ", ".join(f"{k} {100 * v / total:.1f}%" for k, v in counts.items()))
     print(f"report: {report.out_dir}/report.json")
-    if report.n_val == 0 or report.bundle is None:
-        print(f"rbencore-nav convert highway: error: no eval_bundle/ ({report.bundle_note or 'no val demonstrations'}"
-              f"): the {len(val_episodes(args.episodes, args.val_fraction))} held-out episode(s) gave no "
-              f"demonstration; give more --episodes (or a larger --val-fraction)", file=sys.stderr)
+    if report.n_dev + report.n_test == 0 or report.bundle is None:
+        held = report.split_episodes["dev"] + report.split_episodes["test"]
+        print(f"rbencore-nav convert highway: error: no eval_bundle/ ({report.bundle_note or 'no held-out demonstrations'}"
+              f"): the {held} held-out episode(s) gave no demonstration; give more --episodes (or larger "
+              "--dev-fraction / --test-fraction)", file=sys.stderr)
         return EXIT_INPUT
     print(f"eval bundle: {report.bundle}")
     return 0

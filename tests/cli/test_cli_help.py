@@ -52,7 +52,7 @@ def test_unrecognised_arguments_get_the_subcommands_usage(capsys: pytest.Capture
 def test_convert_highway_refuses_a_split_without_validation(capsys: pytest.CaptureFixture[str], tmp_path) -> None:
     assert main(["convert", "highway", "--out", str(tmp_path / "hw"), "--episodes", "1"]) == 2
     err = capsys.readouterr().err
-    assert "--episodes 1 with --val-fraction 0.2 holds out no episode" in err and "give --episodes 2 or more" in err
-    assert main(["convert", "highway", "--out", str(tmp_path / "hw"), "--episodes", "4", "--val-fraction", "0"]) == 2
-    assert "give --val-fraction > 0" in capsys.readouterr().err
+    assert "1 episodes cannot hold 1 dev + 0 test episodes and a training one: record at least 2 episodes" in err
+    assert main(["convert", "highway", "--out", str(tmp_path / "hw"), "--episodes", "4", "--dev-fraction", "0"]) == 2
+    assert "no held-out episode" in capsys.readouterr().err
     assert not (tmp_path / "hw" / "demos.jsonl").exists()  # refused before any work

@@ -204,7 +204,7 @@ def test_tokens_escaping_the_images_dir_are_refused(hostile, tmp_path, capsys):
     err = capsys.readouterr().err
     assert f"{ann}: record '../outside/evil': field 'image': ../outside/evil.jpg resolves to " in err
     assert "outside" in err and "--allow-external-paths" in err
-    assert main([*argv, "--out", str(tmp_path / "b"), "--skip-invalid", "--max-invalid-fraction", "1"]) == 0
+    assert main([*argv, "--out", str(tmp_path / "b"), "--skip-invalid", "--max-invalid-frac", "1"]) == 0
     report = json.loads((tmp_path / "b" / "report.json").read_text())
     assert [(s["token"], s["field"]) for s in report["skipped"]] == [(r["token"], "image") for r in records[:3]]
     assert report["n_converted"] == len(records) - 3

@@ -26,7 +26,7 @@ def test_paper_settings_match_the_configuration_table() -> None:
         {k: v for k, v in nav.to_dict().items() if k not in ("name", "data")}
 
 
-@pytest.mark.parametrize("name", ["tiny_highway.yaml", "tiny_highway_long.yaml", "tiny_driving.yaml", "tiny_navitrace.yaml"])
+@pytest.mark.parametrize("name", ["tiny_highway.yaml", "miniature_highway.yaml", "tiny_driving.yaml", "tiny_navitrace.yaml"])
 def test_tiny_configs_load(name: str) -> None:
     cfg = load_config(REPO / "configs" / name)
     assert cfg.model.base_path == "" and cfg.model.train_embeddings

@@ -100,7 +100,7 @@ def test_predict_on_a_full_disk_leaves_no_partial_results(tiny_recipe: dict, tmp
 
     monkeypatch.setattr(predict_mod, "atomic_write_text", real_write)
     assert main(["predict", "--run-dir", str(tiny_recipe["warm_dir"]), "--demos", str(demos), "--out", str(out),
-                 "--max-new-tokens", "8"]) == 0
+                 "--max-new-tokens", "8", "--allow-external-paths"]) == 0
     assert sorted(p.name for p in out.iterdir()) == ["per_sample.jsonl", "predict.json", "predictions.jsonl"]
     meta = json.loads((out / "predict.json").read_text())
     assert meta["run_dir"] == os.path.relpath(tiny_recipe["warm_dir"], out)  # relative to the output folder
