@@ -36,7 +36,7 @@ def synthetic_demos(n: int, image_dir: Path, seed: int) -> tuple[list, tuple]:
     from PIL import Image
 
     from rbencore_nav.core.records import Context, Demonstration
-    from rbencore_nav.sim.texts import HIGHWAY_PRIMITIVES
+    from rbencore_nav.datasets.highway.texts import HIGHWAY_PRIMITIVES
 
     rng = np.random.default_rng(seed)
     Image.fromarray((rng.random((32, 96, 3)) * 255).astype(np.uint8)).save(image_dir / "frame.png")

@@ -81,9 +81,9 @@ def build_reasoner(types: tuple, tiny: bool, min_pixels: int, max_pixels: int):
     from transformers import Qwen2VLImageProcessorPil, Qwen3VLForConditionalGeneration
 
     from rbencore_nav.models.arch import SHIPPED_DIR, load_arch_config
+    from rbencore_nav.models.artifacts import TARGET_REGEX, ReasonerConfig
     from rbencore_nav.models.loading import ImageOnlyQwen3VLProcessor
     from rbencore_nav.models.reasoner import Qwen3VLReasoner
-    from rbencore_nav.models.records import TARGET_REGEX, ReasonerConfig
     from rbencore_nav.models.tiny import CHAT_TEMPLATE, build_tokenizer, default_corpus, tiny_config
     from rbencore_nav.recipe.base import tag_tokens
 

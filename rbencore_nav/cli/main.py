@@ -34,7 +34,7 @@ SUBCOMMANDS: dict[str, str] = {
     "list-metrics": "rbencore_nav.cli.list_metrics_cmd",
     "fit-scaling": "rbencore_nav.cli.fit_scaling_cmd",
     "plot": "rbencore_nav.cli.plot_cmd",
-    "convert": "rbencore_nav.cli.convert_cmd",
+    "convert": "rbencore_nav.cli.convert.command",
     "train": "rbencore_nav.cli.train_cmd",
     "refine": "rbencore_nav.cli.refine_cmd",
     "predict": "rbencore_nav.cli.predict_cmd",

@@ -56,7 +56,7 @@ def cv_reference(demo: Demonstration, n: int = DRIVING_HORIZON) -> np.ndarray:
     m = _VELOCITY.search(demo.context.text or "")
     if m is not None:
         return k * np.array([float(m.group(1)), float(m.group(2))])[None, :]
-    from rbencore_nav.encore.parsing import bracketed_list, points_from_literal
+    from rbencore_nav.encore.parse import bracketed_list, points_from_literal
 
     try:
         hist = points_from_literal(bracketed_list(demo.context.text or "", "Historical Trajectory"), 4)

@@ -71,8 +71,8 @@ from rbencore_nav.core.staging import apply_umask, staged_folder
 from rbencore_nav.core.strict_json import load_json
 from rbencore_nav.encore.refine import Candidate, Proposal
 from rbencore_nav.encore.sequences import KINDS, Sequence, action_segments, action_text, render
+from rbencore_nav.models.artifacts import REASONER_FILE, TARGET_REGEX, Generation, ReasonerConfig
 from rbencore_nav.models.loading import DEFAULT_MAX_PIXELS, DEFAULT_MIN_PIXELS, load_base
-from rbencore_nav.models.records import REASONER_FILE, TARGET_REGEX, Generation, ReasonerConfig
 from rbencore_nav.models.training import IGNORE_INDEX, TrainingMixin, target_mask
 from rbencore_nav.models.weights import load_checked_adapter
 

@@ -37,7 +37,7 @@ from transformers import PrinterCallback, Trainer, TrainerCallback
 
 from rbencore_nav.core.provenance import atomic_write_json, env_block
 from rbencore_nav.encore.sequences import Sequence
-from rbencore_nav.models.records import TrainReport
+from rbencore_nav.models.artifacts import TrainReport
 from rbencore_nav.models.train_console import TrainConsoleCallback
 
 logger = logging.getLogger(__name__)

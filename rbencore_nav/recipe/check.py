@@ -22,6 +22,7 @@ from rbencore_nav.models.arch import (
     lora_inventory,
     resolve_architecture,
 )
+from rbencore_nav.models.artifacts import ReasonerConfig
 from rbencore_nav.models.loading import PIXELS_PER_TOKEN
 from rbencore_nav.models.memory import (
     DTYPE_BYTES,
@@ -34,7 +35,6 @@ from rbencore_nav.models.memory import (
     scoring_memory,
     training_memory,
 )
-from rbencore_nav.models.records import ReasonerConfig
 
 if TYPE_CHECKING:
     from rbencore_nav.recipe.config import RecipeConfig
@@ -109,7 +109,7 @@ class ModelCheck:
 
 
 def _wrapped(cfg: RecipeConfig, config: Any, dtype: str, experts: bool) -> tuple[Any, LoraInventory]:
-    from rbencore_nav.models.records import TARGET_REGEX
+    from rbencore_nav.models.artifacts import TARGET_REGEX
 
     model = build_meta_model(config, dtype)
     keep = ("embed_tokens", "lm_head") if cfg.model.train_embeddings else ()

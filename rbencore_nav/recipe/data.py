@@ -92,8 +92,8 @@ def _cap(demos: list[Demonstration], n: int) -> tuple[Demonstration, ...]:
 
 
 def _highway(cfg: RecipeConfig, root: Path) -> DataBundle:
-    from rbencore_nav.sim.highway_data import GENERATOR_VERSION, generate_highway_demos
-    from rbencore_nav.sim.texts import WEATHER
+    from rbencore_nav.datasets.highway.convert import GENERATOR_VERSION, generate_highway_demos
+    from rbencore_nav.datasets.highway.texts import WEATHER
 
     out = root / "data" / "highway"
     want = {"n_episodes": cfg.data.highway_episodes, "steps_per_episode": cfg.data.highway_steps,

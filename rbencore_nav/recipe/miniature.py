@@ -10,7 +10,7 @@ bootstrap intervals of R&B-EnCoRe minus each baseline, and the acceptance checks
   percentile bootstrap interval over scenes (``scipy.stats.bootstrap``, scenes resampled as units, so a scene's
   seeds stay together), for L2 avg [m] and collision avg [%];
 * the refined frequency of each primitive pooled over seeds with a 95 % Wilson interval, next to its designed
-  role (:data:`rbencore_nav.sim.texts.PRIMITIVE_ROLES`), the Proposition 1 ΔI estimate and the action /
+  role (:data:`rbencore_nav.datasets.highway.texts.PRIMITIVE_ROLES`), the Proposition 1 ΔI estimate and the action /
   reasoning terms of log w;
 * the checks, each measured against its bar, pass or FAIL.
 
@@ -345,10 +345,10 @@ def run_miniature(out_dir: str | Path = "runs/miniature", *, long: bool = True, 
         workers: Seeds run at once, each in its own process (every seed runs single-threaded whatever this is, so
             the numbers do not depend on it or on the machine's core count).
     """
+    from rbencore_nav.datasets.highway.texts import PRIMITIVE_ROLES
     from rbencore_nav.evaluation.reference_files import load_planning_gt
     from rbencore_nav.recipe.base import resolve_base
     from rbencore_nav.recipe.data import prepare_data
-    from rbencore_nav.sim.texts import PRIMITIVE_ROLES
 
     if len(seeds) < 1:
         raise ValueError("miniature: no seeds")

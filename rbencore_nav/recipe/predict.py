@@ -68,7 +68,7 @@ def _parse(text: str, demo: Demonstration, types: Sequence[Any], action_format: 
     """``(action, parse_failed, reason, primitive names)`` of one answer; a driving action is decoded from
     ``action_format`` to metres (a parse failure stays the stationary fallback, zeros, in metres)."""
     from rbencore_nav.encore.action_format import decode_action
-    from rbencore_nav.encore.parsing import parse_reasoning, parse_trajectory
+    from rbencore_nav.encore.parse import parse_reasoning, parse_trajectory
     from rbencore_nav.encore.sequences import split_output
 
     domain = demo.domain

@@ -23,9 +23,9 @@ from typing import Any
 import numpy as np
 
 from rbencore_nav.core.provenance import env_block
-from rbencore_nav.sim import env as henv
-from rbencore_nav.sim.demo_builder import ego_state, scene_view
-from rbencore_nav.sim.frames import DT_PLAN, constant_velocity_plan, ego_to_world, history_points
+from rbencore_nav.datasets.highway import env as henv
+from rbencore_nav.datasets.highway.demo_builder import ego_state, scene_view
+from rbencore_nav.datasets.highway.frames import DT_PLAN, constant_velocity_plan, ego_to_world, history_points
 from rbencore_nav.sim.planners import Planner, PlannerObservation, PlanOutput
 from rbencore_nav.sim.tracking import TrackerConfig, track_action
 
@@ -180,7 +180,7 @@ def run_closed_loop(planner: Planner, *, n_episodes: int, seed: int, duration_s:
         seed: Episode ``e`` resets with ``seed_for(seed, e)``.
         duration_s: Episode length [s].
         env_id: highway-env id.
-        config: Overrides of :data:`~rbencore_nav.sim.env.CLOSED_LOOP_CONFIG`.
+        config: Overrides of :data:`~rbencore_nav.datasets.highway.env.CLOSED_LOOP_CONFIG`.
         tracker: Tracker gains.
         work_dir: Folder for frames given to image planners and for strips (required when used).
         strip_episodes: Save a frame strip with the plan overlaid for the first this many episodes.
@@ -227,10 +227,10 @@ def run_closed_loop(planner: Planner, *, n_episodes: int, seed: int, duration_s:
         e.env.close()
     params = {"planner": planner.name, "planner_params": planner.params(), "n_episodes": n_episodes, "seed": seed,
               "duration_s": duration_s, "env_id": env_id, "env_config": cfg, "tracker": tracker.to_dict()}
-    return summarize(planner.name, params, [e.outcome() for e in eps], wall)
+    return summarise_planner(planner.name, params, [e.outcome() for e in eps], wall)
 
 
-def summarize(name: str, params: Mapping[str, Any], outcomes: Sequence[EpisodeOutcome], wall_s: float
+def summarise_planner(name: str, params: Mapping[str, Any], outcomes: Sequence[EpisodeOutcome], wall_s: float
               ) -> ClosedLoopReport:
     """Aggregate episode outcomes into a :class:`ClosedLoopReport`."""
     n = len(outcomes)

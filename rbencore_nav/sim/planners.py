@@ -18,9 +18,9 @@ import numpy as np
 
 from rbencore_nav.core.records import Demonstration
 from rbencore_nav.core.registry import Registry
-from rbencore_nav.sim.demo_builder import build_context
-from rbencore_nav.sim.frames import DT_PLAN, N_FUTURE, constant_velocity_plan, world_to_ego
-from rbencore_nav.sim.texts import EgoState, SceneView
+from rbencore_nav.datasets.highway.demo_builder import build_context
+from rbencore_nav.datasets.highway.frames import DT_PLAN, N_FUTURE, constant_velocity_plan, world_to_ego
+from rbencore_nav.datasets.highway.texts import EgoState, SceneView
 
 
 @dataclass(frozen=True)

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from rbencore_nav.sim.frames import DT_PLAN
+from rbencore_nav.datasets.highway.frames import DT_PLAN
 
 ACCEL_MAX = 5.0
 """ContinuousAction acceleration range [m/s^2]."""

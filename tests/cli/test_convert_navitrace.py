@@ -8,7 +8,7 @@ import json
 import numpy as np
 import pytest
 
-from rbencore_nav.cli import convert_navitrace
+from rbencore_nav.cli.convert import navitrace as convert_navitrace
 from rbencore_nav.core.records import NAVIGATION_PRIMITIVES, Demonstration, read_jsonl
 from rbencore_nav.datasets.navitrace.convert import image_filename
 from rbencore_nav.datasets.navitrace.samples import make_navitrace_samples

@@ -73,7 +73,7 @@ def test_verbose_anywhere_adds_the_traceback(cli, monkeypatch, argv) -> None:
 
 
 def test_verbose_after_a_nested_subcommand(cli, monkeypatch, tmp_path: Path) -> None:
-    from rbencore_nav.cli import convert_nuscenes
+    from rbencore_nav.cli.convert import nuscenes as convert_nuscenes
 
     monkeypatch.setattr(convert_nuscenes, "run", _raising(RuntimeError("deep")))
     args = ("convert", "nuscenes", "--annotations", "a.json", "--out", tmp_path)
@@ -131,7 +131,7 @@ def test_missing_extra_raised_in_a_worker_process(cli, monkeypatch, tmp_path: Pa
     import multiprocessing as mp
     from concurrent.futures import ProcessPoolExecutor
 
-    import rbencore_nav.sim.highway_data as highway_data
+    import rbencore_nav.datasets.highway.convert as highway_data
 
     def generate(*args: object, **kwargs: object) -> None:
         with ProcessPoolExecutor(1, mp_context=mp.get_context("spawn")) as pool:

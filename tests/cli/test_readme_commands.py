@@ -30,7 +30,7 @@ from pathlib import Path
 
 import pytest
 
-from rbencore_nav.cli.convert_cmd import SOURCES
+from rbencore_nav.cli.convert.command import SOURCES
 from rbencore_nav.cli.main import SUBCOMMANDS, main
 
 REPO = Path(__file__).resolve().parents[2]

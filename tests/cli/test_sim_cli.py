@@ -8,7 +8,7 @@ import json
 import numpy as np
 import pytest
 
-from rbencore_nav.cli import convert_highway
+from rbencore_nav.cli.convert import highway as convert_highway
 from rbencore_nav.cli.main import main
 
 pytest.importorskip("highway_env")

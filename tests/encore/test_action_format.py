@@ -5,7 +5,7 @@ import pytest
 
 from rbencore_nav.core.records import Context, Demonstration
 from rbencore_nav.encore.action_format import cv_reference, decode_action, encode_action
-from rbencore_nav.encore.parsing import parse_trajectory
+from rbencore_nav.encore.parse import parse_trajectory
 from rbencore_nav.encore.sequences import render
 
 VEL = " - Velocity (vx,vy): (-0.50,12.25)\nHistorical Trajectory (last 2 seconds): [(0.0,-8.0), (0.0,-6.0), (0.0,-4.0), (0.0,-2.0)]"

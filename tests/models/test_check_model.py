@@ -208,7 +208,7 @@ def test_cli_prints_counts_units_and_assumptions(cli_run) -> None:
 
 
 def test_vision_reaching_regex_fails_the_check(cli_run, monkeypatch) -> None:
-    import rbencore_nav.models.records as records
+    import rbencore_nav.models.artifacts as records
 
     monkeypatch.setattr(records, "TARGET_REGEX", r".*(visual\.blocks\.\d+\.attn\.qkv|self_attn\.q_proj)")
     rc, out = cli_run("check-model", "--config", REPO / "configs" / "nuscenes_av.yaml", "--json")
@@ -253,7 +253,7 @@ def _tiny_moe():
 def test_moe_expert_lora_trains_saves_and_reloads(tmp_path: Path) -> None:
     from peft import PeftModel
 
-    from rbencore_nav.models.records import TARGET_REGEX
+    from rbencore_nav.models.artifacts import TARGET_REGEX
 
     ids = torch.tensor([[1, 5, 9, 13, 17, 21, 25, 29]])
     _, plain = lora_inventory(_tiny_moe(), r=4, alpha=8, target_regex=TARGET_REGEX)

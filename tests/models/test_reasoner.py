@@ -13,8 +13,8 @@ import torch
 from rbencore_nav.core.records import DRIVING_PRIMITIVES, Context, Demonstration, ReasoningTrace
 from rbencore_nav.encore.protocol import ReasoningModel
 from rbencore_nav.encore.sequences import render
+from rbencore_nav.models.artifacts import Generation, ReasonerConfig, TrainReport
 from rbencore_nav.models.reasoner import SUPPRESSED_TOKENS, Qwen3VLReasoner
-from rbencore_nav.models.records import Generation, ReasonerConfig, TrainReport
 from rbencore_nav.models.training import IGNORE_INDEX
 
 TYPES = (DRIVING_PRIMITIVES[0], DRIVING_PRIMITIVES[4])  # Mission Goal, Driving Plan: short texts

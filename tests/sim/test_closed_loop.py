@@ -7,8 +7,8 @@ import json
 import numpy as np
 import pytest
 
+from rbencore_nav.datasets.highway.frames import world_to_ego
 from rbencore_nav.sim.closed_loop import format_table, run_closed_loop
-from rbencore_nav.sim.frames import world_to_ego
 from rbencore_nav.sim.planners import (
     PLANNERS,
     ConstantVelocityPlanner,

@@ -13,9 +13,9 @@ import pytest
 
 from rbencore_nav.cli import sim_cmd
 from rbencore_nav.cli.main import main
-from rbencore_nav.sim import env as henv
+from rbencore_nav.datasets.highway import env as henv
+from rbencore_nav.datasets.highway.frames import constant_velocity_plan
 from rbencore_nav.sim.closed_loop import fallback_warnings, format_table, run_closed_loop
-from rbencore_nav.sim.frames import constant_velocity_plan
 from rbencore_nav.sim.planners import Planner, PlannerObservation, PlanOutput
 
 pytest.importorskip("highway_env")

@@ -55,7 +55,7 @@ from rbencore_nav.core.paths import contained_path, safe_file_name
 from rbencore_nav.core.provenance import atomic_write_json, env_block
 from rbencore_nav.core.records import Context, Demonstration, write_jsonl
 from rbencore_nav.core.strict_json import DECODER, DuplicateKeyError, line_of_duplicate, load_json, read_text
-from rbencore_nav.encore.parsing import bracketed_list, points_from_literal
+from rbencore_nav.encore.parse import bracketed_list, points_from_literal
 from rbencore_nav.metrics.planning.conventions import UNIAD
 
 logger = logging.getLogger(__name__)

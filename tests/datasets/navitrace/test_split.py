@@ -12,7 +12,7 @@ import pyarrow.parquet as pq
 import pytest
 from PIL import Image
 
-from rbencore_nav.cli import convert_navitrace
+from rbencore_nav.cli.convert import navitrace as convert_navitrace
 from rbencore_nav.core.records import Demonstration, read_jsonl
 from rbencore_nav.datasets.navitrace.samples import make_navitrace_samples
 from rbencore_nav.datasets.navitrace.split import (

@@ -1,4 +1,4 @@
-"""Demonstration parts from an :class:`~rbencore_nav.sim.recorder.EpisodeRecord` (all but Experience).
+"""Demonstration parts from an :class:`~rbencore_nav.datasets.highway.recorder.EpisodeRecord` (all but Experience).
 
 The context builder :func:`build_context` is shared with the closed-loop :class:`ModelPlanner`, so a model sees
 the same text layout in training and in the simulator.
@@ -12,9 +12,16 @@ from typing import Any
 import numpy as np
 
 from rbencore_nav.core.records import Context
-from rbencore_nav.sim import texts
-from rbencore_nav.sim.frames import DT_PLAN, N_FUTURE, heading_to_ego, world_to_ego
-from rbencore_nav.sim.recorder import EGO_COL, EpisodeRecord, ego_future, ego_history, frame_at, future_boxes
+from rbencore_nav.datasets.highway import texts
+from rbencore_nav.datasets.highway.frames import DT_PLAN, N_FUTURE, heading_to_ego, world_to_ego
+from rbencore_nav.datasets.highway.recorder import (
+    EGO_COL,
+    EpisodeRecord,
+    ego_future,
+    ego_history,
+    frame_at,
+    future_boxes,
+)
 
 HEADWAY_S = 1.0
 """Forward inflation of the ego box for Collidable Objects (1 s of headway)."""
@@ -45,7 +52,7 @@ def yaw_rate(speed: float, steering: float, length: float) -> float:
 
 def ego_state(speed: float, heading: float, road_heading: float, accel: float, steering: float,
               length: float) -> texts.EgoState:
-    """The road-aligned :class:`~rbencore_nav.sim.texts.EgoState` of a vehicle."""
+    """The road-aligned :class:`~rbencore_nav.datasets.highway.texts.EgoState` of a vehicle."""
     return texts.EgoState(speed=float(speed), yaw=float(heading_to_ego(heading, road_heading)),
                           yaw_rate=yaw_rate(speed, steering, length), accel=float(accel), steering=float(steering))
 
@@ -71,9 +78,9 @@ def others_now(rec: EpisodeRecord, t: int) -> np.ndarray:
 
 
 def scene_view(env: Any, road_heading: float) -> texts.SceneView:
-    """The :class:`~rbencore_nav.sim.texts.SceneView` of a live highway-env environment (closed loop), built as the
+    """The :class:`~rbencore_nav.datasets.highway.texts.SceneView` of a live highway-env environment (closed loop), built as the
     recorder builds it for the demonstrations."""
-    from rbencore_nav.sim.recorder import others_array
+    from rbencore_nav.datasets.highway.recorder import others_array
 
     ego = env.vehicle
     o = others_array(env)

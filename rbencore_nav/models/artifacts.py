@@ -1,4 +1,4 @@
-"""Frozen records of the Qwen3-VL reasoner: its saved configuration, generations and training reports."""
+"""Frozen artifacts of the Qwen3-VL reasoner: its saved configuration (`reasoner.json`), generations and training reports."""
 
 from __future__ import annotations
 

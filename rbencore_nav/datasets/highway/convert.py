@@ -1,7 +1,7 @@
 """highway-env as the embedded driving data source: expert demonstrations with simulator-truth primitives.
 
 Example:
-    >>> from rbencore_nav.sim.highway_data import generate_highway_demos
+    >>> from rbencore_nav.datasets.highway.convert import generate_highway_demos
     >>> report = generate_highway_demos("runs/highway", n_episodes=40, steps_per_episode=80, seed=0)
 
 Output folder:
@@ -36,10 +36,10 @@ import numpy as np
 
 from rbencore_nav.core.provenance import atomic_write_json, env_block
 from rbencore_nav.core.records import write_jsonl
-from rbencore_nav.sim import env as henv
-from rbencore_nav.sim import texts
-from rbencore_nav.sim.demo_builder import DemoPart, demo_part
-from rbencore_nav.sim.recorder import EGO_COLUMNS, record_episode, valid_steps
+from rbencore_nav.datasets.highway import env as henv
+from rbencore_nav.datasets.highway import texts
+from rbencore_nav.datasets.highway.demo_builder import DemoPart, demo_part
+from rbencore_nav.datasets.highway.recorder import EGO_COLUMNS, record_episode, valid_steps
 
 logger = logging.getLogger(__name__)
 
@@ -90,10 +90,13 @@ class HighwayReport:
     config: Mapping[str, Any] = field(default_factory=dict)
 
     def to_dict(self) -> dict[str, Any]:
+
+        """The record as a JSON-ready dict (the inverse of :meth:`from_dict`)."""
         return asdict(self)
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> HighwayReport:
+        """The record read back from :meth:`to_dict`'s dict."""
         names = cls.__dataclass_fields__
         return cls(**{k: v for k, v in d.items() if k in names})
 
@@ -229,10 +232,10 @@ def generate_highway_demos(out_dir: str | Path, *, n_episodes: int, steps_per_ep
         seed: Run seed; episode ``e`` uses ``(seed, e)``.
         workers: Processes (output does not depend on it).
         env_id: Gymnasium id of the highway-env environment.
-        config: Overrides of :data:`~rbencore_nav.sim.env.DATA_CONFIG`.
+        config: Overrides of :data:`~rbencore_nav.datasets.highway.env.DATA_CONFIG`.
         dev_fraction: Fraction of episodes held out as ``dev`` (before the test episodes).
         test_fraction: Fraction of episodes (the last ones) held out as ``test``.
-        diversity: Expert randomisation (defaults: :class:`~rbencore_nav.sim.env.DiversityConfig`).
+        diversity: Expert randomisation (defaults: :class:`~rbencore_nav.datasets.highway.env.DiversityConfig`).
 
     Returns:
         The :class:`HighwayReport` (also written to ``report.json``).
@@ -291,7 +294,7 @@ def write_eval_bundle(path: Path, parts: Sequence[DemoPart], meta: Mapping[str, 
     except ModuleNotFoundError as exc:
         logger.warning("eval bundle not written: %s", exc)
         return None, f"eval bundle not written: {exc}"
-    from rbencore_nav.sim.occupancy_gt import boxes_to_occupancy
+    from rbencore_nav.datasets.highway.occupancy import boxes_to_occupancy
 
     occ = np.stack([boxes_to_occupancy(p.boxes) for p in parts])
 

@@ -17,9 +17,9 @@ import argparse
 HELP = "convert nuScenes-language / NaviTrace / highway-env data into demonstrations"
 
 SOURCES: dict[str, str] = {
-    "nuscenes": "rbencore_nav.cli.convert_nuscenes",
-    "navitrace": "rbencore_nav.cli.convert_navitrace",
-    "highway": "rbencore_nav.cli.convert_highway",
+    "nuscenes": "rbencore_nav.cli.convert.nuscenes",
+    "navitrace": "rbencore_nav.cli.convert.navitrace",
+    "highway": "rbencore_nav.cli.convert.highway",
 }
 
 

@@ -37,7 +37,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from rbencore_nav.core.staging import check_output_dir
     from rbencore_nav.core.strict_json import loads
-    from rbencore_nav.sim.highway_data import generate_highway_demos, split_episodes
+    from rbencore_nav.datasets.highway.convert import generate_highway_demos, split_episodes
 
     config = loads(args.env_config, "--env-config", one_line=True) if args.env_config else None
     if config is not None and not isinstance(config, dict):

@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 
 from rbencore_nav.core.records import Demonstration, read_jsonl
-from rbencore_nav.sim import texts
-from rbencore_nav.sim.frames import ego_to_world, history_points, world_to_ego
-from rbencore_nav.sim.highway_data import generate_highway_demos, retrieve_experience, split_episodes
+from rbencore_nav.datasets.highway import texts
+from rbencore_nav.datasets.highway.convert import generate_highway_demos, retrieve_experience, split_episodes
+from rbencore_nav.datasets.highway.frames import ego_to_world, history_points, world_to_ego
 
 pytest.importorskip("highway_env")
 
@@ -71,8 +71,8 @@ def test_retrieve_experience_excludes_same_episode_and_breaks_ties_first():
 
 
 def test_lane_change_right_shows_positive_x():
-    from rbencore_nav.sim import env as henv
-    from rbencore_nav.sim.recorder import EpisodeRecord, ego_arrays, ego_future, others_array
+    from rbencore_nav.datasets.highway import env as henv
+    from rbencore_nav.datasets.highway.recorder import EpisodeRecord, ego_arrays, ego_future, others_array
 
     cfg = henv.resolve_config(henv.DATA_CONFIG, {"vehicles_count": 1, "initial_lane_id": 0})
     env = henv.make_env(henv.DEFAULT_ENV_ID, cfg, render=False)

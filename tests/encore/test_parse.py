@@ -8,7 +8,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from rbencore_nav.core.records import DRIVING_PRIMITIVES, ReasoningTrace
-from rbencore_nav.encore.parsing import (
+from rbencore_nav.encore.parse import (
     ParsedTrajectory,
     bracketed_list,
     count_parse_failures,

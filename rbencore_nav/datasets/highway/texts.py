@@ -1,6 +1,6 @@
 """Context and primitive texts from simulator truth, in the Agent-Driver text style, kept short.
 
-All positions in the texts are in the ego frame of :mod:`rbencore_nav.sim.frames` (x right, y forward,
+All positions in the texts are in the ego frame of :mod:`rbencore_nav.datasets.highway.frames` (x right, y forward,
 metres, origin at the ego now); speeds in m/s. The mission goal never appears in the context text.
 
 Length matters on the embedded CPU demo: attention cost grows with the square of the sequence, and every sampled
@@ -67,11 +67,14 @@ class EgoState:
     steering: float
 
     def to_dict(self) -> dict[str, float]:
+
+        """The record as a JSON-ready dict (the inverse of :meth:`from_dict`)."""
         return {"speed": self.speed, "yaw": self.yaw, "yaw_rate": self.yaw_rate, "accel": self.accel,
                 "steering": self.steering}
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> EgoState:
+        """The record read back from :meth:`to_dict`'s dict."""
         return cls(**{k: float(d[k]) for k in ("speed", "yaw", "yaw_rate", "accel", "steering")})
 
 

@@ -55,12 +55,15 @@ class DiversityConfig:
     time_wanted: float = 1.5
 
     def to_dict(self) -> dict[str, Any]:
+
+        """The record as a JSON-ready dict (the inverse of :meth:`from_dict`)."""
         return {"other_speed": list(self.other_speed), "ego_speed": list(self.ego_speed),
                 "resample_s": list(self.resample_s), "lane_change_p": self.lane_change_p,
                 "time_wanted": self.time_wanted}
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> DiversityConfig:
+        """The record read back from :meth:`to_dict`'s dict."""
         return cls(other_speed=tuple(d.get("other_speed", cls.other_speed)),
                    ego_speed=tuple(d.get("ego_speed", cls.ego_speed)),
                    resample_s=tuple(d.get("resample_s", cls.resample_s)),

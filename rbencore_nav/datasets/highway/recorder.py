@@ -1,7 +1,7 @@
 """Record one expert (IDM/MOBIL) episode in highway-env at 2 Hz and turn it into demonstration parts.
 
 One episode is a pure function of ``(seed, episode index, steps, env id, config, diversity)``: the environment
-is reset with :func:`~rbencore_nav.sim.env.seed_for` and every random choice of ours comes from a per-episode
+is reset with :func:`~rbencore_nav.datasets.highway.env.seed_for` and every random choice of ours comes from a per-episode
 ``numpy`` generator, so the output does not depend on which process records it.
 """
 
@@ -16,8 +16,8 @@ from typing import Any
 
 import numpy as np
 
-from rbencore_nav.sim import env as henv
-from rbencore_nav.sim.frames import N_FUTURE, N_HISTORY, heading_to_ego, history_points, world_to_ego
+from rbencore_nav.datasets.highway import env as henv
+from rbencore_nav.datasets.highway.frames import N_FUTURE, N_HISTORY, heading_to_ego, history_points, world_to_ego
 
 _ENV_CACHE: dict[str, Any] = {}
 

@@ -1,0 +1,1 @@
+"""`rbencore-nav convert`: the dispatcher (`command`) and one module per dataset."""
