@@ -93,10 +93,13 @@ def _predict(args: argparse.Namespace, demos: list) -> dict[str, Any]:
 
 def _predict_zero_shot(args: argparse.Namespace, demos: list) -> dict[str, Any]:
     """The zero-shot baseline (``recipe.predict.predict_zero_shot``), its files written all or nothing."""
+    from rbencore_nav.recipe.config import PredictConfig
     from rbencore_nav.recipe.predict import predict_zero_shot
 
-    return _write_all_or_nothing(args.out, lambda folder: predict_zero_shot(
-        args.base, demos, folder, max_new_tokens=args.max_new_tokens, batch_size=args.batch_size))
+    # without --max-new-tokens: the reasoner's own default budget (256 tokens); no run to take it from
+    settings = PredictConfig(max_new_tokens=args.max_new_tokens or 256, batch_size=args.batch_size)
+    return _write_all_or_nothing(args.out, lambda folder: dict(predict_zero_shot(args.base, demos, folder,
+                                                                                 settings).summary))
 
 
 def _write_all_or_nothing(out: Path, write: Any) -> dict[str, Any]:

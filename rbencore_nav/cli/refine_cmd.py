@@ -47,9 +47,10 @@ def run(args: argparse.Namespace) -> int:
 
     with locked_run_folder(Path(args.run_dir)):  # a second process on this run folder is refused before any work
         cfg, data, _ = load_recipe(args, need_base=False)
-        out = run_refine(cfg, args.warm_run, args.run_dir, data, overwrite=args.overwrite)
-    if "primitive_stats" not in out:
+        result = run_refine(cfg, args.warm_run, args.run_dir, data, overwrite=args.overwrite)
+    if result.refined is None:
         return 0  # non-zero ranks
+    out = result.record
     rows = out["primitive_stats"].get("primitives", out["primitive_stats"])
     print(json.dumps({"n_demos": out["n_demos"], "k": out["k"], "world_size": out["world_size"],
                       "primitives": rows}, indent=1, default=str))

@@ -59,15 +59,16 @@ def run(args: argparse.Namespace) -> int:
     check_inputs(refined=args.refined)
     if args.parent is not None and not (Path(args.parent) / "adapter").is_dir():
         raise FileNotFoundError(f"--parent {args.parent}: no adapter/ (train that stage first)")
-    from rbencore_nav.recipe.stages import locked_run_folder, run_train_stage
+    from rbencore_nav.recipe.stages import RefinedTraces, locked_run_folder, run_train_stage
 
     with locked_run_folder(Path(args.run_dir)):  # a second process on this run folder is refused before any work
         cfg, data, base = load_recipe(args)
-        rec = run_train_stage(cfg, args.stage, args.run_dir, data, base,
-                              refined=str(args.refined) if args.refined else None, parent=args.parent,
-                              overwrite=args.overwrite)
+        result = run_train_stage(cfg, args.stage, args.run_dir, data, base,
+                                 refined=RefinedTraces.read(args.refined) if args.refined else None,
+                                 parent=args.parent, overwrite=args.overwrite)
+    rec = result.record
     tr = rec["train"]
-    print(json.dumps({"stage": rec["stage"], "run_dir": str(args.run_dir), "reused": rec["reused"],
+    print(json.dumps({"stage": rec["stage"], "run_dir": str(args.run_dir), "reused": result.reused,
                       "n_sequences": rec["n_sequences"],
                       "steps": tr["steps"], "epochs": round(tr["epochs"], 3), "runtime_s": round(tr["runtime_s"], 1),
                       "final_loss": tr["loss_curve"][-1][1] if tr["loss_curve"] else None}, indent=1))

@@ -1,4 +1,10 @@
-"""Provenance for every artifact (package versions, git SHA, config hash) and the atomic file writes."""
+"""Provenance for every artifact (package versions, git SHA, config hash), the one cache-validity rule and the atomic
+file writes.
+
+Cache validity (:func:`check_cache`): a cached artifact (a trained stage, a refine run, a converted data folder, an
+evaluation) is valid for the current inputs when the record written beside it holds the content hash of exactly
+the identity the current inputs give (``{"config": identity, "config_hash": config_hash(identity)}``,
+:func:`identity_record`). Nothing else (file times, folder names, single fields) decides reuse."""
 
 from __future__ import annotations
 
@@ -8,7 +14,8 @@ import json
 import os
 import subprocess
 import tempfile
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -46,6 +53,83 @@ def config_hash(config: Any) -> str:
     """Stable short hash of a JSON-serialisable config."""
     blob = json.dumps(config, sort_keys=True, default=str).encode()
     return hashlib.sha256(blob).hexdigest()[:16]
+
+
+def file_digest(path: str | Path) -> str:
+    """SHA-256 (16 hex) of a file's bytes."""
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()[:16]
+
+
+def dict_diff(a: Any, b: Any, prefix: str = "") -> list[str]:
+    """Dotted keys whose values differ between two nested mappings."""
+    if isinstance(a, Mapping) and isinstance(b, Mapping):
+        out: list[str] = []
+        for k in sorted(set(a) | set(b), key=str):
+            out += dict_diff(a.get(k), b.get(k), f"{prefix}.{k}" if prefix else str(k))
+        return out
+    return [] if a == b else [prefix or "<root>"]
+
+
+def identity_record(identity: Any) -> dict[str, Any]:
+    """The fields that make a record file the stamp of a cached artifact: ``{"config": identity, "config_hash":
+    config_hash(identity)}`` (merge them into the record written beside the artifact)."""
+    return {"config": identity, "config_hash": config_hash(identity)}
+
+
+@dataclass(frozen=True)
+class CacheCheck:
+    """What :func:`check_cache` found.
+
+    Attributes:
+        path: The record file.
+        identity: The identity the current inputs give (JSON-serialisable).
+        record: The record file's content (None when there is no such file).
+    """
+
+    path: Path
+    identity: Any
+    record: Mapping[str, Any] | None
+
+    @property
+    def valid(self) -> bool:
+        """The record holds the content hash of :attr:`identity`: the cached artifact may be reused."""
+        return self.record is not None and self.record.get("config_hash") == config_hash(self.identity)
+
+    @property
+    def stale(self) -> bool:
+        """A record exists but was made from other inputs."""
+        return self.record is not None and not self.valid
+
+    def changes(self, limit: int = 8) -> list[str]:
+        """Dotted keys of the identity that differ from the recorded one (at most ``limit``)."""
+        old = self.record.get("config", {}) if self.record is not None else {}
+        return dict_diff(old, self.identity)[:limit]
+
+
+def check_cache(record_file: str | Path, identity: Any) -> CacheCheck:
+    """The one cache-validity rule (module docstring): read ``record_file`` and compare its ``config_hash`` with the
+    content hash of ``identity``.
+
+    Args:
+        record_file: The record written beside a cached artifact (``stage.json``, ``eval.json``, a data stamp).
+        identity: What the artifact must have been made from (JSON-serialisable).
+
+    Returns:
+        The :class:`CacheCheck` (``valid``, ``stale``, ``changes()``).
+
+    Raises:
+        ValueError: The record file is not a JSON object (named).
+    """
+    path = Path(record_file)
+    if not path.is_file():
+        return CacheCheck(path, identity, None)
+    try:
+        record = json.loads(path.read_text(encoding="utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ValueError(f"{path}: not a JSON record ({exc}); delete it to rebuild what it describes") from None
+    if not isinstance(record, Mapping):
+        raise ValueError(f"{path}: expected a JSON object, got {type(record).__name__}; delete it to rebuild")
+    return CacheCheck(path, identity, record)
 
 
 def env_block(config: Any = None) -> dict[str, Any]:

@@ -5,17 +5,16 @@ belongs to rank ``i % world_size`` and is proposed in one ``propose`` call. The 
 order or on ``world_size``, so merging the shards of any ``world_size`` gives the same refined set (a batched
 sampler may depend on the composition of its batch, which this fixes).
 
-File format: each line is ``RefineRecord.to_dict(trace_to_dict)`` plus ``"run"`` (seed, K, temperature,
-batch size, weighting, malformed policy and the caller's ``run_extra``, e.g. the generation cap and the hash of
-the model). Lines are appended whole and flushed + fsynced every ``flush_every`` records. On restart the
+File format: each line is ``RefineRecord.to_dict(trace_to_dict)`` plus ``"run"`` (:meth:`RefineSettings.identity`:
+seed, K, temperature, batch size, weighting, malformed policy and :data:`REFINE_FORMAT_VERSION`; plus the caller's
+``run_extra``, e.g. the generation cap and the hash of the model). Lines are appended whole and flushed + fsynced every ``flush_every`` records. On restart the
 existing file is read: a partial last line (no trailing newline, e.g. after a kill) is truncated away, a chunk
 whose records are all present is skipped, a partly written chunk is proposed again and only its missing records
 are appended (the others come out identical), and a line from another run configuration or shard is an error.
 Usage under ``torchrun --nproc-per-node 2 ...`` or ``accelerate launch``::
 
     info = dist_info()
-    report = refine_to_jsonl(demos, model, 8, f"refined.rank{info.rank}.jsonl", seed=0,
-                             rank=info.rank, world_size=info.world_size)
+    report = refine_to_jsonl(demos, model, f"refined.rank{info.rank}.jsonl", RefineSettings(k=8, seed=0), dist=info)
     # after all ranks finished, on one process:
     merge_shards([f"refined.rank{r}.jsonl" for r in range(info.world_size)], "refined.jsonl",
                  [d.id for d in demos])
@@ -115,7 +114,7 @@ class RefineRunReport:
         n_resumed: Records already in the file at start (skipped).
         n_written: Records written by this call.
         truncated_bytes: Bytes of a partial last line removed at start (0 when none).
-        run: ``{"seed", "k", "temperature"}``.
+        run: The run identity of its lines (:meth:`RefineSettings.identity` plus the caller's ``run_extra``).
     """
 
     out_path: str
@@ -181,10 +180,41 @@ def _scan_existing(path: Path, run: Mapping[str, Any], shard_ids: set[str]) -> t
     return done, truncated
 
 
-def refine_to_jsonl(demos: Iterable[Any], model: Any, k: int, out_path: str | Path, *, seed: int,
-                    temperature: float = 1.0, rank: int = 0, world_size: int = 1,
-                    trace_to_dict: Callable[[Any], Any] | None = None, flush_every: int = 1,
-                    batch_size: int = 16, weighting: str = "joint", malformed: str = "keep",
+REFINE_FORMAT_VERSION = 2
+"""Version of the refine record format and of the SIR draw that fills it, part of every line's ``run`` identity: a
+shard written by another version is never resumed (bump it when the same run settings would write other records)."""
+
+
+@dataclass(frozen=True)
+class RefineSettings:
+    """The settings of one refinement run (what :func:`refine_to_jsonl` records as each line's run identity).
+
+    Attributes:
+        k: Candidates per demonstration.
+        seed: Run seed (see :func:`~rbencore_nav.encore.refine.refine`).
+        temperature: Sampling temperature.
+        batch_size: Demonstrations per chunk (one ``propose`` call; module docstring).
+        weighting, malformed: Passed to :func:`~rbencore_nav.encore.refine.refine`.
+        flush_every: Flush + fsync after this many records (and always at the end); not part of the identity.
+    """
+
+    k: int
+    seed: int
+    temperature: float = 1.0
+    batch_size: int = 16
+    weighting: str = "joint"
+    malformed: str = "keep"
+    flush_every: int = 1
+
+    def identity(self) -> dict[str, Any]:
+        """The run identity of the records: every field but ``flush_every``, plus :data:`REFINE_FORMAT_VERSION`."""
+        return {"seed": int(self.seed), "k": int(self.k), "temperature": float(self.temperature),
+                "batch_size": int(self.batch_size), "weighting": self.weighting, "malformed": self.malformed,
+                "format": REFINE_FORMAT_VERSION}
+
+
+def refine_to_jsonl(demos: Iterable[Any], model: Any, out_path: str | Path, settings: RefineSettings, *,
+                    dist: DistInfo | None = None, trace_to_dict: Callable[[Any], Any] | None = None,
                     run_extra: Mapping[str, Any] | None = None, on_record: Callable[[Any], None] | None = None
                     ) -> RefineRunReport:
     """Refine this rank's shard into ``out_path`` (JSON lines), resuming a previous interrupted run.
@@ -192,16 +222,10 @@ def refine_to_jsonl(demos: Iterable[Any], model: Any, k: int, out_path: str | Pa
     Args:
         demos: All demonstrations (every rank passes the same set); objects with a unique ``.id``.
         model: A :class:`~rbencore_nav.encore.protocol.ReasoningModel`.
-        k: Candidates per demonstration.
         out_path: This rank's output file (appended to; created with its folder when absent).
-        seed: Run seed (see :func:`~rbencore_nav.encore.refine.refine`).
-        temperature: Sampling temperature.
-        rank: This process's shard index.
-        world_size: Number of shards.
+        settings: The run's :class:`RefineSettings`.
+        dist: This process's shard (``rank`` of ``world_size``; default: a single process).
         trace_to_dict: Trace serialiser (default ``trace.to_dict()``).
-        flush_every: Flush + fsync after this many records (and always at the end).
-        batch_size: Demonstrations per chunk (one ``propose`` call; module docstring).
-        weighting, malformed: Passed to :func:`~rbencore_nav.encore.refine.refine`.
         run_extra: More run identity recorded in every line and checked on resume (e.g. the generation cap,
             the model's hash).
         on_record: Called with each record as it is written (progress, live statistics).
@@ -212,36 +236,44 @@ def refine_to_jsonl(demos: Iterable[Any], model: Any, k: int, out_path: str | Pa
     Raises:
         FolderBusyError: Another process is writing this shard (its lock ``.<shard name>.lock`` names the PID).
     """
-    if flush_every < 1:
-        raise ValueError(f"flush_every must be >= 1, got {flush_every!r}")
-    chunks = shard_chunks(demos, rank, world_size, batch_size)
+    dist = dist or DistInfo()
+    if settings.flush_every < 1:
+        raise ValueError(f"flush_every must be >= 1, got {settings.flush_every!r}")
+    chunks = shard_chunks(demos, dist.rank, dist.world_size, settings.batch_size)
     shard_ids = {d.id for c in chunks for d in c}
-    run = {"seed": int(seed), "k": int(k), "temperature": float(temperature), "batch_size": int(batch_size),
-           "weighting": weighting, "malformed": malformed, **dict(run_extra or {})}
+    run = {**settings.identity(), **dict(run_extra or {})}
     path = Path(out_path)
     path.parent.mkdir(parents=True, exist_ok=True)
     with folder_lock(path.parent, what=f"refine shard {path.name} in", name=f".{path.name}.lock"):
-        return _refine_locked(chunks, shard_ids, run, path, model, k, seed=seed, temperature=temperature, rank=rank,
-                              world_size=world_size, trace_to_dict=trace_to_dict, flush_every=flush_every,
-                              weighting=weighting, malformed=malformed, on_record=on_record)
+        return _refine_locked(_Shard(chunks, shard_ids, run, path, dist), model, settings, trace_to_dict, on_record)
 
 
-def _refine_locked(chunks: list[list[Any]], shard_ids: set[str], run: dict[str, Any], path: Path, model: Any, k: int,
-                   *, seed: int, temperature: float, rank: int, world_size: int,
-                   trace_to_dict: Callable[[Any], Any] | None, flush_every: int, weighting: str, malformed: str,
+@dataclass(frozen=True)
+class _Shard:
+    """One rank's part of a refinement run: its chunks, their ids, the run identity, the file and the placement."""
+
+    chunks: list[list[Any]]
+    ids: set[str]
+    run: dict[str, Any]
+    path: Path
+    dist: DistInfo
+
+
+def _refine_locked(shard: _Shard, model: Any, settings: RefineSettings, trace_to_dict: Callable[[Any], Any] | None,
                    on_record: Callable[[Any], None] | None) -> RefineRunReport:
     """:func:`refine_to_jsonl` once its shard is locked: resume, refine the missing chunks, append."""
-    done, truncated = _scan_existing(path, run, shard_ids)
-    todo = [c for c in chunks if not all(d.id in done for d in c)]
+    path, run, rank, world_size = shard.path, shard.run, shard.dist.rank, shard.dist.world_size
+    done, truncated = _scan_existing(path, run, shard.ids)
+    todo = [c for c in shard.chunks if not all(d.id in done for d in c)]
     n_todo = sum(1 for c in todo for d in c if d.id not in done)
     log.info("rank %d/%d: %d demos in shard, %d already done, %d to refine -> %s", rank, world_size,
-             len(shard_ids), len(done), n_todo, path)
+             len(shard.ids), len(done), n_todo, path)
     written = 0
     with open(path, "a", encoding="utf-8") as fh:
-        bar = progress_bar(n_todo, desc=f"refine rank {rank} (K={k})", unit="demo")
+        bar = progress_bar(n_todo, desc=f"refine rank {rank} (K={settings.k})", unit="demo")
         for chunk in todo:
-            records = refine(chunk, model, k, seed=seed, temperature=temperature, batch_size=len(chunk),
-                             weighting=weighting, malformed=malformed)
+            records = refine(chunk, model, settings.k, seed=settings.seed, temperature=settings.temperature,
+                             batch_size=len(chunk), weighting=settings.weighting, malformed=settings.malformed)
             for rec in records:
                 if rec.demo_id in done:
                     continue
@@ -251,13 +283,13 @@ def _refine_locked(chunks: list[list[Any]], shard_ids: set[str], run: dict[str, 
                 bar.update(1)
                 if on_record is not None:
                     on_record(rec)
-                if written % flush_every == 0:
+                if written % settings.flush_every == 0:
                     fh.flush()
                     os.fsync(fh.fileno())
         bar.close()
         fh.flush()
         os.fsync(fh.fileno())
-    return RefineRunReport(str(path), rank, world_size, len(shard_ids), len(done), written, truncated, run)
+    return RefineRunReport(str(path), rank, world_size, len(shard.ids), len(done), written, truncated, run)
 
 
 def merge_shards(shard_paths: Sequence[str | Path], out_path: str | Path, expected_ids: Sequence[str], *,

@@ -85,6 +85,10 @@ PROMPT_CACHE_BYTES = 512 * 2 ** 20
 """Upper bound on the memory of cached prompt encodings (token ids + image patches)."""
 LOGPROB_CHUNK = 4096
 """Scored positions per log-softmax chunk (bounds the float32 copy of the logits for large vocabularies)."""
+SAMPLER_VERSION = 1
+"""Version of :meth:`Qwen3VLReasoner.propose` (posterior sampling and its exact scores): part of a refine run's
+identity, so refined traces drawn by another sampler are never reused; bump it when the same seeds would give other
+candidates or scores."""
 
 
 @dataclass(frozen=True)

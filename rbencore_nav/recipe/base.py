@@ -2,7 +2,8 @@
 
 The tiny base is built in two cached steps, each in a content-addressed folder under ``<root>/base/`` (a folder
 per configuration and input hash, written to a temporary sibling and renamed, never rebuilt in place, so runs
-made with another base keep theirs):
+made with another base keep theirs; a folder is reused when its stamp holds the content hash of the build spec, the
+one rule of :func:`rbencore_nav.core.provenance.check_cache`):
 
 1. ``tiny-<hash>``: random weights and a BPE tokenizer trained on our format corpus plus rendered training
    sequences (:func:`rbencore_nav.models.tiny.build_tiny_checkpoint`);
@@ -21,7 +22,7 @@ from pathlib import Path
 from typing import Any
 
 from rbencore_nav.core.locks import folder_lock
-from rbencore_nav.core.provenance import atomic_write_json, config_hash
+from rbencore_nav.core.provenance import atomic_write_json, check_cache, config_hash, identity_record
 from rbencore_nav.core.records import Demonstration, PrimitiveType
 from rbencore_nav.recipe.config import RecipeConfig
 
@@ -79,11 +80,11 @@ def domain_texts(demos: Sequence[Demonstration], types: Sequence[PrimitiveType],
 def _cached(root: Path, prefix: str, spec: dict[str, Any], build: Any) -> Path:
     """The folder ``root/base/<prefix>-<hash(spec)>``, built by ``build(tmp_folder)`` when absent."""
     out = root / "base" / f"{prefix}-{config_hash(spec)}"
-    if (out / STAMP).is_file():
+    if check_cache(out / STAMP, spec).valid:
         log.info("reusing base checkpoint %s", out)
         return out
     with folder_lock(out.parent, what="base cache", wait=True):  # one builder; the others wait, then reuse it
-        if (out / STAMP).is_file():
+        if check_cache(out / STAMP, spec).valid:
             log.info("reusing base checkpoint %s (built by another process)", out)
             return out
         return _build(out, spec, build)
@@ -94,7 +95,7 @@ def _build(out: Path, spec: dict[str, Any], build: Any) -> Path:
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.parent.mkdir(parents=True, exist_ok=True)
     report = build(tmp)
-    atomic_write_json(tmp / STAMP, {"spec": spec, "report": report})
+    atomic_write_json(tmp / STAMP, {**identity_record(spec), "report": report})
     shutil.rmtree(out, ignore_errors=True)
     tmp.rename(out)
     return out
@@ -151,6 +152,7 @@ def resolve_base(cfg: RecipeConfig, root: str | Path, demos: Sequence[Demonstrat
 
 
 def base_report(base: Path) -> dict[str, Any]:
-    """The stamp of a cached tiny base (spec and build report), ``{}`` for other checkpoints."""
+    """The stamp of a cached tiny base (its build spec as ``config``, the spec's hash and the build report), ``{}``
+    for other checkpoints."""
     stamp = Path(base) / STAMP
     return json.loads(stamp.read_text(encoding="utf-8")) if stamp.is_file() else {}

@@ -1,17 +1,23 @@
 """Where a recipe's demonstrations come from: generated highway-env data, the bundled nuScenes-format sample,
-the bundled NaviTrace sample, or user JSONL files (``rbencore-nav convert ...`` output)."""
+the bundled NaviTrace sample, or user JSONL files (``rbencore-nav convert ...`` output).
+
+Generated and converted sources are cached under ``<root>/data/<name>/``; a folder is reused when its stamp
+(:data:`CACHE_FILE`) holds the content hash of the current inputs' identity (the generator's settings and version,
+or the digests of the bundled input files), the one rule of :func:`rbencore_nav.core.provenance.check_cache`."""
 
 from __future__ import annotations
 
 import dataclasses
-import json
 import logging
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 from rbencore_nav.core.locks import folder_lock
 from rbencore_nav.core.paths import contained_path
+from rbencore_nav.core.provenance import atomic_write_json, check_cache, file_digest, identity_record
 from rbencore_nav.core.records import Demonstration, PrimitiveType, primitive_set, read_jsonl
 from rbencore_nav.recipe.config import RecipeConfig
 
@@ -20,6 +26,8 @@ log = logging.getLogger(__name__)
 SAMPLES_DIR = Path(__file__).resolve().parents[1] / "data" / "samples"
 NAVITRACE_VAL_FRACTION = 0.25  # navitrace-sample: the last 25 % of the sorted sample ids are held out
 SOURCES = ("highway", "nuscenes-sample", "navitrace-sample", "jsonl")
+CACHE_FILE = "cache.json"
+"""The stamp of a generated or converted data folder: the identity it was made from and its content hash."""
 
 
 @dataclass(frozen=True)
@@ -91,22 +99,41 @@ def _cap(demos: list[Demonstration], n: int) -> tuple[Demonstration, ...]:
     return tuple(demos[:n] if n > 0 else demos)
 
 
+def cached_folder(out: Path, identity: dict[str, Any], build: Callable[[], Any], what: str) -> bool:
+    """Reuse the data folder ``out`` when its stamp (:data:`CACHE_FILE`) was made from ``identity``, else run
+    ``build()`` (which writes the folder) and stamp it.
+
+    Args:
+        out: The data folder.
+        identity: What its content depends on (JSON-serialisable).
+        build: Writes the folder's files.
+        what: The data's name, for the log.
+
+    Returns:
+        True when the folder was reused.
+    """
+    stamp = out / CACHE_FILE
+    if check_cache(stamp, identity).valid:
+        log.info("reusing %s in %s", what, out)
+        return True
+    stamp.unlink(missing_ok=True)  # a folder half rewritten by a failed build must not look valid
+    build()
+    atomic_write_json(stamp, identity_record(identity))
+    return False
+
+
 def _highway(cfg: RecipeConfig, root: Path) -> DataBundle:
     from rbencore_nav.datasets.highway.convert import GENERATOR_VERSION, generate_highway_demos
     from rbencore_nav.datasets.highway.texts import WEATHER
 
     out = root / "data" / "highway"
-    want = {"n_episodes": cfg.data.highway_episodes, "steps_per_episode": cfg.data.highway_steps,
-            "seed": cfg.data.highway_seed, "dev_fraction": cfg.data.highway_dev_fraction,
-            "test_fraction": cfg.data.highway_test_fraction, "generator": GENERATOR_VERSION}
-    report = out / "report.json"
-    have = json.loads(report.read_text())["config"] if report.is_file() else {}
-    if any(have.get(k) != v for k, v in want.items()):
-        generate_highway_demos(out, n_episodes=want["n_episodes"], steps_per_episode=want["steps_per_episode"],
-                               seed=want["seed"], dev_fraction=want["dev_fraction"],
-                               test_fraction=want["test_fraction"])
-    else:
-        log.info("reusing highway data in %s", out)
+    want = {"source": "highway", "n_episodes": cfg.data.highway_episodes,
+            "steps_per_episode": cfg.data.highway_steps, "seed": cfg.data.highway_seed,
+            "dev_fraction": cfg.data.highway_dev_fraction, "test_fraction": cfg.data.highway_test_fraction,
+            "generator": GENERATOR_VERSION}
+    cached_folder(out, want, lambda: generate_highway_demos(
+        out, n_episodes=want["n_episodes"], steps_per_episode=want["steps_per_episode"], seed=want["seed"],
+        dev_fraction=want["dev_fraction"], test_fraction=want["test_fraction"]), "highway data")
     types = _types(cfg, primitive_set("driving", extra=[WEATHER, *cfg.data.extra_primitives]))
     held = out / f"{cfg.data.eval_split}.jsonl"
     val = load_demos_jsonl(held)
@@ -125,12 +152,20 @@ def _nuscenes_sample(cfg: RecipeConfig, root: Path) -> DataBundle:
     splits = {}
     for split in ("train", "val"):
         out = root / "data" / f"nuscenes_{split}"
-        if not (out / "demos.jsonl").is_file():
-            convert_nuscenes(src / f"data_samples_{split}.json", split_file=src / "split.json", split=split,
-                             images_dir=src / "images", out_dir=out)
+        annotations = src / f"data_samples_{split}.json"
+        want = {"source": "nuscenes-sample", "split": split, "annotations": file_digest(annotations),
+                "split_file": file_digest(src / "split.json"), "images": _folder_digests(src / "images")}
+        cached_folder(out, want, lambda a=annotations, o=out, s=split: convert_nuscenes(
+            a, split_file=src / "split.json", split=s, images_dir=src / "images", out_dir=o),
+                      f"converted nuScenes sample ({split})")
         splits[split] = load_demos_jsonl(out / "demos.jsonl")
     return DataBundle(_cap(splits["train"], cfg.data.max_train), _cap(splits["val"], cfg.data.max_val),
                       _types(cfg), str(root / "data" / "nuscenes_val" / "eval_bundle"), "nuscenes-sample")
+
+
+def _folder_digests(folder: Path) -> dict[str, str]:
+    """``{file name: SHA-256 (16 hex)}`` of a folder's files (a bundled sample's inputs)."""
+    return {f.name: file_digest(f) for f in sorted(folder.iterdir()) if f.is_file()}
 
 
 def split_by_sample(demos: list[Demonstration], val_fraction: float = NAVITRACE_VAL_FRACTION
@@ -164,8 +199,9 @@ def split_by_sample(demos: list[Demonstration], val_fraction: float = NAVITRACE_
 def _navitrace_sample(cfg: RecipeConfig, root: Path) -> DataBundle:
     """The bundled NaviTrace parquet (8 synthetic validation samples) with its precomputed VQA answers.
 
-    Converted once into ``root/data/navitrace`` (reused while ``report.json`` records the same inputs), then
-    split by sample with :func:`split_by_sample`. ``eval_gt`` is the bundled parquet folder.
+    Converted once into ``root/data/navitrace`` (reused while its stamp records the same input digests, see
+    :func:`cached_folder`), then split by sample with :func:`split_by_sample`. ``eval_gt`` is the bundled parquet
+    folder.
     """
     from rbencore_nav.datasets.navitrace.convert import convert_navitrace
     from rbencore_nav.vqa.backends import make_vqa_backend
@@ -173,15 +209,16 @@ def _navitrace_sample(cfg: RecipeConfig, root: Path) -> DataBundle:
     src = SAMPLES_DIR / "navitrace"
     responses = src / "responses.jsonl"
     out = root / "data" / "navitrace"
-    want = {"source": "navitrace-sample", "parquet": str(src.resolve()), "responses": str(responses.resolve())}
-    report = out / "report.json"
-    have = json.loads(report.read_text()).get("config", {}) if report.is_file() else {}
-    if have != want or not (out / "demos.jsonl").is_file():
-        res = convert_navitrace(src, out, make_vqa_backend("precomputed", responses=responses), config=want)
+    config = {"source": "navitrace-sample", "parquet": str(src.resolve()), "responses": str(responses.resolve())}
+    want = {"source": "navitrace-sample", "parquet": _folder_digests(src / "data"),
+            "responses": file_digest(responses)}
+
+    def convert() -> None:
+        res = convert_navitrace(src, out, make_vqa_backend("precomputed", responses=responses), config=config)
         if res.n_failed:
             raise ValueError(f"{responses}: {res.n_failed} (sample, embodiment) keys have no usable VQA answer")
-    else:
-        log.info("reusing converted NaviTrace sample in %s", out)
+
+    cached_folder(out, want, convert, "converted NaviTrace sample")
     train, val = split_by_sample(load_demos_jsonl(out / "demos.jsonl"))
     train_c, val_c = _cap(train, cfg.data.max_train), _cap(val, cfg.data.max_val)
     samples = tuple(sorted({d.meta["sample_id"] for d in val_c}))

@@ -10,7 +10,9 @@ inputs is skipped, one whose config or inputs changed runs again in place.
 
 This is one training seed; :mod:`rbencore_nav.recipe.miniature` pools one or more seeds into the tables with
 intervals and the checks (``rbencore-nav demo`` runs it with one seed on a small world, ``demo --long`` with three
-on the full miniature).
+on the full miniature). The methods of the table are :data:`rbencore_nav.recipe.methods.METHODS`. Each stage hands
+the next what it made (the refined traces, the predictions, the scores in memory); each trained run's reasoner is
+loaded once for all its predictions (and, for R&B-EnCoRe, the closed loop).
 """
 
 from __future__ import annotations
@@ -18,7 +20,7 @@ from __future__ import annotations
 import json
 import logging
 import time
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -28,6 +30,7 @@ import numpy as np
 
 from rbencore_nav.core.provenance import atomic_write_json, atomic_write_text, env_block
 from rbencore_nav.recipe.config import RecipeConfig, load_config
+from rbencore_nav.recipe.methods import METHODS, RBE, MethodScores, method_enabled, score_predictions
 
 log = logging.getLogger(__name__)
 CAVEAT = ("A tiny model (a few hundred thousand parameters, language-pretrained for minutes on the training texts, "
@@ -49,27 +52,6 @@ class StageTimer:
         yield
         self.times[name] = round(time.perf_counter() - t0, 2)
         log.info("demo: %s done in %.1f s", name, self.times[name])
-
-
-@dataclass(frozen=True)
-class Method:
-    """One row of the demo table: a trained run predicted in one mode."""
-
-    label: str
-    run: str
-    mode: str
-
-
-# The random-primitives baseline is the warm-started prior itself (paper Sec. V); the zero-shot baseline is the base
-# checkpoint without adapter (run "zeroshot" is not a trained stage).
-METHODS = (Method("Zero-shot (base, native CoT)", "zeroshot", "zeroshot"),
-           Method("No reasoning", "noreason", "noreason"), Method("All primitives", "all", "reason"),
-           Method("All primitives + no-reasoning post-training, forced", "all_noreason", "forced"),
-           Method("Random primitives", "warmstart", "reason"), Method("R&B-EnCoRe", "bootstrap", "reason"),
-           Method("R&B-EnCoRe, action forcing", "bootstrap", "forced"))
-BASELINE_RUNS = {"random": "warmstart"}
-"""Baseline names of ``cfg.baselines`` whose run is another stage's (the random baseline is the warm start)."""
-RBE = "R&B-EnCoRe"
 
 
 def demo_config(long: bool = False, path: str | Path | None = None, overrides: list[str] | None = None) -> RecipeConfig:
@@ -102,7 +84,8 @@ def _train_baselines(cfg: RecipeConfig, out: Path, data: Any, base: Path, single
             if parent is not None and "all" not in cfg.baselines:
                 raise ValueError("baseline all_noreason continues the all run: list 'all' in baselines too")
             with timer(f"baseline {name}"):
-                records[name] = run_train_stage(cfg, name, out / name, data, base, parent=parent, overwrite=True)
+                records[name] = run_train_stage(cfg, name, out / name, data, base, overwrite=True,
+                                                parent=None if parent is None else records["all"].run_dir)
     return records, timer.times
 
 
@@ -124,10 +107,10 @@ def _train_all(cfg: RecipeConfig, out: Path, data: Any, base: Path, timer: Stage
         with timer("warmstart"):
             records["warmstart"] = run_train_stage(cfg, "warmstart", out / "warmstart", data, base, overwrite=True)
         with timer("refine"):
-            records["refine"] = run_refine(cfg, out / "warmstart", out / "refine", data, overwrite=True)
+            records["refine"] = run_refine(cfg, records["warmstart"].run_dir, out / "refine", data, overwrite=True)
         with timer("bootstrap"):
             records["bootstrap"] = run_train_stage(cfg, "bootstrap", out / "bootstrap", data, base, overwrite=True,
-                                                   refined=str(out / "refine" / "refined.jsonl"))
+                                                   refined=records["refine"].refined)
         base_records, times = future.result() if future is not None else _train_baselines(cfg, out, data, base)
     finally:
         if pool is not None:
@@ -136,41 +119,42 @@ def _train_all(cfg: RecipeConfig, out: Path, data: Any, base: Path, timer: Stage
     return {**records, **base_records}
 
 
-def method_enabled(m: Method, cfg: RecipeConfig) -> bool:
-    """Whether the demo runs method ``m`` under ``cfg`` (its baseline listed; action forcing of R&B-EnCoRe on)."""
-    if m.run == "bootstrap":
-        return m.mode != "forced" or bool(cfg.predict.action_forcing)
-    listed = {BASELINE_RUNS.get(b, b) for b in cfg.baselines}
-    return m.run in listed
+class _RunReasoners:
+    """Each trained run's reasoner, loaded once for all its predictions; R&B-EnCoRe's (``bootstrap``) is kept for
+    the closed loop, another run's is released when the next run is loaded."""
+
+    def __init__(self, out: Path) -> None:
+        self.out = out
+        self.loaded: dict[str, Any] = {}
+
+    def __call__(self, run: str) -> Any:
+        from rbencore_nav.recipe.predict import load_run_reasoner
+
+        if run not in self.loaded:
+            for old in [k for k in self.loaded if k != "bootstrap"]:
+                del self.loaded[old]
+            self.loaded[run] = load_run_reasoner(self.out / run)
+        return self.loaded[run]
 
 
-def _answer_primitives(pred_dir: Path, names: list[str]) -> dict[str, float]:
-    """Fraction of a method's generated answers that contain each primitive (from ``per_sample.jsonl``)."""
-    rows = [json.loads(line) for line in (pred_dir / "per_sample.jsonl").read_text().splitlines() if line.strip()]
-    return {n: sum(n in r["primitives"] for r in rows) / max(len(rows), 1) for n in names}
-
-
-def _predict_all(cfg: RecipeConfig, out: Path, data: Any, base: Path, timer: StageTimer
+def _predict_all(cfg: RecipeConfig, out: Path, data: Any, base: Path, timer: StageTimer, reasoners: _RunReasoners
                  ) -> dict[str, dict[str, Any]]:
     from rbencore_nav.recipe.predict import predict_run, predict_zero_shot
 
     names = [t.name for t in data.types]
     results: dict[str, dict[str, Any]] = {}
-    p = cfg.predict
     for m in METHODS:
         if not method_enabled(m, cfg):
             continue
         pdir = out / "predict" / f"{m.run}_{m.mode}"
         with timer(f"predict {m.label}"):
             if m.run == "zeroshot":
-                res = predict_zero_shot(base, list(data.val), pdir, types=data.types, max_new_tokens=p.max_new_tokens,
-                                        batch_size=p.batch_size, min_pixels=cfg.model.min_pixels,
-                                        max_pixels=cfg.model.max_pixels)
+                res = predict_zero_shot(base, list(data.val), pdir, cfg.predict, model=cfg.model, types=data.types)
             else:
-                res = predict_run(out / m.run, list(data.val), pdir, mode=m.mode, max_new_tokens=p.max_new_tokens,
-                                  batch_size=p.batch_size)
-        results[m.label] = {**res, "dir": str(pdir), "trained": m.run != "zeroshot", "reasoning": m.mode == "reason",
-                            "answer_primitives": _answer_primitives(pdir, names)}
+                res = predict_run(out / m.run, list(data.val), pdir, cfg.predict, mode=m.mode,
+                                  reasoner=reasoners(m.run))
+        results[m.label] = {**res.summary, "dir": str(pdir), "trained": m.run != "zeroshot",
+                            "reasoning": m.mode == "reason", "answer_primitives": res.primitive_rates(names)}
     results.update(reference_predictions(data, out / "predict"))
     return results
 
@@ -193,36 +177,14 @@ def reference_predictions(data: Any, out: Path) -> dict[str, dict[str, Any]]:
     return results
 
 
-def evaluate_predictions(pred_file: Path, gt: Any, metrics: tuple[str, ...]) -> dict[str, Any]:
-    """Score one method's predictions with the registered presets, through the same evaluation as ``rbencore-nav
-    eval``: every preset in ``metrics`` on all rows (fallbacks scored and counted), plus the headline preset
-    (``metrics[0]``) on the answers that parsed only.
-
-    Args:
-        pred_file: A ``predictions.jsonl`` (``token``, ``trajectory``, ``parse_failed``).
-        gt: The evaluated rows' :class:`~rbencore_nav.evaluation.gt_bundle.PlanningGT` (already subset).
-        metrics: Registered planning presets, headline first.
-
-    Returns:
-        ``{preset: EvalReport.to_dict(), "parsed": EvalReport.to_dict() of metrics[0] without fallbacks}``.
-    """
-    from rbencore_nav.evaluation.planning import evaluate_planning_data
-    from rbencore_nav.evaluation.predictions import load_planning_predictions
-
-    preds = load_planning_predictions(pred_file)
-    name = pred_file.parent.name
-    out = {m: evaluate_planning_data(m, preds, gt, name=name).to_dict() for m in metrics}
-    out["parsed"] = evaluate_planning_data(metrics[0], preds, gt, name=name, exclude_fallback=True).to_dict()
-    return out
-
-
-def _closed_loop(cfg: RecipeConfig, out: Path, timer: StageTimer) -> dict[str, Any]:
+def _closed_loop(cfg: RecipeConfig, out: Path, timer: StageTimer, reasoners: _RunReasoners) -> dict[str, Any]:
     """A short closed-loop run: expert, constant velocity and the bootstrapped model."""
     from rbencore_nav.recipe.predict import make_predict_fn
     from rbencore_nav.sim.closed_loop import run_closed_loop
     from rbencore_nav.sim.planners import ConstantVelocityPlanner, ExpertPlanner, ModelPlanner
 
-    model_fn = make_predict_fn(out / "bootstrap", max_new_tokens=cfg.predict.max_new_tokens)
+    model_fn = make_predict_fn(out / "bootstrap", max_new_tokens=cfg.predict.max_new_tokens,
+                               reasoner=reasoners("bootstrap"))
     planners = {"Expert": ExpertPlanner(), "Constant velocity": ConstantVelocityPlanner(),
                 RBE: ModelPlanner(model_fn, name=RBE, params={"run_dir": str(out / "bootstrap")})}
     results = {}
@@ -342,10 +304,25 @@ def _plot(rows: list[dict[str, Any]], refine: dict[str, Any], warm: dict[str, An
     return path
 
 
+@dataclass(frozen=True)
+class DemoResult:
+    """What one demo seed made.
+
+    Attributes:
+        out_dir: The demo's folder.
+        summary: The summary (also ``out_dir/summary.json``).
+        scores: ``{method label: MethodScores}``: every row's evaluation in memory, with its per-scene rows.
+    """
+
+    out_dir: Path
+    summary: Mapping[str, Any]
+    scores: Mapping[str, MethodScores]
+
+
 def run_demo(out_dir: str | Path = "runs/demo", *, long: bool = False, config: str | Path | None = None,
              overrides: list[str] | None = None, closed_loop: bool = True, data_root: str | Path | None = None,
-             parallel: bool = False) -> dict[str, Any]:
-    """Run the whole recipe; returns the summary (also written to ``out_dir/summary.json``).
+             parallel: bool = False) -> DemoResult:
+    """Run the whole recipe; returns the :class:`DemoResult` (its summary is also ``out_dir/summary.json``).
 
     Args:
         out_dir: The demo's folder (stage folders, predictions, summary).
@@ -369,14 +346,17 @@ def run_demo(out_dir: str | Path = "runs/demo", *, long: bool = False, config: s
     with timer("base model"):
         base = resolve_base(cfg, Path(data_root) if data_root is not None else out, data.train, data.types)
     records = _train_all(cfg, out, data, base, timer, parallel)
-    methods = _predict_all(cfg, out, data, base, timer)
+    reasoners = _RunReasoners(out)
+    methods = _predict_all(cfg, out, data, base, timer, reasoners)
     metrics = tuple(cfg.eval.metrics)
+    scores: dict[str, MethodScores] = {}
     with timer("open-loop eval"):
         gt = load_planning_gt(data.eval_gt).subset([d.id for d in data.val])
-        for m in methods.values():
-            m["eval"] = evaluate_predictions(Path(m["dir"]) / "predictions.jsonl", gt, metrics)
-    closed = _closed_loop(cfg, out, timer) if closed_loop and data.source == "highway" else {}
-    refine, warm = records["refine"], records["warmstart"]
+        for label, m in methods.items():
+            scores[label] = score_predictions(Path(m["dir"]) / "predictions.jsonl", gt, metrics)
+            m["eval"] = scores[label].to_dict()
+    closed = _closed_loop(cfg, out, timer, reasoners) if closed_loop and data.source == "highway" else {}
+    refine, warm = records["refine"].record, records["warmstart"].record
     answers = methods.get(RBE, {}).get("answer_primitives")
     rows = primitive_table(refine, warm.get("keep_rate", {}), answers)
     diag = refine_diagnostics(refine)
@@ -390,4 +370,4 @@ def run_demo(out_dir: str | Path = "runs/demo", *, long: bool = False, config: s
                "frequency_markdown": freq, "env": env_block(cfg.to_dict())}
     atomic_write_json(out / "summary.json", summary)
     atomic_write_text(out / "summary.md", f"# R&B-EnCoRe demo, seed {cfg.seed}\n\n{table}\n\n{freq}\n\n{CAVEAT}\n")
-    return summary
+    return DemoResult(out, summary, scores)

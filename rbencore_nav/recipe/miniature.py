@@ -30,7 +30,8 @@ from typing import Any
 import numpy as np
 
 from rbencore_nav.core.provenance import atomic_write_json, atomic_write_text, env_block
-from rbencore_nav.recipe.demo import RBE, Check, checks_table, demo_config
+from rbencore_nav.recipe.demo import Check, DemoResult, checks_table, demo_config
+from rbencore_nav.recipe.methods import RBE
 
 log = logging.getLogger(__name__)
 SEEDS = (0, 1, 2)
@@ -114,20 +115,15 @@ def paired_difference(a: Mapping[str, Sequence[tuple[float, float]]], b: Mapping
     return PairedDifference(baseline, metric, float(diff.mean()), lo, hi, base, len(scenes))
 
 
-def _scene_metrics(seed_summaries: Sequence[Mapping[str, Any]], gt: Any, metric: str
-                   ) -> dict[str, dict[str, list[tuple[float, float]]]]:
-    """``{method: {scene: [(l2_avg, col_avg) per seed]}}`` re-scored from each seed's predictions."""
-    from rbencore_nav.evaluation.planning import evaluate_planning_data
-    from rbencore_nav.evaluation.predictions import load_planning_predictions
-
+def _scene_metrics(results: Sequence[DemoResult], metric: str) -> dict[str, dict[str, list[tuple[float, float]]]]:
+    """``{method: {scene: [(l2_avg, col_avg) per seed]}}`` from each seed's scores of preset ``metric`` (every row,
+    fallbacks included), as :func:`~rbencore_nav.recipe.demo.run_demo` scored them."""
     out: dict[str, dict[str, list[tuple[float, float]]]] = {}
-    for summary in seed_summaries:
-        for label, m in summary["methods"].items():
+    for result in results:
+        for label, scores in result.scores.items():
             if label in REFERENCE_ROWS and label in out:
                 continue
-            preds = load_planning_predictions(Path(m["dir"]) / "predictions.jsonl")
-            rows = evaluate_planning_data(metric, preds, gt, name=label).rows
-            for scene, v in per_scene(rows).items():
+            for scene, v in per_scene(scores.reports[metric].rows).items():
                 out.setdefault(label, {}).setdefault(scene, []).append(v)
     return out
 
@@ -312,9 +308,9 @@ def _plot(freq: Sequence[Mapping[str, Any]], seed_summaries: Sequence[Mapping[st
     return path
 
 
-def _seed_job(job: tuple[str, bool, str | None, list[str], bool, int]) -> tuple[dict[str, Any], float]:
+def _seed_job(job: tuple[str, bool, str | None, list[str], bool, int]) -> tuple[DemoResult, float]:
     """One training seed of the miniature, single-threaded (torch intra-op threads = 1), its trained baselines in a
-    second single-threaded process: ``(summary, wall s)``."""
+    second single-threaded process: ``(its DemoResult, wall s)``."""
     import torch
 
     from rbencore_nav.recipe.demo import run_demo
@@ -323,9 +319,9 @@ def _seed_job(job: tuple[str, bool, str | None, list[str], bool, int]) -> tuple[
     torch.set_num_threads(1)
     log.info("miniature: seed %d", seed)
     t0 = time.perf_counter()
-    summary = run_demo(Path(out) / f"seed{seed}", long=long, config=config, overrides=overrides,
-                       closed_loop=closed_loop, data_root=out, parallel=True)
-    return summary, round(time.perf_counter() - t0, 1)
+    result = run_demo(Path(out) / f"seed{seed}", long=long, config=config, overrides=overrides,
+                      closed_loop=closed_loop, data_root=out, parallel=True)
+    return result, round(time.perf_counter() - t0, 1)
 
 
 def run_miniature(out_dir: str | Path = "runs/miniature", *, long: bool = True, config: str | Path | None = None,
@@ -346,7 +342,6 @@ def run_miniature(out_dir: str | Path = "runs/miniature", *, long: bool = True, 
             the numbers do not depend on it or on the machine's core count).
     """
     from rbencore_nav.datasets.highway.texts import PRIMITIVE_ROLES
-    from rbencore_nav.evaluation.reference_files import load_planning_gt
     from rbencore_nav.recipe.base import resolve_base
     from rbencore_nav.recipe.data import prepare_data
 
@@ -372,11 +367,10 @@ def run_miniature(out_dir: str | Path = "runs/miniature", *, long: bool = True, 
             results = list(pool.map(_seed_job, jobs))
     else:
         results = [_seed_job(j) for j in jobs]
-    summaries = [r for r, _ in results]
+    summaries = [r.summary for r, _ in results]
     walls = {f"seed{s}": w for s, (_, w) in zip(seeds, results, strict=True)}
     metric = cfg.eval.metrics[0]
-    gt = load_planning_gt(data.eval_gt).subset([d.id for d in data.val])
-    scenes = _scene_metrics(summaries, gt, metric)
+    scenes = _scene_metrics([r for r, _ in results], metric)
     diffs = [paired_difference(scenes[RBE], scenes[b], m, b) for b in BASELINES if b in scenes
              for m in ("l2_avg", "col_avg")]
     rows = method_table_rows(summaries, metric)

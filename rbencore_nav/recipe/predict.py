@@ -8,13 +8,16 @@ Outputs (``predict_run``):
     * ``per_sample.jsonl``: demo id, generated text, generated tokens, latency, parse failure + reason, and the
       primitives found in the generated reasoning;
     * ``predict.json``: counts (parse failures, mean tokens, latency), mode, run, env block.
+
+``predict_run`` and ``predict_zero_shot`` return a :class:`PredictResult`: the folder, the summary and the parsed
+predictions in memory (callers use them directly; the files are the artifacts).
 """
 
 from __future__ import annotations
 
 import json
 import logging
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -23,6 +26,7 @@ import numpy as np
 
 from rbencore_nav.core.provenance import atomic_write_json, atomic_write_text, env_block
 from rbencore_nav.core.records import Demonstration
+from rbencore_nav.recipe.config import ModelConfig, PredictConfig
 
 log = logging.getLogger(__name__)
 MODES = {"reason": "prior", "forced": "forced", "noreason": "noreason", "zeroshot": "zeroshot"}
@@ -61,6 +65,31 @@ class Prediction:
                 "parse_failed": self.parse_failed, "reason": self.reason, "text": self.text,
                 "n_tokens": self.n_tokens, "latency_s": self.latency_s, "primitives": list(self.primitives),
                 "hit_cap": self.hit_cap}
+
+
+@dataclass(frozen=True)
+class PredictResult:
+    """What a prediction run made.
+
+    Attributes:
+        out_dir: The output folder (``predictions.jsonl``, ``per_sample.jsonl``, ``predict.json``).
+        predictions: The parsed predictions, in the demonstrations' order.
+        summary: Counts (parse failures, cap hits, mean tokens, latency) and the run's metadata (``predict.json``
+            without its env block).
+    """
+
+    out_dir: Path
+    predictions: tuple[Prediction, ...]
+    summary: Mapping[str, Any]
+
+    @property
+    def predictions_file(self) -> Path:
+        """The evaluation input, ``predictions.jsonl``."""
+        return self.out_dir / "predictions.jsonl"
+
+    def primitive_rates(self, names: Sequence[str]) -> dict[str, float]:
+        """Fraction of the generated answers whose reasoning contains each primitive of ``names``."""
+        return {n: sum(n in p.primitives for p in self.predictions) / max(len(self.predictions), 1) for n in names}
 
 
 def _parse(text: str, demo: Demonstration, types: Sequence[Any], action_format: str = "metres"
@@ -131,18 +160,35 @@ def write_predictions(preds: Sequence[Prediction], demos: Sequence[Demonstration
     return summary
 
 
+def load_run_reasoner(run_dir: str | Path) -> Any:
+    """The trained reasoner of ``run_dir``, loaded for inference (LoRA merged): what every prediction of that run
+    uses (load it once and pass it as ``reasoner`` to predict several modes and the closed loop)."""
+    from rbencore_nav.models.reasoner import Qwen3VLReasoner
+
+    return Qwen3VLReasoner.load(run_dir, trainable=False)
+
+
 def run_predictions(run_dir: str | Path, demos: Sequence[Demonstration], *, mode: str = "reason",
-                    max_new_tokens: int | None = None, batch_size: int = 16) -> tuple[list[Prediction], dict[str, Any]]:
-    """Load the reasoner of ``run_dir`` and predict ``demos`` (a progress bar per generate call when on a
-    terminal; greedy decoding, so the outputs do not depend on how the calls are split).
+                    max_new_tokens: int | None = None, batch_size: int = 16, reasoner: Any = None
+                    ) -> tuple[list[Prediction], dict[str, Any]]:
+    """Predict ``demos`` with the reasoner of ``run_dir`` (a progress bar per generate call when on a terminal;
+    greedy decoding, so the outputs do not depend on how the calls are split).
+
+    Args:
+        run_dir: The trained run.
+        demos: Demonstrations to answer.
+        mode: A prediction mode of :data:`MODES` (not ``zeroshot``).
+        max_new_tokens: Generation cap (default: the reasoner's).
+        batch_size: Demos per generate call.
+        reasoner: The run's reasoner already loaded (:func:`load_run_reasoner`); loaded from ``run_dir`` when None.
 
     Returns:
         ``(predictions, meta)``: the predictions in ``demos`` order and the metadata :func:`write_predictions` records.
     """
     from rbencore_nav.core.progress import progress_bar
-    from rbencore_nav.models.reasoner import Qwen3VLReasoner
 
-    reasoner = Qwen3VLReasoner.load(run_dir, trainable=False)
+    if reasoner is None:
+        reasoner = load_run_reasoner(run_dir)
     preds: list[Prediction] = []
     with progress_bar(len(demos), desc=f"predict ({mode})", unit="demo") as bar:
         for s in range(0, len(demos), batch_size):
@@ -154,16 +200,28 @@ def run_predictions(run_dir: str | Path, demos: Sequence[Demonstration], *, mode
     return preds, meta
 
 
-def predict_run(run_dir: str | Path, demos: Sequence[Demonstration], out_dir: str | Path, *, mode: str = "reason",
-                max_new_tokens: int | None = None, batch_size: int = 16) -> dict[str, Any]:
-    """Load the reasoner of ``run_dir``, predict ``demos`` and write the outputs to ``out_dir``."""
-    preds, meta = run_predictions(run_dir, demos, mode=mode, max_new_tokens=max_new_tokens, batch_size=batch_size)
-    return write_predictions(preds, demos, out_dir, meta)
+def predict_run(run_dir: str | Path, demos: Sequence[Demonstration], out_dir: str | Path, predict: PredictConfig, *,
+                mode: str = "reason", reasoner: Any = None) -> PredictResult:
+    """Predict ``demos`` with the trained run ``run_dir`` and write the outputs to ``out_dir``.
+
+    Args:
+        run_dir: The trained run.
+        demos: Demonstrations to answer.
+        out_dir: Output folder.
+        predict: The recipe's ``predict`` section (generation cap, batch size).
+        mode: A prediction mode of :data:`MODES` (not ``zeroshot``).
+        reasoner: The run's reasoner already loaded (:func:`load_run_reasoner`); loaded from ``run_dir`` when None.
+
+    Returns:
+        The :class:`PredictResult`.
+    """
+    preds, meta = run_predictions(run_dir, demos, mode=mode, max_new_tokens=predict.max_new_tokens,
+                                  batch_size=predict.batch_size, reasoner=reasoner)
+    return PredictResult(Path(out_dir), tuple(preds), write_predictions(preds, demos, out_dir, meta))
 
 
-def predict_zero_shot(base: str | Path, demos: Sequence[Demonstration], out_dir: str | Path, *,
-                      types: Sequence[Any] | None = None, max_new_tokens: int | None = None, batch_size: int = 16,
-                      min_pixels: int | None = None, max_pixels: int | None = None) -> dict[str, Any]:
+def predict_zero_shot(base: str | Path, demos: Sequence[Demonstration], out_dir: str | Path, predict: PredictConfig,
+                      *, model: ModelConfig | None = None, types: Sequence[Any] | None = None) -> PredictResult:
     """The zero-shot baseline: the BASE checkpoint (no trained adapter) answering the native chain-of-thought
     prompt (sequence kind ``zeroshot``); answers that do not parse are fallbacks, counted like everywhere.
 
@@ -171,9 +229,12 @@ def predict_zero_shot(base: str | Path, demos: Sequence[Demonstration], out_dir:
         base: A local base checkpoint folder (Qwen3-VL, or the tiny demo base).
         demos: Demonstrations to answer (one domain).
         out_dir: Output folder (``predictions.jsonl``, ``per_sample.jsonl``, ``predict.json``).
+        predict: The recipe's ``predict`` section (generation cap, demos per generate call).
+        model: The recipe's ``model`` section (its image pixel budget); None: the reasoner's defaults.
         types: Primitive types recognised in the answers (default: the domain's built-in set).
-        max_new_tokens, batch_size: Generation cap and demos per generate call.
-        min_pixels, max_pixels: Image pixel budget (default: the reasoner's).
+
+    Returns:
+        The :class:`PredictResult`.
     """
     from rbencore_nav.core.records import primitive_set
     from rbencore_nav.models.reasoner import Qwen3VLReasoner
@@ -181,24 +242,33 @@ def predict_zero_shot(base: str | Path, demos: Sequence[Demonstration], out_dir:
     if not demos:
         raise ValueError("predict zero-shot: no demonstrations")
     domain = demos[0].domain
-    pixels = {k: v for k, v in (("min_pixels", min_pixels), ("max_pixels", max_pixels)) if v is not None}
+    pixels = {} if model is None else {"min_pixels": model.min_pixels, "max_pixels": model.max_pixels}
     # a fresh LoRA adapter is the identity (LoRA B = 0): the answers are the base checkpoint's own
     reasoner = Qwen3VLReasoner.create(base, primitive_types=tuple(types or primitive_set(domain)), domain=domain,
-                                      max_new_tokens=max_new_tokens or 256, **pixels)
+                                      max_new_tokens=predict.max_new_tokens, **pixels)
     reasoner.merge_for_inference()
-    preds = predict_demos(reasoner, demos, mode="zeroshot", max_new_tokens=max_new_tokens, batch_size=batch_size)
-    meta = {"base": str(base), "mode": "zeroshot", "max_new_tokens": max_new_tokens,
+    preds = predict_demos(reasoner, demos, mode="zeroshot", max_new_tokens=predict.max_new_tokens,
+                          batch_size=predict.batch_size)
+    meta = {"base": str(base), "mode": "zeroshot", "max_new_tokens": predict.max_new_tokens,
             "device": str(reasoner.device), "dtype": str(reasoner.dtype)}
-    return write_predictions(preds, demos, out_dir, meta)
+    return PredictResult(Path(out_dir), tuple(preds), write_predictions(preds, demos, out_dir, meta))
 
 
 def make_predict_fn(run_dir: str | Path, forced: bool = False, *, max_new_tokens: int | None = None,
-                    batch_size: int = 32) -> Callable[[list[Demonstration]], list[Any]]:
-    """A closed-loop ``predict_fn(demos) -> list[PlanOutput]`` backed by a trained run (one batched call)."""
-    from rbencore_nav.models.reasoner import Qwen3VLReasoner
+                    batch_size: int = 32, reasoner: Any = None) -> Callable[[list[Demonstration]], list[Any]]:
+    """A closed-loop ``predict_fn(demos) -> list[PlanOutput]`` backed by a trained run (one batched call).
+
+    Args:
+        run_dir: The trained run.
+        forced: Answer with action forcing.
+        max_new_tokens: Generation cap (default: the reasoner's).
+        batch_size: Demos per generate call.
+        reasoner: The run's reasoner already loaded (:func:`load_run_reasoner`); loaded from ``run_dir`` when None.
+    """
     from rbencore_nav.sim.planners import PlanOutput
 
-    reasoner = Qwen3VLReasoner.load(run_dir, trainable=False)
+    if reasoner is None:
+        reasoner = load_run_reasoner(run_dir)
     mode = "forced" if forced else "reason"
 
     def predict_fn(demos: list[Demonstration]) -> list[Any]:

@@ -12,28 +12,113 @@ Stages (paper Alg. 1-2, Sec. IV; baselines of Sec. V):
 Every training stage but ``all_noreason`` starts from the base checkpoint with a fresh LoRA; all share ``cfg.train``
 (the same step budget ``train.max_steps``; the warm start may set its own, ``warmstart.steps``).
 Each stage writes into its run directory: ``adapter/``, ``stage.json`` (report, resolved config, env block).
-A finished stage (``stage.json`` present with the same config hash) is skipped when run again.
+A finished stage (``stage.json`` holding the content hash of the same identity, the rule of
+:func:`rbencore_nav.core.provenance.check_cache`) is skipped when run again. The run functions return what the stage
+made (:class:`StageResult`, :class:`RefineResult`: the folder, the record, the refined traces in memory).
 """
 
 from __future__ import annotations
 
 import dataclasses
-import json
 import logging
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from rbencore_nav.core.locks import folder_lock
-from rbencore_nav.core.provenance import atomic_write_json, config_hash, env_block
+from rbencore_nav.core.provenance import (
+    atomic_write_json,
+    check_cache,
+    config_hash,
+    env_block,
+    file_digest,
+    identity_record,
+)
 from rbencore_nav.core.records import PrimitiveType, ReasoningTrace
 from rbencore_nav.recipe.config import RecipeConfig
 from rbencore_nav.recipe.data import DataBundle
 
+if TYPE_CHECKING:
+    from rbencore_nav.encore.runner import RefineSettings
+
 log = logging.getLogger(__name__)
 STAGE_FILE = "stage.json"
+
+
+@dataclass(frozen=True)
+class StageResult:
+    """What a training stage made.
+
+    Attributes:
+        stage: The stage name (:data:`STAGES`).
+        run_dir: Its run folder (``adapter/``, ``stage.json``, ``log.txt``).
+        record: The content of ``stage.json`` (sequence counts and facts, training report, resolved config, its
+            hash, env block).
+        reused: The stage had finished before with the same identity and was skipped.
+    """
+
+    stage: str
+    run_dir: Path
+    record: Mapping[str, Any]
+    reused: bool
+
+    @property
+    def config_hash(self) -> str:
+        """The content hash of the stage's identity (what its output depends on)."""
+        return str(self.record["config_hash"])
+
+    def to_dict(self) -> dict[str, Any]:
+        """The record plus ``run_dir`` and ``reused``."""
+        return {**self.record, "run_dir": str(self.run_dir), "reused": self.reused}
+
+
+@dataclass(frozen=True)
+class RefinedTraces:
+    """A refine run's merged output: the file and its records in memory.
+
+    Attributes:
+        path: ``refined.jsonl``.
+        records: Its :class:`~rbencore_nav.encore.refine.RefineRecord` objects, in the training demonstrations' order.
+    """
+
+    path: Path
+    records: tuple[Any, ...]
+
+    @classmethod
+    def read(cls, path: str | Path) -> RefinedTraces:
+        """Read a ``refined.jsonl`` (a finished refine run's, or one given on the command line)."""
+        from rbencore_nav.encore.runner import read_refined
+
+        return cls(Path(path), tuple(read_refined(path, ReasoningTrace.from_dict)))
+
+
+@dataclass(frozen=True)
+class RefineResult:
+    """What a refine stage made.
+
+    Attributes:
+        run_dir: Its run folder.
+        record: Rank 0: the content of ``stage.json`` (counts, ``primitive_stats``, resolved config, its hash, env
+            block); other ranks: ``{"rank", "shard"}``.
+        reused: The stage had finished before with the same identity and was skipped.
+        refined: The merged refined traces (rank 0; None on the other ranks, which write only their shard).
+    """
+
+    run_dir: Path
+    record: Mapping[str, Any]
+    reused: bool
+    refined: RefinedTraces | None
+
+    @property
+    def config_hash(self) -> str:
+        """The content hash of the refine stage's identity."""
+        return str(self.record["config_hash"])
+
+    def to_dict(self) -> dict[str, Any]:
+        """The record plus ``run_dir`` and ``reused``."""
+        return {**self.record, "run_dir": str(self.run_dir), "reused": self.reused}
 
 
 @dataclass(frozen=True)
@@ -43,12 +128,13 @@ class StageSpec:
 
     name: str
     description: str
-    build: Callable[[RecipeConfig, DataBundle, str | None], tuple[list, dict[str, Any]]]
+    build: Callable[[RecipeConfig, DataBundle, RefinedTraces | None], tuple[list, dict[str, Any]]]
     parent: str | None = None
     """The stage whose trained adapter this one continues (None: a fresh LoRA on the base checkpoint)."""
 
 
-def _warmstart_sequences(cfg: RecipeConfig, data: DataBundle, _refined: str | None) -> tuple[list, dict[str, Any]]:
+def _warmstart_sequences(cfg: RecipeConfig, data: DataBundle, _refined: RefinedTraces | None
+                         ) -> tuple[list, dict[str, Any]]:
     from rbencore_nav.encore.dropout import build_warmstart
 
     ws = build_warmstart(data.train, data.types, cfg.warmstart.d, cfg.warmstart.m, cfg.seed,
@@ -59,31 +145,34 @@ def _warmstart_sequences(cfg: RecipeConfig, data: DataBundle, _refined: str | No
                                          "n_prior": len(ws.prior), "n_posterior": len(ws.posterior)}
 
 
-def _all_sequences(cfg: RecipeConfig, data: DataBundle, _refined: str | None) -> tuple[list, dict[str, Any]]:
+def _all_sequences(cfg: RecipeConfig, data: DataBundle, _refined: RefinedTraces | None
+                   ) -> tuple[list, dict[str, Any]]:
     from rbencore_nav.encore.dropout import all_primitives_sequences
 
     return all_primitives_sequences(data.train, data.types, "prior", cfg.data.action_format), {}
 
 
-def _noreason_sequences(cfg: RecipeConfig, data: DataBundle, _refined: str | None) -> tuple[list, dict[str, Any]]:
+def _noreason_sequences(cfg: RecipeConfig, data: DataBundle, _refined: RefinedTraces | None
+                        ) -> tuple[list, dict[str, Any]]:
     from rbencore_nav.encore.dropout import no_reasoning
 
     return no_reasoning(data.train, cfg.data.action_format), {}
 
 
-def _bootstrap_sequences(cfg: RecipeConfig, data: DataBundle, refined: str | None) -> tuple[list, dict[str, Any]]:
+def _bootstrap_sequences(cfg: RecipeConfig, data: DataBundle, refined: RefinedTraces | None
+                         ) -> tuple[list, dict[str, Any]]:
     """The prior sequences of the drawn candidates: a well-formed one in its canonical rendering (identical to its
     text), one that is not well formed as its sampled text (exact SIR keeps what was sampled)."""
-    from rbencore_nav.encore.runner import read_refined
     from rbencore_nav.encore.sequences import render
 
-    if not refined:
+    if refined is None:
         raise ValueError("stage 'bootstrap' needs the refined traces (--refined runs/<refine>/refined.jsonl)")
     by_id = {d.id: d for d in data.train}
     seqs, n_malformed = [], 0
-    for rec in read_refined(refined, ReasoningTrace.from_dict):
+    for rec in refined.records:
         if rec.demo_id not in by_id:
-            raise ValueError(f"{refined}: refined demo {rec.demo_id!r} is not among the training demonstrations")
+            raise ValueError(f"{refined.path}: refined demo {rec.demo_id!r} is not among the training "
+                             "demonstrations")
         drawn = rec.drawn
         text = None if drawn.well_formed or drawn.text is None else drawn.text
         n_malformed += text is not None
@@ -160,43 +249,24 @@ def data_digest(data: DataBundle) -> str:
     return config_hash({"train": [d.to_dict() for d in data.train], "types": [t.to_dict() for t in data.types]})
 
 
-def file_digest(path: str | Path) -> str:
-    """SHA-256 (16 hex) of a file's bytes."""
-    import hashlib
-
-    return hashlib.sha256(Path(path).read_bytes()).hexdigest()[:16]
-
-
-def finished(run_dir: Path, resolved: dict[str, Any], *, overwrite: bool = False) -> bool:
-    """True when ``run_dir`` holds a completed stage with this exact resolved config.
+def finished(run_dir: Path, resolved: dict[str, Any], *, overwrite: bool = False) -> Mapping[str, Any] | None:
+    """The record of ``run_dir``'s completed stage when it was made from this exact identity (``resolved``), by the
+    one cache rule (:func:`rbencore_nav.core.provenance.check_cache`); None when there is none to reuse.
 
     Raises:
         ValueError: ``run_dir`` holds a completed stage made with another config or other inputs (the message
-            lists what differs), unless ``overwrite`` (then False: the stage runs again and replaces it).
+            lists what differs), unless ``overwrite`` (then None: the stage runs again and replaces it).
     """
-    f = run_dir / STAGE_FILE
-    if not f.is_file():
-        return False
-    old = json.loads(f.read_text())
-    if old.get("config_hash") == config_hash(resolved):
-        return True
-    if overwrite:
-        log.info("%s: re-running: its config or inputs changed (%s)", run_dir,
-                 ", ".join(dict_diff(old.get("config", {}), resolved)[:8]))
-        return False
-    raise ValueError(f"{run_dir}: holds a finished {old.get('stage', '?')!r} stage made with another config or "
-                     f"other inputs ({', '.join(dict_diff(old.get('config', {}), resolved)[:8]) or 'unknown'}); "
-                     "pass --overwrite to replace it or use another --run-dir")
-
-
-def dict_diff(a: Any, b: Any, prefix: str = "") -> list[str]:
-    """Dotted keys whose values differ between two nested mappings."""
-    if isinstance(a, dict) and isinstance(b, dict):
-        out: list[str] = []
-        for k in sorted(set(a) | set(b), key=str):
-            out += dict_diff(a.get(k), b.get(k), f"{prefix}.{k}" if prefix else str(k))
-        return out
-    return [] if a == b else [prefix or "<root>"]
+    check = check_cache(run_dir / STAGE_FILE, resolved)
+    if check.valid:
+        return check.record
+    if check.stale and not overwrite:
+        raise ValueError(f"{run_dir}: holds a finished {check.record.get('stage', '?')!r} stage made with another "
+                         f"config or other inputs ({', '.join(check.changes()) or 'unknown'}); pass --overwrite to "
+                         "replace it or use another --run-dir")
+    if check.stale:
+        log.info("%s: re-running: its config or inputs changed (%s)", run_dir, ", ".join(check.changes()))
+    return None
 
 
 def create_reasoner(cfg: RecipeConfig, base: Path, types: Sequence[PrimitiveType]) -> Any:
@@ -252,26 +322,32 @@ def stage_log(run_dir: Path) -> Iterator[None]:
 
 
 def run_train_stage(cfg: RecipeConfig, stage: str, run_dir: str | Path, data: DataBundle, base: Path, *,
-                    refined: str | None = None, parent: str | Path | None = None, overwrite: bool = False,
-                    callbacks: Sequence[Any] = ()) -> dict[str, Any]:
+                    refined: RefinedTraces | None = None, parent: str | Path | None = None, overwrite: bool = False,
+                    callbacks: Sequence[Any] = ()) -> StageResult:
     """Train one stage of :data:`STAGES` into ``run_dir``.
 
     Args:
-        refined: ``refined.jsonl`` of a refine run (stage ``bootstrap``).
+        cfg: The recipe config.
+        stage: A name of :data:`STAGES`.
+        run_dir: The stage's run folder.
+        data: The recipe's demonstrations.
+        base: The base checkpoint folder.
+        refined: The refined traces of a refine run (stage ``bootstrap``: :attr:`RefineResult.refined`, or
+            :meth:`RefinedTraces.read` of a ``refined.jsonl``).
         parent: The run directory of the stage this one continues (``all_noreason``: the ``all`` run).
         overwrite: Replace a finished run made with another config or other inputs (else refuse).
         callbacks: Extra HF ``TrainerCallback`` objects (e.g. a progress bar).
 
     Returns:
-        The stage record (also written to ``run_dir/stage.json``; the log goes to ``run_dir/log.txt``).
+        The :class:`StageResult` (its record is ``run_dir/stage.json``; the log goes to ``run_dir/log.txt``).
     """
     with locked_run_folder(Path(run_dir)), stage_log(Path(run_dir)):
         return _run_train_stage(cfg, stage, Path(run_dir), data, base, refined, parent, overwrite, callbacks)
 
 
 def _run_train_stage(cfg: RecipeConfig, stage: str, run_dir: Path, data: DataBundle, base: Path,
-                     refined: str | None, parent: str | Path | None, overwrite: bool, callbacks: Sequence[Any]
-                     ) -> dict[str, Any]:
+                     refined: RefinedTraces | None, parent: str | Path | None, overwrite: bool,
+                     callbacks: Sequence[Any]) -> StageResult:
     if stage not in STAGES:
         raise KeyError(f"unknown stage {stage!r}; valid: {', '.join(STAGES)}")
     spec = STAGES[stage]
@@ -279,12 +355,13 @@ def _run_train_stage(cfg: RecipeConfig, stage: str, run_dir: Path, data: DataBun
         raise ValueError(f"stage {stage!r} " + (f"continues the {spec.parent!r} run: give its run directory "
                                                 f"(--parent runs/{spec.parent})" if spec.parent else
                                                 "starts from the base checkpoint; it takes no parent run"))
-    extra = {"refined": None if refined is None else file_digest(refined),
+    extra = {"refined": None if refined is None else file_digest(refined.path),
              "parent": None if parent is None else adapter_digest(parent)}
     resolved = stage_config(cfg, stage, base, data, extra)
-    if finished(run_dir, resolved, overwrite=overwrite):
+    done = finished(run_dir, resolved, overwrite=overwrite)
+    if done is not None:
         log.info("stage %s already finished in %s with the same config and inputs; skipping", stage, run_dir)
-        return {**json.loads((run_dir / STAGE_FILE).read_text()), "reused": True}
+        return StageResult(stage, run_dir, done, True)
     seqs, facts = spec.build(cfg, data, refined)
     if not seqs:
         raise ValueError(f"stage {stage!r}: no training sequences (no training demonstrations?)")
@@ -305,30 +382,44 @@ def _run_train_stage(cfg: RecipeConfig, stage: str, run_dir: Path, data: DataBun
         kinds[s.kind] = kinds.get(s.kind, 0) + 1
     record = {"stage": stage, "n_sequences": len(seqs), "sequence_kinds": kinds, **facts,
               "train": report.to_dict(), "device": str(reasoner.device), "dtype": str(reasoner.dtype),
-              "config": resolved, "config_hash": config_hash(resolved), "env": env_block(resolved)}
+              **identity_record(resolved), "env": env_block(resolved)}
     atomic_write_json(run_dir / STAGE_FILE, record)
-    return {**record, "reused": False}
+    return StageResult(stage, run_dir, record, False)
+
+
+def refine_settings(cfg: RecipeConfig) -> RefineSettings:
+    """The :class:`~rbencore_nav.encore.runner.RefineSettings` of ``cfg`` (``refine`` section and the seed)."""
+    from rbencore_nav.encore.runner import RefineSettings
+
+    r = cfg.refine
+    return RefineSettings(k=r.k, seed=cfg.seed, temperature=r.temperature, batch_size=r.batch_size,
+                          weighting=r.weighting, malformed=r.malformed)
 
 
 def run_refine(cfg: RecipeConfig, warm_dir: str | Path, run_dir: str | Path, data: DataBundle, *,
-               overwrite: bool = False) -> dict[str, Any]:
+               overwrite: bool = False) -> RefineResult:
     """Alg. 2 over the training demonstrations with the warmstarted model; shards by rank under torchrun.
 
     Writes ``refined.rank<r>-of-<w>.jsonl`` per rank (incremental, resumable), then rank 0 merges them into
     ``refined.jsonl`` (original demo order) and writes ``primitive_stats.json`` and ``stage.json``.
+
+    Returns:
+        The :class:`RefineResult` (on rank 0 with the refined traces in memory).
     """
     with locked_run_folder(Path(run_dir)), stage_log(Path(run_dir)):
         return _run_refine(cfg, warm_dir, Path(run_dir), data, overwrite)
 
 
 def _run_refine(cfg: RecipeConfig, warm_dir: str | Path, run_dir: Path, data: DataBundle, overwrite: bool
-                ) -> dict[str, Any]:
+                ) -> RefineResult:
+    from rbencore_nav.encore.refine import RefineRecord
     from rbencore_nav.encore.runner import dist_info, merge_shards, refine_to_jsonl
-    from rbencore_nav.models.reasoner import Qwen3VLReasoner
+    from rbencore_nav.models.reasoner import SAMPLER_VERSION, Qwen3VLReasoner
 
-    if finished(run_dir, refine_config(cfg, warm_dir, data), overwrite=overwrite):
+    done = finished(run_dir, refine_config(cfg, warm_dir, data), overwrite=overwrite)
+    if done is not None:
         log.info("refine already finished in %s with the same config and inputs; skipping", run_dir)
-        return {**json.loads((run_dir / STAGE_FILE).read_text()), "reused": True}
+        return RefineResult(run_dir, done, True, RefinedTraces.read(run_dir / "refined.jsonl"))
     dist = dist_info()
     if overwrite and dist.rank == 0:
         for old in run_dir.glob("refined.rank*-of-*.jsonl"):
@@ -340,17 +431,17 @@ def _run_refine(cfg: RecipeConfig, warm_dir: str | Path, run_dir: Path, data: Da
     reasoner.config = dataclasses.replace(reasoner.config, max_new_tokens=r.max_new_tokens,
                                           max_rows_per_pass=r.max_rows_per_pass)
     shard = run_dir / f"refined.rank{dist.rank}-of-{dist.world_size}.jsonl"
-    extra = {"max_new_tokens": r.max_new_tokens, "warm_adapter": adapter_digest(warm_dir)}
-    rep = refine_to_jsonl(list(data.train), reasoner, r.k, shard, seed=cfg.seed, temperature=r.temperature,
-                          rank=dist.rank, world_size=dist.world_size, batch_size=r.batch_size,
-                          weighting=r.weighting, malformed=r.malformed, run_extra=extra)
+    extra = {"max_new_tokens": r.max_new_tokens, "warm_adapter": adapter_digest(warm_dir), "sampler": SAMPLER_VERSION}
+    rep = refine_to_jsonl(list(data.train), reasoner, shard, refine_settings(cfg), dist=dist, run_extra=extra)
     _barrier(dist.world_size)
     if dist.rank != 0:
-        return {"rank": dist.rank, "shard": rep.to_dict()}
+        return RefineResult(run_dir, {"rank": dist.rank, "shard": rep.to_dict()}, False, None)
     shards = [run_dir / f"refined.rank{r}-of-{dist.world_size}.jsonl" for r in range(dist.world_size)]
-    merge_shards(shards, run_dir / "refined.jsonl", [d.id for d in data.train])
-    return {**_refine_summary(cfg, run_dir, warm_dir, data, reasoner, dist.world_size, rep.to_dict()),
-            "reused": False}
+    merged = merge_shards(shards, run_dir / "refined.jsonl", [d.id for d in data.train])
+    refined = RefinedTraces(run_dir / "refined.jsonl",
+                            tuple(RefineRecord.from_dict(d, ReasoningTrace.from_dict) for d in merged))
+    record = _refine_summary(cfg, refined, warm_dir, data, reasoner, dist.world_size, rep.to_dict())
+    return RefineResult(run_dir, record, False, refined)
 
 
 def adapter_digest(run_dir: str | Path) -> str:
@@ -368,13 +459,12 @@ def adapter_digest(run_dir: str | Path) -> str:
     return h.hexdigest()[:16]
 
 
-def _refine_summary(cfg: RecipeConfig, run_dir: Path, warm_dir: str | Path, data: DataBundle, reasoner: Any,
-                    world_size: int, shard: dict[str, Any]) -> dict[str, Any]:
-    from rbencore_nav.encore.runner import read_refined
+def _refine_summary(cfg: RecipeConfig, refined: RefinedTraces, warm_dir: str | Path, data: DataBundle,
+                    reasoner: Any, world_size: int, shard: dict[str, Any]) -> dict[str, Any]:
     from rbencore_nav.encore.stats import primitive_stats
 
-    records = read_refined(run_dir / "refined.jsonl", ReasoningTrace.from_dict)
-    stats = primitive_stats(records, [t.name for t in data.types], length_fn=reasoner.count_tokens,
+    run_dir = refined.path.parent
+    stats = primitive_stats(list(refined.records), [t.name for t in data.types], length_fn=reasoner.count_tokens,
                             render_fn=lambda tr: tr.render(data.types))
     resolved = refine_config(cfg, warm_dir, data)
     if stats.degenerate:
@@ -383,20 +473,26 @@ def _refine_summary(cfg: RecipeConfig, run_dir: Path, warm_dir: str | Path, data
     if stats.n_well_formed < stats.n_candidates:
         log.info("refine: %d of %d candidates well formed (%d hit the %d-token cap)", stats.n_well_formed,
                  stats.n_candidates, stats.n_hit_cap, cfg.refine.max_new_tokens)
-    out = {"stage": "refine", "n_demos": len(records), "k": cfg.refine.k, "temperature": cfg.refine.temperature,
-           "weighting": cfg.refine.weighting, "malformed": cfg.refine.malformed, "world_size": world_size,
-           "warmstart_rate": 1.0 - cfg.warmstart.d, "primitive_stats": stats.to_dict(), "shard": shard,
-           "config": resolved, "config_hash": config_hash(resolved), "env": env_block(resolved)}
+    out = {"stage": "refine", "n_demos": len(refined.records), "k": cfg.refine.k,
+           "temperature": cfg.refine.temperature, "weighting": cfg.refine.weighting,
+           "malformed": cfg.refine.malformed, "world_size": world_size, "warmstart_rate": 1.0 - cfg.warmstart.d,
+           "primitive_stats": stats.to_dict(), "shard": shard, **identity_record(resolved),
+           "env": env_block(resolved)}
     atomic_write_json(run_dir / "primitive_stats.json", stats.to_dict())
     atomic_write_json(run_dir / STAGE_FILE, out)
     return out
 
 
 def refine_config(cfg: RecipeConfig, warm_dir: str | Path, data: DataBundle) -> dict[str, Any]:
-    """The resolved configuration recorded (and hashed) for a refine stage: the recipe, the warm adapter's digest
-    and the training data's digest (not the folder names)."""
+    """The resolved configuration recorded (and hashed) for a refine stage: the recipe, the warm adapter's digest,
+    the training data's digest (not the folder names) and the versions of the sampler and of the refine record
+    format (a refine folder made by another sampler is never reused)."""
+    from rbencore_nav.encore.runner import REFINE_FORMAT_VERSION
+    from rbencore_nav.models.reasoner import SAMPLER_VERSION
+
     return {"stage": "refine", "warm_adapter": adapter_digest(warm_dir), "data": data_digest(data),
-            "recipe": recipe_sections(cfg, REFINE_SECTIONS)}
+            "recipe": recipe_sections(cfg, REFINE_SECTIONS), "sampler": SAMPLER_VERSION,
+            "format": REFINE_FORMAT_VERSION}
 
 
 def _barrier(world_size: int) -> None:

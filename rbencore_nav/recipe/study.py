@@ -17,7 +17,7 @@ skip a stage finished with the same resolved config and inputs and (with ``overw
 folder) re-run one whose config or inputs changed; predictions + evaluation are cached in ``eval.json`` keyed by
 the bootstrap stage's hash. A cell is **reused** when every one of its steps was skipped.
 
-Baselines: each method of :data:`rbencore_nav.recipe.demo.METHODS` other than the ablated R&B-EnCoRe stage (and
+Baselines: each method of :data:`rbencore_nav.recipe.methods.METHODS` other than the ablated R&B-EnCoRe stage (and
 listed in ``cfg.baselines``, as the demo does) is trained once with the base config under ``<out>/baselines/``,
 predicted and evaluated with the same presets, plus constant velocity; the figures draw them as references.
 
@@ -42,7 +42,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from rbencore_nav.core.provenance import atomic_write_json, config_hash, env_block
+from rbencore_nav.core.provenance import atomic_write_json, check_cache, env_block, identity_record
 from rbencore_nav.recipe.config import RecipeConfig
 
 log = logging.getLogger(__name__)
@@ -247,15 +247,12 @@ def _counts(ev: Mapping[str, Any], preset: str) -> dict[str, int]:
 
 
 def _cached_eval(cache: Path, key: Mapping[str, Any], make: Callable[[], dict[str, Any]]) -> tuple[dict, bool]:
-    """``(record, reused)``: ``cache`` when it holds ``key``'s hash, else ``make()`` written there."""
-    from rbencore_nav.core.strict_json import load_json
-
-    h = config_hash(key)
-    if cache.is_file():
-        rec = load_json(cache)
-        if rec.get("key_hash") == h:
-            return rec, True
-    rec = {**make(), "key": dict(key), "key_hash": h}
+    """``(record, reused)``: ``cache`` when it was made from ``key`` (the one cache rule,
+    :func:`rbencore_nav.core.provenance.check_cache`), else ``make()`` written there."""
+    check = check_cache(cache, dict(key))
+    if check.valid:
+        return dict(check.record), True
+    rec = {**make(), **identity_record(dict(key))}
     atomic_write_json(cache, rec)
     return rec, False
 
@@ -285,17 +282,16 @@ class _Ctx:
         """Predict the evaluation split with ``run_dir`` into ``pdir`` and evaluate it."""
         from rbencore_nav.recipe.predict import predict_run
 
-        pred = predict_run(run_dir, list(self.data.val), pdir, mode=mode, max_new_tokens=cfg.predict.max_new_tokens,
-                           batch_size=cfg.predict.batch_size)
-        return {"predict": pred, "eval": self.evaluate(pdir / "predictions.jsonl")}
+        pred = predict_run(run_dir, list(self.data.val), pdir, cfg.predict, mode=mode)
+        return {"predict": dict(pred.summary), "eval": self.evaluate(pred.predictions_file)}
 
     def evaluate(self, pred_file: Path) -> dict[str, Any]:
         """``{preset: EvalReport dict}`` of one predictions file (planning: the demo's evaluation; NaviTrace: the
         held-out samples only)."""
         if self.cfg.data.domain == "driving":
-            from rbencore_nav.recipe.demo import evaluate_predictions
+            from rbencore_nav.recipe.methods import score_predictions
 
-            return evaluate_predictions(pred_file, self.gt, self.presets)
+            return score_predictions(pred_file, self.gt, self.presets).to_dict()
         from rbencore_nav.evaluation.navitrace import evaluate_navitrace_files
 
         ids = self.data.eval_samples or None
@@ -303,7 +299,7 @@ class _Ctx:
                 for p in self.presets}
 
 
-def _warm(ctx: _Ctx, cell: Cell, cell_cfg: RecipeConfig) -> tuple[Path, dict[str, Any]]:
+def _warm(ctx: _Ctx, cell: Cell, cell_cfg: RecipeConfig) -> tuple[Path, Any]:
     """Train (or reuse) the cell's warm start: the cell's config when the warm start depends on the swept field
     (else the base config), with the base seed unless warm starts are per seed (or ``seed`` is swept)."""
     from rbencore_nav.recipe.stages import run_train_stage
@@ -328,17 +324,17 @@ def run_cell(ctx: _Ctx, cell: Cell) -> dict[str, Any]:
     t0 = time.perf_counter()
     ccfg = cell_config(ctx.cfg, ctx.param, cell)
     point = ctx.out / "cells" / cell.name
-    wdir, warm = _warm(ctx, cell, ccfg)
-    refine = run_refine(ccfg, wdir, point / "refine", ctx.data, overwrite=ctx.overwrite)
-    if "primitive_stats" not in refine:
+    wdir, warm_stage = _warm(ctx, cell, ccfg)
+    refined = run_refine(ccfg, wdir, point / "refine", ctx.data, overwrite=ctx.overwrite)
+    if refined.refined is None:
         raise RuntimeError("run_study runs in a single process; it does not support torchrun ranks")
     boot = run_train_stage(ccfg, "bootstrap", point / "bootstrap", ctx.data, ctx.base, overwrite=ctx.overwrite,
-                           refined=str(point / "refine" / "refined.jsonl"))
-    ev, ev_reused = _cached_eval(point / "eval.json", ctx.eval_key(ccfg, boot["config_hash"], "reason"),
-                                 lambda: ctx.predict_eval(point / "bootstrap", point / "predict", ccfg, "reason"))
+                           refined=refined.refined)
+    ev, ev_reused = _cached_eval(point / "eval.json", ctx.eval_key(ccfg, boot.config_hash, "reason"),
+                                 lambda: ctx.predict_eval(boot.run_dir, point / "predict", ccfg, "reason"))
     values, units = metric_values(ev["eval"], ctx.presets)
-    stats = refine["primitive_stats"]
-    reused = bool(warm.get("reused") and refine.get("reused") and boot.get("reused") and ev_reused)
+    stats, warm = refined.record["primitive_stats"], warm_stage.record
+    reused = bool(warm_stage.reused and refined.reused and boot.reused and ev_reused)
     return {"value": cell.value, "seed": cell.seed, "cell": cell.name, "dir": str(point), "warm_dir": str(wdir),
             "k": ccfg.refine.k, "d": ccfg.warmstart.d, "config": ccfg.to_dict(), "metrics": values, "units": units,
             "counts": _counts(ev["eval"], ctx.presets[0]), "refined_freq":
@@ -355,7 +351,7 @@ def run_cell(ctx: _Ctx, cell: Cell) -> dict[str, Any]:
 
 def _baseline_methods(cfg: RecipeConfig) -> list[Any]:
     """The demo's methods except the ablated stage (``bootstrap``), filtered as the demo filters them."""
-    from rbencore_nav.recipe.demo import METHODS, method_enabled
+    from rbencore_nav.recipe.methods import METHODS, method_enabled
 
     return [m for m in METHODS if m.run != "bootstrap" and method_enabled(m, cfg)]
 
@@ -373,11 +369,9 @@ def run_baselines(ctx: _Ctx) -> dict[str, dict[str, Any]]:
             key = {"zeroshot": str(ctx.base), **ctx.eval_key(ctx.cfg, "base", m.mode)}
 
             def make(pdir: Path = pdir) -> dict[str, Any]:
-                p, mcfg = ctx.cfg.predict, ctx.cfg.model
-                pred = predict_zero_shot(ctx.base, list(ctx.data.val), pdir, types=ctx.data.types,
-                                         max_new_tokens=p.max_new_tokens, batch_size=p.batch_size,
-                                         min_pixels=mcfg.min_pixels, max_pixels=mcfg.max_pixels)
-                return {"predict": pred, "eval": ctx.evaluate(pdir / "predictions.jsonl")}
+                pred = predict_zero_shot(ctx.base, list(ctx.data.val), pdir, ctx.cfg.predict, model=ctx.cfg.model,
+                                         types=ctx.data.types)
+                return {"predict": dict(pred.summary), "eval": ctx.evaluate(pred.predictions_file)}
         elif m.run in STAGES:
             # the random-primitives baseline IS the shared warm start when there is one (same config and seed)
             shared = ctx.out / "warmstart" / "shared"
@@ -385,7 +379,7 @@ def run_baselines(ctx: _Ctx) -> dict[str, dict[str, Any]]:
             parent = STAGES[m.run].parent  # all_noreason continues the all run (trained first: METHODS order)
             rec = run_train_stage(ctx.cfg, m.run, rdir, ctx.data, ctx.base, overwrite=ctx.overwrite,
                                   parent=None if parent is None else root / parent)
-            key = ctx.eval_key(ctx.cfg, rec["config_hash"], m.mode)
+            key = ctx.eval_key(ctx.cfg, rec.config_hash, m.mode)
 
             def make(rdir: Path = rdir, pdir: Path = pdir, mode: str = m.mode) -> dict[str, Any]:
                 return ctx.predict_eval(rdir, pdir, ctx.cfg, mode)

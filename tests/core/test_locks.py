@@ -108,13 +108,13 @@ def test_reentrant_within_one_process(tmp_path):
 
 
 def test_refine_shard_is_never_written_by_two_processes(tmp_path):
-    from rbencore_nav.encore.runner import refine_to_jsonl
+    from rbencore_nav.encore.runner import RefineSettings, refine_to_jsonl
 
     shard = tmp_path / "refined.rank0-of-1.jsonl"
     holder = Holder(tmp_path, name=f".{shard.name}.lock")
     try:
         with pytest.raises(FolderBusyError, match=rf"refine shard {shard.name} in .* in use by PID {holder.pid}"):
-            refine_to_jsonl([], object(), 2, shard, seed=0)
+            refine_to_jsonl([], object(), shard, RefineSettings(k=2, seed=0))
     finally:
         holder.release()
     assert not shard.exists()  # refused before anything was written

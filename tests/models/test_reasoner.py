@@ -324,7 +324,7 @@ def test_refined_records_byte_identical_for_any_rows_per_pass(trained, tmp_path)
     demonstration."""
     from dataclasses import replace
 
-    from rbencore_nav.encore.runner import refine_to_jsonl
+    from rbencore_nav.encore.runner import RefineSettings, refine_to_jsonl
 
     r = trained["r"]
     old = r.config
@@ -333,7 +333,7 @@ def test_refined_records_byte_identical_for_any_rows_per_pass(trained, tmp_path)
         for rows, chunk in ((1, 3), (2, 3), (16, 3), (16, 1)):
             r.config = replace(old, max_rows_per_pass=rows)
             path = tmp_path / f"rows{rows}_chunk{chunk}.jsonl"
-            refine_to_jsonl(DEMOS, r, 4, path, seed=7, temperature=1.0, batch_size=chunk,
+            refine_to_jsonl(DEMOS, r, path, RefineSettings(k=4, seed=7, temperature=1.0, batch_size=chunk),
                             trace_to_dict=lambda t: t.to_dict())
             outputs[(rows, chunk)] = [json.loads(line) for line in path.read_text().splitlines()]
     finally:

@@ -3,6 +3,7 @@ predict -> NaviTrace evaluation of the held-out samples only."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 from pathlib import Path
@@ -117,8 +118,8 @@ def test_recipe_end_to_end(nav_root: Path, nav_cfg: RecipeConfig, monkeypatch: p
     assert len(data.train) == 4 and len(data.val) == 8
     base = resolve_base(nav_cfg, nav_root, data.train, data.types)
     warm = run_train_stage(nav_cfg, "warmstart", nav_root / "warm", data, base)
-    assert warm["train"]["steps"] == 3 and sum(warm["sequence_kinds"].values()) == 4 * 8
-    assert set(warm["sequence_kinds"]) <= {"prior", "posterior"}
+    assert warm.record["train"]["steps"] == 3 and sum(warm.record["sequence_kinds"].values()) == 4 * 8
+    assert set(warm.record["sequence_kinds"]) <= {"prior", "posterior"}
 
     received: list[float] = []  # the temperature each sampling step divides the logits by (not the echoed config)
     step = sampling._gumbel_step
@@ -134,14 +135,14 @@ def test_recipe_end_to_end(nav_root: Path, nav_cfg: RecipeConfig, monkeypatch: p
     rows = [json.loads(x) for x in (nav_root / "refine" / "refined.jsonl").read_text().splitlines()]
     assert [r["demo_id"] for r in rows] == [d.id for d in data.train]
     assert all(len(r["candidates"]) == 2 and abs(sum(r["weights"]) - 1) < 1e-9 for r in rows)
-    assert out["k"] == 2 and out["temperature"] == 0.7
-    assert [p["name"] for p in out["primitive_stats"]["primitives"]] == [t.name for t in data.types]
+    assert out.record["k"] == 2 and out.record["temperature"] == 0.7
+    assert [p["name"] for p in out.record["primitive_stats"]["primitives"]] == [t.name for t in data.types]
 
-    boot = run_train_stage(nav_cfg, "bootstrap", nav_root / "boot", data, base,
-                           refined=str(nav_root / "refine" / "refined.jsonl"))
-    assert boot["sequence_kinds"] == {"prior": 4}
+    boot = run_train_stage(nav_cfg, "bootstrap", nav_root / "boot", data, base, refined=out.refined)
+    assert boot.record["sequence_kinds"] == {"prior": 4}
 
-    summary = predict_run(nav_root / "boot", list(data.val), nav_root / "pred", max_new_tokens=32, batch_size=8)
+    predict = dataclasses.replace(nav_cfg.predict, max_new_tokens=32, batch_size=8)
+    summary = predict_run(nav_root / "boot", list(data.val), nav_root / "pred", predict).summary
     preds = [json.loads(x) for x in (nav_root / "pred" / "predictions.jsonl").read_text().splitlines()]
     assert [(p["sample_id"], p["embodiment"]) for p in preds] == _keys(data.val)
     assert all(p["trace"] is None or (isinstance(p["trace"], list) and np.asarray(p["trace"]).shape[1:] == (2,))

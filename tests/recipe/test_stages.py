@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from rbencore_nav.recipe.config import load_config
-from rbencore_nav.recipe.stages import STAGE_FILE, adapter_digest, run_refine, run_train_stage
+from rbencore_nav.recipe.stages import STAGE_FILE, RefinedTraces, adapter_digest, run_refine, run_train_stage
 
 REPO = Path(__file__).resolve().parents[2]
 TINY_OVERRIDES = ["data.max_train=4", "data.max_val=3", "warmstart.m=2", "train.max_steps=3", "train.batch_size=4",
@@ -22,8 +22,8 @@ TINY_OVERRIDES = ["data.max_train=4", "data.max_val=3", "warmstart.m=2", "train.
 
 
 def test_warmstart_record_and_adapter(tiny_recipe: dict) -> None:
-    rec, warm = tiny_recipe["warm"], tiny_recipe["warm_dir"]
-    assert rec["stage"] == "warmstart" and rec["train"]["steps"] == 3
+    rec, warm = tiny_recipe["warm"].record, tiny_recipe["warm_dir"]
+    assert tiny_recipe["warm"].run_dir == warm and rec["stage"] == "warmstart" and rec["train"]["steps"] == 3
     assert set(rec["sequence_kinds"]) <= {"prior", "posterior"} and sum(rec["sequence_kinds"].values()) == 8
     assert (warm / "adapter" / "adapter_model.safetensors").is_file()
     assert "trained 3 steps" in (warm / "log.txt").read_text()
@@ -33,14 +33,14 @@ def test_warmstart_record_and_adapter(tiny_recipe: dict) -> None:
 
 def test_finished_stage_is_skipped_by_its_recorded_hash(tiny_recipe: dict, tiny_cfg) -> None:
     d = tiny_recipe
-    assert d["warm"]["reused"] is False
+    assert d["warm"].reused is False
     digest = adapter_digest(d["warm_dir"])
     again = run_train_stage(tiny_cfg, "warmstart", d["warm_dir"], d["data"], d["base"])
-    assert again["reused"] is True and again["config_hash"] == d["warm"]["config_hash"]
+    assert again.reused is True and again.config_hash == d["warm"].config_hash and again.record == d["warm"].record
     assert adapter_digest(d["warm_dir"]) == digest
     # a field no training stage depends on does not change the stage's identity
     other = load_config(REPO / "configs" / "tiny_driving.yaml", [*TINY_OVERRIDES, "refine.k=5", "predict.batch_size=2"])
-    assert run_train_stage(other, "warmstart", d["warm_dir"], d["data"], d["base"])["reused"] is True
+    assert run_train_stage(other, "warmstart", d["warm_dir"], d["data"], d["base"]).reused is True
 
 
 def test_changed_config_or_input_is_refused_unless_overwrite(tiny_recipe: dict, tmp_path: Path) -> None:
@@ -57,7 +57,7 @@ def test_changed_config_or_input_is_refused_unless_overwrite(tiny_recipe: dict, 
         run_train_stage(load_config(REPO / "configs" / "tiny_driving.yaml", TINY_OVERRIDES), "warmstart", run,
                         fewer, d["base"])
     rec = run_train_stage(changed, "warmstart", run, d["data"], d["base"], overwrite=True)
-    assert rec["reused"] is False and rec["config"]["recipe"]["train"]["lr"] == 0.01
+    assert rec.reused is False and rec.record["config"]["recipe"]["train"]["lr"] == 0.01
     assert adapter_digest(run) != adapter_digest(d["warm_dir"])
 
 
@@ -70,18 +70,27 @@ def test_refine_bootstrap_predict(tiny_recipe: dict, tiny_cfg, tmp_path: Path) -
     rows = [json.loads(x) for x in (tmp_path / "refine" / "refined.jsonl").read_text().splitlines()]
     assert [r["demo_id"] for r in rows] == [x.id for x in d["data"].train]
     assert all(abs(sum(r["weights"]) - 1) < 1e-9 and len(r["candidates"]) == 3 for r in rows)
-    names = [p["name"] for p in out["primitive_stats"]["primitives"]]
+    names = [p["name"] for p in out.record["primitive_stats"]["primitives"]]
     assert names == [t.name for t in d["data"].types]
-    boot = run_train_stage(tiny_cfg, "bootstrap", tmp_path / "boot", d["data"], d["base"],
-                           refined=str(tmp_path / "refine" / "refined.jsonl"))
-    assert boot["sequence_kinds"] == {"prior": 4}
+    # the refined traces in memory are the file's records (the bootstrap trains on them without re-reading)
+    assert out.refined.records == RefinedTraces.read(tmp_path / "refine" / "refined.jsonl").records
+    assert [r.demo_id for r in out.refined.records] == [x.id for x in d["data"].train]
+    boot = run_train_stage(tiny_cfg, "bootstrap", tmp_path / "boot", d["data"], d["base"], refined=out.refined)
+    assert boot.record["sequence_kinds"] == {"prior": 4}
     n_bad = sum(not r["candidates"][r["index"]]["well_formed"] for r in rows)
-    assert boot["n_malformed"] == n_bad  # drawn candidates that are not well formed are trained as sampled text
-    summary = predict_run(tmp_path / "boot", list(d["data"].val), tmp_path / "pred", max_new_tokens=16)
+    assert boot.record["n_malformed"] == n_bad  # drawn candidates not well formed are trained as sampled text
+    again = run_refine(tiny_cfg, d["warm_dir"], tmp_path / "refine", d["data"])  # reused: the file read back
+    assert again.reused and again.refined.records == out.refined.records
+    reread = RefinedTraces.read(tmp_path / "refine" / "refined.jsonl")
+    assert run_train_stage(tiny_cfg, "bootstrap", tmp_path / "boot", d["data"], d["base"], refined=reread).reused
+    result = predict_run(tmp_path / "boot", list(d["data"].val), tmp_path / "pred",
+                         dataclasses.replace(tiny_cfg.predict, max_new_tokens=16))
+    summary = result.summary
     rows_p = [json.loads(x) for x in (tmp_path / "pred" / "predictions.jsonl").read_text().splitlines()]
     per = [json.loads(x) for x in (tmp_path / "pred" / "per_sample.jsonl").read_text().splitlines()]
     assert [r["token"] for r in rows_p] == [x.id for x in d["data"].val]
     assert [r["parse_failed"] for r in rows_p] == [r["parse_failed"] for r in per]
+    assert [p.to_dict() for p in result.predictions] == per  # the predictions in memory are the per-sample rows
     assert summary["n_samples"] == 3 and summary["n_parse_failed"] == sum(r["parse_failed"] for r in per)
     for r in rows_p:  # a failed parse carries the stationary fallback, a parsed one the model's numbers
         assert np.asarray(r["trajectory"]).shape == (6, 2)
@@ -131,5 +140,6 @@ def test_refine_resumes_after_interruption(tiny_recipe: dict, tiny_cfg, tmp_path
     assert (cut / shard.name).read_text() == shard.read_text()
     assert (cut / "refined.jsonl").read_text() == (full / "refined.jsonl").read_text()
     # the two complete records were reused, the torn third and the fourth were written again
-    assert (out["shard"]["n_resumed"], out["shard"]["n_written"], out["shard"]["truncated_bytes"]) == \
+    shard_rep = out.record["shard"]
+    assert (shard_rep["n_resumed"], shard_rep["n_written"], shard_rep["truncated_bytes"]) == \
         (2, 2, len(lines[2][: len(lines[2]) // 2].encode()))
