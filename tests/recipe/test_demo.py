@@ -91,7 +91,8 @@ def test_demo_tables_on_a_hand_made_bundle(tmp_path: Path) -> None:
 
     from rbencore_nav.evaluation.gt_bundle import save_planning_bundle
     from rbencore_nav.evaluation.reference_files import load_planning_gt
-    from rbencore_nav.recipe.demo import evaluate_predictions, summary_table
+    from rbencore_nav.recipe.demo import summary_table
+    from rbencore_nav.recipe.methods import score_predictions
 
     steps = np.arange(1, 7)[:, None]
     gt_traj = np.stack([np.hstack([np.zeros((6, 1)), 5.0 * steps])] * 3)  # 5 m forward per 0.5 s
@@ -104,7 +105,9 @@ def test_demo_tables_on_a_hand_made_bundle(tmp_path: Path) -> None:
     rows = [{"token": t, "trajectory": p.tolist(), "parse_failed": t == "c"} for t, p in zip("abc", pred, strict=True)]
     (tmp_path / "m").mkdir()
     (tmp_path / "m" / "predictions.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
-    ev = evaluate_predictions(tmp_path / "m" / "predictions.jsonl", gt, ("uniad", "stp3"))
+    scores = score_predictions(tmp_path / "m" / "predictions.jsonl", gt, ("uniad", "stp3"))
+    assert [r["sample_id"] for r in scores.reports["uniad"].rows] == ["a", "b", "c"]  # per-scene rows kept in memory
+    ev = scores.to_dict()
     l2 = ev["uniad"]["summary"]["l2"]
     # UniAD: value at 1 / 2 / 3 s, mean over the 3 scenes: (1 + 0 + 10) / 3, (1 + 0 + 20) / 3, (1 + 0 + 30) / 3
     assert [l2["1s"], l2["2s"], l2["3s"]] == pytest.approx([11 / 3, 7.0, 31 / 3])

@@ -143,3 +143,29 @@ def test_refine_resumes_after_interruption(tiny_recipe: dict, tiny_cfg, tmp_path
     shard_rep = out.record["shard"]
     assert (shard_rep["n_resumed"], shard_rep["n_written"], shard_rep["truncated_bytes"]) == \
         (2, 2, len(lines[2][: len(lines[2]) // 2].encode()))
+
+
+def test_a_refine_folder_from_another_sampler_or_format_is_not_reused(tiny_recipe: dict, tiny_cfg, tmp_path: Path,
+                                                                      monkeypatch: pytest.MonkeyPatch) -> None:
+    from rbencore_nav.encore import runner
+    from rbencore_nav.models import reasoner
+
+    d = tiny_recipe
+    first = run_refine(tiny_cfg, d["warm_dir"], tmp_path / "refine", d["data"])
+    assert (first.record["config"]["sampler"], first.record["config"]["format"]) == \
+        (reasoner.SAMPLER_VERSION, runner.REFINE_FORMAT_VERSION)
+    line = json.loads((tmp_path / "refine" / "refined.jsonl").read_text().splitlines()[0])
+    assert line["run"]["sampler"] == reasoner.SAMPLER_VERSION and line["run"]["format"] == runner.REFINE_FORMAT_VERSION
+    assert run_refine(tiny_cfg, d["warm_dir"], tmp_path / "refine", d["data"]).reused
+    monkeypatch.setattr(reasoner, "SAMPLER_VERSION", reasoner.SAMPLER_VERSION + 1)  # a newer sampler
+    with pytest.raises(ValueError, match=r"another config or other inputs \(sampler\)"):
+        run_refine(tiny_cfg, d["warm_dir"], tmp_path / "refine", d["data"])
+    monkeypatch.undo()
+    monkeypatch.setattr(runner, "REFINE_FORMAT_VERSION", runner.REFINE_FORMAT_VERSION + 1)
+    with pytest.raises(ValueError, match=r"\(format\)"):
+        run_refine(tiny_cfg, d["warm_dir"], tmp_path / "refine", d["data"])
+    # an interrupted shard of the old format is not resumed either: its lines name another run
+    (tmp_path / "refine" / "stage.json").unlink()
+    (tmp_path / "refine" / "refined.jsonl").unlink()
+    with pytest.raises(ValueError, match="comes from run"):
+        run_refine(tiny_cfg, d["warm_dir"], tmp_path / "refine", d["data"])
