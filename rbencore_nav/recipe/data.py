@@ -10,7 +10,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -67,8 +67,25 @@ def load_demos_jsonl(path: str | Path, *, allow_external_paths: bool = False) ->
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"demonstrations file not found: {path}")
+    return demos_from_records(read_jsonl(path), path, allow_external_paths=allow_external_paths)
+
+
+def demos_from_records(records: Iterable[Mapping[str, Any]], path: str | Path, *,
+                       allow_external_paths: bool = False) -> list[Demonstration]:
+    """Demonstrations from ``Demonstration.to_dict()`` records: those of the JSONL file ``path`` (read, or still in
+    memory from the writer that wrote them there), image paths resolved as :func:`load_demos_jsonl` resolves them.
+
+    Args:
+        records: The records, in the file's line order.
+        path: The JSONL file they belong to (errors name its lines; image paths are resolved against its folder).
+        allow_external_paths: See :func:`load_demos_jsonl`.
+
+    Returns:
+        The demonstrations, with absolute resolved image paths.
+    """
+    path = Path(path)
     out = []
-    for i, rec in enumerate(read_jsonl(path), 1):
+    for i, rec in enumerate(records, 1):
         try:
             demo = Demonstration.from_dict(rec)
         except (ValueError, TypeError, KeyError) as exc:
@@ -99,27 +116,27 @@ def _cap(demos: list[Demonstration], n: int) -> tuple[Demonstration, ...]:
     return tuple(demos[:n] if n > 0 else demos)
 
 
-def cached_folder(out: Path, identity: dict[str, Any], build: Callable[[], Any], what: str) -> bool:
+def cached_folder(out: Path, identity: dict[str, Any], build: Callable[[], Any], what: str) -> tuple[bool, Any]:
     """Reuse the data folder ``out`` when its stamp (:data:`CACHE_FILE`) was made from ``identity``, else run
     ``build()`` (which writes the folder) and stamp it.
 
     Args:
         out: The data folder.
         identity: What its content depends on (JSON-serialisable).
-        build: Writes the folder's files.
+        build: Writes the folder's files; what it returns is handed back.
         what: The data's name, for the log.
 
     Returns:
-        True when the folder was reused.
+        ``(reused, built)``: whether the folder was reused, and ``build()``'s result (None when reused).
     """
     stamp = out / CACHE_FILE
     if check_cache(stamp, identity).valid:
         log.info("reusing %s in %s", what, out)
-        return True
+        return True, None
     stamp.unlink(missing_ok=True)  # a folder half rewritten by a failed build must not look valid
-    build()
+    built = build()
     atomic_write_json(stamp, identity_record(identity))
-    return False
+    return False, built
 
 
 def _highway(cfg: RecipeConfig, root: Path) -> DataBundle:
@@ -131,17 +148,24 @@ def _highway(cfg: RecipeConfig, root: Path) -> DataBundle:
             "steps_per_episode": cfg.data.highway_steps, "seed": cfg.data.highway_seed,
             "dev_fraction": cfg.data.highway_dev_fraction, "test_fraction": cfg.data.highway_test_fraction,
             "generator": GENERATOR_VERSION}
-    cached_folder(out, want, lambda: generate_highway_demos(
+    _, report = cached_folder(out, want, lambda: generate_highway_demos(
         out, n_episodes=want["n_episodes"], steps_per_episode=want["steps_per_episode"], seed=want["seed"],
         dev_fraction=want["dev_fraction"], test_fraction=want["test_fraction"]), "highway data")
+
+    def split(name: str) -> list[Demonstration]:
+        """One split: the records just generated (still in memory), else the cached folder's file."""
+        if report is None:
+            return load_demos_jsonl(out / f"{name}.jsonl")
+        return demos_from_records([r for r in report.records if r["meta"]["split"] == name], out / f"{name}.jsonl")
+
     types = _types(cfg, primitive_set("driving", extra=[WEATHER, *cfg.data.extra_primitives]))
     held = out / f"{cfg.data.eval_split}.jsonl"
-    val = load_demos_jsonl(held)
+    val = split(cfg.data.eval_split)
     if not val:
         raise ValueError(f"{held}: the {cfg.data.eval_split} split is empty (config data.highway_"
                          f"{cfg.data.eval_split}_fraction is 0 or too small for data.highway_episodes)")
     log.info("highway: evaluating the %s split (%d scenes)", cfg.data.eval_split, min(len(val), cfg.data.max_val or len(val)))
-    return DataBundle(_cap(load_demos_jsonl(out / "train.jsonl"), cfg.data.max_train),
+    return DataBundle(_cap(split("train"), cfg.data.max_train),
                       _cap(val, cfg.data.max_val), types, str(out / "eval_bundle"), "highway")
 
 
@@ -155,9 +179,10 @@ def _nuscenes_sample(cfg: RecipeConfig, root: Path) -> DataBundle:
         annotations = src / f"data_samples_{split}.json"
         want = {"source": "nuscenes-sample", "split": split, "annotations": file_digest(annotations),
                 "split_file": file_digest(src / "split.json"), "images": _folder_digests(src / "images")}
-        cached_folder(out, want, lambda a=annotations, o=out, s=split: convert_nuscenes(
-            a, split_file=src / "split.json", split=s, images_dir=src / "images", out_dir=o),
-                      f"converted nuScenes sample ({split})")
+        def convert(a: Path = annotations, o: Path = out, s: str = split) -> None:
+            convert_nuscenes(a, split_file=src / "split.json", split=s, images_dir=src / "images", out_dir=o)
+
+        cached_folder(out, want, convert, f"converted nuScenes sample ({split})")
         splits[split] = load_demos_jsonl(out / "demos.jsonl")
     return DataBundle(_cap(splits["train"], cfg.data.max_train), _cap(splits["val"], cfg.data.max_val),
                       _types(cfg), str(root / "data" / "nuscenes_val" / "eval_bundle"), "nuscenes-sample")

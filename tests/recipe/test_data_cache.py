@@ -23,10 +23,10 @@ def test_cached_folder_builds_once_and_rebuilds_when_the_identity_changes(tmp_pa
         built.append(n)
 
     out = tmp_path / "out"
-    assert cached_folder(out, {"episodes": 2}, lambda: build(1), "data") is False
-    assert cached_folder(out, {"episodes": 2}, lambda: build(2), "data") is True
+    assert cached_folder(out, {"episodes": 2}, lambda: build(1), "data") == (False, None)
+    assert cached_folder(out, {"episodes": 2}, lambda: build(2), "data") == (True, None)
     assert built == [1] and (out / "demos.jsonl").read_text() == "1\n"
-    assert cached_folder(out, {"episodes": 3}, lambda: build(3), "data") is False
+    assert cached_folder(out, {"episodes": 3}, lambda: build(3) or "made", "data") == (False, "made")
     assert built == [1, 3] and json.loads((out / CACHE_FILE).read_text()) == identity_record({"episodes": 3})
 
 
@@ -40,7 +40,7 @@ def test_a_failed_build_leaves_no_valid_stamp(tmp_path: Path) -> None:
     with pytest.raises(RuntimeError, match="disk full"):
         cached_folder(out, {"v": 2}, fail, "data")
     assert not (out / CACHE_FILE).exists()  # neither identity is claimed by the half-written folder
-    assert cached_folder(out, {"v": 1}, lambda: None, "data") is False
+    assert cached_folder(out, {"v": 1}, lambda: None, "data") == (False, None)
 
 
 def test_the_converted_nuscenes_sample_is_reused_by_its_input_digests(tmp_path: Path) -> None:
@@ -59,3 +59,19 @@ def test_the_converted_nuscenes_sample_is_reused_by_its_input_digests(tmp_path: 
     (demos.parent / CACHE_FILE).write_text(json.dumps(identity_record(stale)))
     demos.write_text("")
     assert prepare_data(cfg, tmp_path) == first and demos.read_text()
+
+
+def test_generated_highway_data_in_memory_equals_the_cached_files(tmp_path: Path) -> None:
+    from rbencore_nav.recipe.stages import data_digest
+
+    over = ["data.highway_episodes=2", "data.highway_steps=3", "data.highway_dev_fraction=0.5"]
+    cfg = load_config(REPO / "configs" / "tiny_highway.yaml", over)
+    made = prepare_data(cfg, tmp_path)  # generated: the demonstrations come from memory
+    assert made.train and made.val
+    stamp = tmp_path / "data" / "highway" / CACHE_FILE
+    assert json.loads(stamp.read_text())["config"]["n_episodes"] == 2
+    read = prepare_data(cfg, tmp_path)  # reused: read back from the files
+    assert read == made and data_digest(read) == data_digest(made)
+    assert [json.dumps(d.to_dict(), sort_keys=True) for d in read.val] == \
+        [json.dumps(d.to_dict(), sort_keys=True) for d in made.val]
+    assert all(Path(p).is_absolute() and Path(p).is_file() for d in made.train for p in d.context.images)

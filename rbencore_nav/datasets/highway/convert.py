@@ -27,7 +27,7 @@ import time
 from collections import Counter
 from collections.abc import Mapping, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from functools import partial
 from pathlib import Path
 from typing import Any
@@ -71,6 +71,8 @@ class HighwayReport:
         bundle: Eval-bundle folder, or None when it could not be written (see ``bundle_note``).
         bundle_note: Why the bundle is missing ("" otherwise).
         config: The resolved generation config.
+        records: The demonstrations written, as ``Demonstration.to_dict()`` records in ``demos.jsonl`` order (in
+            memory for the caller; not part of :meth:`to_dict`).
     """
 
     out_dir: str
@@ -88,11 +90,13 @@ class HighwayReport:
     bundle: str | None
     bundle_note: str = ""
     config: Mapping[str, Any] = field(default_factory=dict)
+    records: tuple[Mapping[str, Any], ...] = field(default=(), repr=False, compare=False)
 
     def to_dict(self) -> dict[str, Any]:
-
-        """The record as a JSON-ready dict (the inverse of :meth:`from_dict`)."""
-        return asdict(self)
+        """The record as a JSON-ready dict without the demonstrations (the inverse of :meth:`from_dict`)."""
+        d = asdict(replace(self, records=()))
+        del d["records"]
+        return d
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> HighwayReport:
@@ -277,7 +281,7 @@ def generate_highway_demos(out_dir: str | Path, *, n_episodes: int, steps_per_ep
         label_distribution=label_distribution(records),
         timings={"simulate": t_sim - t0, "retrieve": t_ret - t_sim, "write": t_end - t_ret, "total": t_end - t0,
                  "demos_per_s": len(records) / max(t_end - t0, 1e-9), "workers": workers},
-        bundle=None if bundle is None else str(bundle), bundle_note=note, config=run_cfg)
+        bundle=None if bundle is None else str(bundle), bundle_note=note, config=run_cfg, records=tuple(records))
     atomic_write_json(out / "report.json", {**report.to_dict(), "env": env_block(run_cfg)})
     logger.info("highway: %d demos (%d train / %d dev / %d test) in %.1f s", len(records), report.n_train,
                 report.n_dev, report.n_test, t_end - t0)
