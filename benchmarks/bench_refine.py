@@ -23,12 +23,12 @@ Usage:
 from __future__ import annotations
 
 import argparse
-import json
 import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
+from bench_report import report_ratios
 
 
 def synthetic_demos(n: int, image_dir: Path, seed: int) -> tuple[list, tuple]:
@@ -150,7 +150,6 @@ def main(argv: list[str] | None = None) -> int:
 
     import torch
 
-    from rbencore_nav.core.provenance import env_block
     from rbencore_nav.encore.dropout import build_warmstart
     from rbencore_nav.models.reasoner import Qwen3VLReasoner
 
@@ -178,12 +177,9 @@ def main(argv: list[str] | None = None) -> int:
               f"{row['tokens_per_s']:>10.1f}")
     ratios = {"propose_vs_raw_tokens_per_s": rows["propose"]["tokens_per_s"] / rows["raw_generate"]["tokens_per_s"],
               "propose_vs_naive_demos_per_s": rows["propose"]["demos_per_s"] / rows["naive"]["demos_per_s"]}
-    print(f"propose / raw generate tokens/s: {ratios['propose_vs_raw_tokens_per_s']:.2f} (target >= 0.80)")
-    print(f"propose / naive demos/s:         {ratios['propose_vs_naive_demos_per_s']:.2f}")
-    if args.json:
-        args.json.write_text(json.dumps({"config": {**vars(args), "json": str(args.json)}, "paths": rows,
-                                         "ratios": ratios, "env": env_block({**vars(args), "json": None})}, indent=2))
-    return 0
+    return report_ratios(args, rows, ratios, {"propose_vs_raw_tokens_per_s": "propose / raw generate tokens/s "
+                                              "(target >= 0.80)",
+                                              "propose_vs_naive_demos_per_s": "propose / naive demos/s"})
 
 
 if __name__ == "__main__":

@@ -22,13 +22,13 @@ Usage:
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
+from bench_report import report_ratios
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
@@ -90,7 +90,6 @@ def main(argv: list[str] | None = None) -> int:
 
     import torch
 
-    from rbencore_nav.core.provenance import env_block
     from rbencore_nav.encore.dropout import build_warmstart
 
     torch.set_num_threads(args.threads)
@@ -117,13 +116,9 @@ def main(argv: list[str] | None = None) -> int:
               "ours_grouped_vs_bare_grouped": table["ours_grouped"]["tokens_per_s"]
               / table["bare_grouped"]["tokens_per_s"],
               "ours_vs_full_logits": table["ours"]["tokens_per_s"] / table["full_logits"]["tokens_per_s"]}
-    print(f"ours / bare grouped:          {ratios['ours_vs_bare_grouped']:.2f} (target >= 0.80)")
-    print(f"ours grouped / bare grouped:  {ratios['ours_grouped_vs_bare_grouped']:.2f}")
-    print(f"ours / full-logits loop:      {ratios['ours_vs_full_logits']:.2f}")
-    if args.json:
-        args.json.write_text(json.dumps({"config": {**vars(args), "json": str(args.json)}, "paths": table,
-                                         "ratios": ratios, "env": env_block({**vars(args), "json": None})}, indent=2))
-    return 0
+    return report_ratios(args, table, ratios, {"ours_vs_bare_grouped": "ours / bare grouped (target >= 0.80)",
+                                               "ours_grouped_vs_bare_grouped": "ours grouped / bare grouped",
+                                               "ours_vs_full_logits": "ours / full-logits loop"})
 
 
 def _ours(reasoner, seqs, args, grouped: bool, out: Path) -> tuple[float, int]:

@@ -23,6 +23,18 @@ def add_recipe_arguments(p: argparse.ArgumentParser) -> None:
                         "(default: refuse before loading any weights)")
 
 
+def add_overwrite_argument(p: argparse.ArgumentParser, finished: str) -> None:
+    """``--overwrite``: replace a finished ``finished`` in ``--run-dir`` made from other inputs (default: refuse).
+
+    Args:
+        p: The subcommand's parser.
+        finished: What the run folder holds, with what it depends on (for the help text).
+    """
+    p.add_argument("--overwrite", action="store_true",
+                   help=f"replace a finished {finished} in --run-dir (default: refuse; the same config and inputs "
+                        "skip it, an interrupted run resumes)")
+
+
 def cuda_free_gib() -> float | None:
     """Free memory of this process's GPU (``LOCAL_RANK``) in GiB, or None without CUDA."""
     import os

@@ -16,7 +16,13 @@ import argparse
 import json
 from pathlib import Path
 
-from rbencore_nav.cli.recipe_args import add_recipe_arguments, load_recipe, memory_check, show_config
+from rbencore_nav.cli.recipe_args import (
+    add_overwrite_argument,
+    add_recipe_arguments,
+    load_recipe,
+    memory_check,
+    show_config,
+)
 
 HELP = "refine reasoning traces by importance resampling (Alg. 2)"
 
@@ -25,9 +31,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     add_recipe_arguments(p)
     p.add_argument("--warm-run", type=Path, help="run directory of the warmstart stage")
     p.add_argument("--run-dir", type=Path, help="output run directory")
-    p.add_argument("--overwrite", action="store_true",
-                   help="replace a finished refinement in --run-dir made with another config, warm start or data "
-                        "(default: refuse; the same inputs skip it, an interrupted run resumes)")
+    add_overwrite_argument(p, "refinement made with another config, warm start or data")
 
 
 def run(args: argparse.Namespace) -> int:

@@ -23,7 +23,13 @@ import argparse
 import json
 from pathlib import Path
 
-from rbencore_nav.cli.recipe_args import add_recipe_arguments, load_recipe, memory_check, show_config
+from rbencore_nav.cli.recipe_args import (
+    add_overwrite_argument,
+    add_recipe_arguments,
+    load_recipe,
+    memory_check,
+    show_config,
+)
 
 STAGES = ("warmstart", "bootstrap", "all", "noreason", "all_noreason")
 HELP = "train a stage: warmstart | bootstrap | all | noreason | all_noreason"
@@ -37,9 +43,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--refined", type=Path, help="refined.jsonl from `rbencore-nav refine` (stage bootstrap)")
     p.add_argument("--parent", type=Path, help="run directory of the stage this one continues (all_noreason: the "
                    "all run)")
-    p.add_argument("--overwrite", action="store_true",
-                   help="replace a finished stage in --run-dir that was made with another config or other inputs "
-                        "(default: refuse; the same config and inputs skip the stage)")
+    add_overwrite_argument(p, "stage made with another config or other inputs")
 
 
 def run(args: argparse.Namespace) -> int:

@@ -185,6 +185,15 @@ def max_generation_rows(arch: ArchSummary, *, free_bytes: float, prompt_len: int
     return max(0, int((free_bytes - RESERVE_GIB * GIB) // row))
 
 
+def _pass_sizes(arch: ArchSummary, params: int, trainable: int, prompt_len: int, new_tokens: int,
+                dtype: str) -> tuple[int, int, int, int, list[MemoryLine]]:
+    """Dtype bytes, KV bytes per token, sequence length, prefill bytes per token and the weight lines of a pass."""
+    b = DTYPE_BYTES[dtype]
+    lines = [MemoryLine("weights", params * b, f"{params:,} x {b} B"),
+             MemoryLine("LoRA weights", trainable * 4.0, f"{trainable:,} x 4 B")]
+    return b, arch.kv_bytes_per_token(b), prompt_len + new_tokens, prefill_bytes_per_token(arch, b), lines
+
+
 def generation_memory(arch: ArchSummary, *, params: int, trainable: int, rows: int, prompt_len: int,
                       new_tokens: int, dtype: str, title: str) -> MemoryEstimate:
     """Per-GPU memory of one generation pass (refine / predict run data-parallel: a full replica per GPU).
@@ -197,13 +206,8 @@ def generation_memory(arch: ArchSummary, *, params: int, trainable: int, rows: i
         dtype: Weight / cache dtype.
         title: Label (``"refine sample"``, ``"predict generate"``).
     """
-    b = DTYPE_BYTES[dtype]
-    kv = arch.kv_bytes_per_token(b)
-    seq = prompt_len + new_tokens
-    pre = prefill_bytes_per_token(arch, b)
-    lines = [MemoryLine("weights", params * b, f"{params:,} x {b} B"),
-             MemoryLine("LoRA weights", trainable * 4.0, f"{trainable:,} x 4 B"),
-             MemoryLine("KV cache", rows * seq * kv, f"{rows} rows x {seq:,} tokens x {kv:,} B"),
+    b, kv, seq, pre, lines = _pass_sizes(arch, params, trainable, prompt_len, new_tokens, dtype)
+    lines += [MemoryLine("KV cache", rows * seq * kv, f"{rows} rows x {seq:,} tokens x {kv:,} B"),
              MemoryLine("prefill working set (one layer)", rows * prompt_len * pre,
                         f"{rows} rows x {prompt_len:,} tokens x {pre:,} B"),
              MemoryLine("sampling logits", rows * arch.vocab * float(SAMPLING_LOGIT_BYTES),
@@ -225,13 +229,8 @@ def scoring_memory(arch: ArchSummary, *, params: int, trainable: int, rows: int,
         dtype: Weight / cache dtype.
         title: Label (``"refine score"``).
     """
-    b = DTYPE_BYTES[dtype]
-    kv = arch.kv_bytes_per_token(b)
-    seq = prompt_len + new_tokens
-    pre = prefill_bytes_per_token(arch, b)
-    lines = [MemoryLine("weights", params * b, f"{params:,} x {b} B"),
-             MemoryLine("LoRA weights", trainable * 4.0, f"{trainable:,} x 4 B"),
-             MemoryLine("KV cache (prompt copied per row)", (rows + 1) * seq * kv,
+    b, kv, seq, pre, lines = _pass_sizes(arch, params, trainable, prompt_len, new_tokens, dtype)
+    lines += [MemoryLine("KV cache (prompt copied per row)", (rows + 1) * seq * kv,
                         f"({rows} rows + the prompt) x {seq:,} tokens x {kv:,} B"),
              MemoryLine("forward working set (one layer)", max(prompt_len, rows * new_tokens) * pre,
                         f"max({prompt_len:,}, {rows} x {new_tokens:,}) tokens x {pre:,} B"),

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -19,26 +21,7 @@ from rbencore_nav.core.records import (
 )
 
 # The paper's App. D example, verbatim (including the missing newline before the driving-plan tag).
-PAPER_AV_EXAMPLE = """<What is the mission goal?> FORWARD
-
-<What do you perceive in the scene?>
-
-Distance to both sides of road shoulders of current ego-vehicle location:
-Current ego-vehicle's distance to left shoulder is 5.5m and right shoulder is 1.5m
-
-<What is a similar past experience?>
-Most similar driving experience from memory with confidence score: 1.00:
-The planned trajectory in this experience for your reference:
-[(-0.00,0.00), (-0.00,0.00), (-0.00,-0.00), (-0.00,0.16), (-0.01,0.60), (0.01,1.40)]
-<What are the collidable objects?>
- - Notable Objects: None
-   Potential Effects: None<What is the driving plan?> STOP
-<What are the notable objects?>
- - Notable Objects: None
-   Potential Effects: None
-
-Planned Trajectory:
-[(0.05,4.55), (0.09,9.14), (0.12,12.84), (0.19,17.51), (0.22,22.14), (0.25,26.60)]"""
+PAPER_AV_EXAMPLE = (Path(__file__).parents[1] / "data" / "paper_av_example.txt").read_text(encoding="utf-8")
 
 NONE_ENTRY = " - Notable Objects: None\n   Potential Effects: None"
 PAPER_PRIMITIVES = {

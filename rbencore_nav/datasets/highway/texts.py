@@ -167,22 +167,22 @@ def context_text(state: EgoState, history: np.ndarray, scene: SceneView | None =
 
 def mission_goal(future: np.ndarray) -> str:
     """``KEEP LANE`` / ``CHANGE LANE LEFT`` / ``CHANGE LANE RIGHT`` from the lateral offset at 3 s."""
-    x = float(np.asarray(future)[-1, 0])
-    if x > GOAL_THRESHOLD_M:
-        return "CHANGE LANE RIGHT"
-    if x < -GOAL_THRESHOLD_M:
-        return "CHANGE LANE LEFT"
-    return "KEEP LANE"
+    return _three_way(float(np.asarray(future)[-1, 0]), GOAL_THRESHOLD_M,
+                      ("CHANGE LANE RIGHT", "CHANGE LANE LEFT", "KEEP LANE"))
 
 
 def speed_label(speed_now: float, speed_3s: float) -> str:
     """``ACCELERATION`` / ``DECELERATION`` / ``CONSTANT SPEED`` from the 3 s speed change."""
-    dv = speed_3s - speed_now
-    if dv > SPEED_THRESHOLD_MS:
-        return "ACCELERATION"
-    if dv < -SPEED_THRESHOLD_MS:
-        return "DECELERATION"
-    return "CONSTANT SPEED"
+    return _three_way(speed_3s - speed_now, SPEED_THRESHOLD_MS, ("ACCELERATION", "DECELERATION", "CONSTANT SPEED"))
+
+
+def _three_way(value: float, threshold: float, labels: tuple[str, str, str]) -> str:
+    """``labels[0]`` above ``+threshold``, ``labels[1]`` below ``-threshold``, else ``labels[2]`` (bounds excluded)."""
+    if value > threshold:
+        return labels[0]
+    if value < -threshold:
+        return labels[1]
+    return labels[2]
 
 
 def driving_plan(goal: str, speed: str) -> str:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 from pathlib import Path
 
 import numpy as np
@@ -116,23 +117,11 @@ def test_golden_render_of_the_paper_example(converted):
     demo = next(d for d in demos if d.id == PAPER_EXAMPLE_TOKEN)
     order = ["Mission Goal", "Perception", "Experience", "Collidable Objects", "Driving Plan", "Notable Objects"]
     seq = render(demo, ReasoningTrace.from_demo(demo, order), "prior", DRIVING_PRIMITIVES)
-    assert seq.completion == """<What is the mission goal?> FORWARD
-<What do you perceive in the scene?>
-Distance to both sides of road shoulders of current ego-vehicle location:
-Current ego-vehicle's distance to left shoulder is 5.5m and right shoulder is 1.5m
-<What is a similar past experience?>
-Most similar driving experience from memory with confidence score: 1.00:
-The planned trajectory in this experience for your reference:
-[(-0.00,0.00), (-0.00,0.00), (-0.00,-0.00), (-0.00,0.16), (-0.01,0.60), (0.01,1.40)]
-<What are the collidable objects?>
- - Notable Objects: None
-   Potential Effects: None
-<What is the driving plan?> STOP
-<What are the notable objects?>
- - Notable Objects: None
-   Potential Effects: None
-
-""" + PLAN
+    # the paper's App. D example (tests/data) with its typesetting mended: no blank line next to a question tag,
+    # and the newline the paper lost before the driving-plan tag
+    paper = (Path(__file__).parents[2] / "data" / "paper_av_example.txt").read_text(encoding="utf-8")
+    mended = re.sub(r"\n\n(?=<)|(?<=\?>)\n\n", "\n", paper).replace("None<What", "None\n<What")
+    assert seq.completion == mended
     assert "Mission Goal" not in seq.prompt and "FORWARD" not in seq.prompt
 
 
