@@ -37,6 +37,18 @@ def cli(capsys: pytest.CaptureFixture) -> Callable[..., CliResult]:
     return run
 
 
+@pytest.fixture
+def input_file(tmp_path: Path) -> Callable[[str, str | bytes], Path]:
+    """``input_file(name, content) -> path``: ``content`` (text as UTF-8, or raw bytes) written to ``tmp_path/name``."""
+
+    def write(name: str, content: str | bytes) -> Path:
+        path = tmp_path / name
+        path.write_bytes(content if isinstance(content, bytes) else content.encode())
+        return path
+
+    return write
+
+
 # ------------------------------------------------------------------------------- a hand-scored NaviTrace row
 
 HAND_W, HAND_H = 100, 80

@@ -117,9 +117,8 @@ FILE_ERRORS = [
 
 
 @pytest.mark.parametrize(("content", "expect"), [c[1:] for c in FILE_ERRORS], ids=[c[0] for c in FILE_ERRORS])
-def test_annotation_file_errors(cli, tmp_path: Path, content: str | bytes, expect: list[str]) -> None:
-    ann = tmp_path / "ann.json"
-    ann.write_bytes(content if isinstance(content, bytes) else content.encode())
+def test_annotation_file_errors(cli, input_file, tmp_path: Path, content: str | bytes, expect: list[str]) -> None:
+    ann = input_file("ann.json", content)
     res = cli("convert", "nuscenes", "--annotations", ann, "--out", tmp_path / "o")
     assert res.rc == 2, res.err
     assert f"error: {ann}" in res.err and res.err.count("\n") == 1

@@ -41,9 +41,8 @@ CSV_ERRORS = [
 
 
 @pytest.mark.parametrize(("content", "expect"), [c[1:] for c in CSV_ERRORS], ids=[c[0] for c in CSV_ERRORS])
-def test_csv_errors(cli, tmp_path: Path, content: str | bytes, expect: list[str]) -> None:
-    path = tmp_path / "d.csv"
-    path.write_bytes(content if isinstance(content, bytes) else content.encode())
+def test_csv_errors(cli, input_file, tmp_path: Path, content: str | bytes, expect: list[str]) -> None:
+    path = input_file("d.csv", content)
     res = cli("fit-scaling", path, "--out", tmp_path / "fit")
     assert res.rc == 2, res.err
     assert res.err.startswith(f"rbencore-nav fit-scaling: error: {path}") and res.err.count("\n") == 1
