@@ -49,10 +49,10 @@ STAGE_FILE = "stage.json"
 
 @dataclass(frozen=True)
 class StageResult:
-    """What a training stage made.
+    """What a stage made.
 
     Attributes:
-        stage: The stage name (:data:`STAGES`).
+        stage: The stage name (:data:`STAGES`, or ``"refine"``).
         run_dir: Its run folder (``adapter/``, ``stage.json``, ``log.txt``).
         record: The content of ``stage.json`` (sequence counts and facts, training report, resolved config, its
             hash, env block).
@@ -95,30 +95,16 @@ class RefinedTraces:
 
 
 @dataclass(frozen=True)
-class RefineResult:
-    """What a refine stage made.
+class RefineResult(StageResult):
+    """What a refine stage made (``stage`` is ``"refine"``).
 
     Attributes:
-        run_dir: Its run folder.
         record: Rank 0: the content of ``stage.json`` (counts, ``primitive_stats``, resolved config, its hash, env
             block); other ranks: ``{"rank", "shard"}``.
-        reused: The stage had finished before with the same identity and was skipped.
         refined: The merged refined traces (rank 0; None on the other ranks, which write only their shard).
     """
 
-    run_dir: Path
-    record: Mapping[str, Any]
-    reused: bool
-    refined: RefinedTraces | None
-
-    @property
-    def config_hash(self) -> str:
-        """The content hash of the refine stage's identity."""
-        return str(self.record["config_hash"])
-
-    def to_dict(self) -> dict[str, Any]:
-        """The record plus ``run_dir`` and ``reused``."""
-        return {**self.record, "run_dir": str(self.run_dir), "reused": self.reused}
+    refined: RefinedTraces | None = None
 
 
 @dataclass(frozen=True)
@@ -419,7 +405,7 @@ def _run_refine(cfg: RecipeConfig, warm_dir: str | Path, run_dir: Path, data: Da
     done = finished(run_dir, refine_config(cfg, warm_dir, data), overwrite=overwrite)
     if done is not None:
         log.info("refine already finished in %s with the same config and inputs; skipping", run_dir)
-        return RefineResult(run_dir, done, True, RefinedTraces.read(run_dir / "refined.jsonl"))
+        return RefineResult("refine", run_dir, done, True, RefinedTraces.read(run_dir / "refined.jsonl"))
     dist = dist_info()
     if overwrite and dist.rank == 0:
         for old in run_dir.glob("refined.rank*-of-*.jsonl"):
@@ -435,13 +421,13 @@ def _run_refine(cfg: RecipeConfig, warm_dir: str | Path, run_dir: Path, data: Da
     rep = refine_to_jsonl(list(data.train), reasoner, shard, refine_settings(cfg), dist=dist, run_extra=extra)
     _barrier(dist.world_size)
     if dist.rank != 0:
-        return RefineResult(run_dir, {"rank": dist.rank, "shard": rep.to_dict()}, False, None)
+        return RefineResult("refine", run_dir, {"rank": dist.rank, "shard": rep.to_dict()}, False)
     shards = [run_dir / f"refined.rank{r}-of-{dist.world_size}.jsonl" for r in range(dist.world_size)]
     merged = merge_shards(shards, run_dir / "refined.jsonl", [d.id for d in data.train])
     refined = RefinedTraces(run_dir / "refined.jsonl",
                             tuple(RefineRecord.from_dict(d, ReasoningTrace.from_dict) for d in merged))
     record = _refine_summary(cfg, refined, warm_dir, data, reasoner, dist.world_size, rep.to_dict())
-    return RefineResult(run_dir, record, False, refined)
+    return RefineResult("refine", run_dir, record, False, refined)
 
 
 def adapter_digest(run_dir: str | Path) -> str:
