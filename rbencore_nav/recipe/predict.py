@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 
 from rbencore_nav.core.provenance import atomic_write_json, atomic_write_text, env_block
-from rbencore_nav.core.records import Demonstration
+from rbencore_nav.core.records import DRIVING_HORIZON, Demonstration
 
 log = logging.getLogger(__name__)
 MODES = {"reason": "prior", "forced": "forced", "noreason": "noreason", "zeroshot": "zeroshot"}
@@ -74,7 +74,7 @@ def _parse(text: str, demo: Demonstration, types: Sequence[Any], action_format: 
     domain = demo.domain
     names = parse_reasoning(text, types, domain).names
     if domain == "driving":
-        p = parse_trajectory(text, 6, domain)
+        p = parse_trajectory(text, DRIVING_HORIZON, domain)
         traj = p.traj if p.parse_failed else decode_action(p.traj, demo, action_format)
         return traj, p.parse_failed, p.reason, names
     from rbencore_nav.metrics.navitrace.parse import parse_trace

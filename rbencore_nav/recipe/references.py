@@ -21,7 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from rbencore_nav.core.records import DRIVING_DT, DRIVING_HORIZON, Demonstration
+from rbencore_nav.core.records import DRIVING_HORIZON, Demonstration
 
 _NUMBER = re.compile(r"-?\d+(?:\.\d+)?")
 RIDGE_LAMBDA = 1.0
@@ -39,14 +39,14 @@ def constant_velocity_predictions(demos: Sequence[Demonstration]) -> dict[str, l
     Returns:
         ``{demo id: (6, 2) waypoints as lists}`` [m], rounded to 0.1 mm.
     """
+    from rbencore_nav.datasets.highway.frames import constant_velocity_plan
     from rbencore_nav.encore.action_format import cv_reference
 
-    out, t = {}, DRIVING_DT * np.arange(1, DRIVING_HORIZON + 1)
+    out = {}
     for d in demos:
         st = d.meta.get("ego_state")
         if st is not None:
-            v, yaw = float(st["speed"]), float(st["yaw"])
-            traj = np.stack([v * t * np.sin(yaw), v * t * np.cos(yaw)], axis=1)
+            traj = constant_velocity_plan(float(st["speed"]), float(st["yaw"]))
         else:
             traj = cv_reference(d)
         out[d.id] = traj.round(4).tolist()

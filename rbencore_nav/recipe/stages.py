@@ -114,13 +114,15 @@ def stage_config(cfg: RecipeConfig, stage: str, base: Path, data: DataBundle, ex
     """The resolved configuration recorded (and hashed) for a stage: the recipe, the base checkpoint's digest,
     the training data's digest and the stage's own inputs (``extra``). Output locations are not part of it."""
     return {"stage": stage, "base": checkpoint_digest(base), "data": data_digest(data),
-            "recipe": recipe_sections(cfg, TRAIN_SECTIONS + (("warmstart",) if stage == "warmstart" else ())),
+            "recipe": recipe_sections(cfg, WARMSTART_SECTIONS if stage == "warmstart" else TRAIN_SECTIONS),
             **(extra or {})}
 
 
 TRAIN_SECTIONS = ("seed", "data", "model", "train")
 """The config sections a training stage depends on (plus ``warmstart`` for the warm start); the others (refine,
 predict, eval, closed loop, baselines, name) never change what a training stage produces."""
+WARMSTART_SECTIONS = (*TRAIN_SECTIONS, "warmstart")
+"""The config sections the warm start depends on (``pretrain`` reaches it only through the base checkpoint)."""
 REFINE_SECTIONS = ("seed", "refine")
 
 

@@ -50,8 +50,6 @@ log = logging.getLogger(__name__)
 REFINE_SEED = "refine.seed"
 #: Short names of the usual fields (cell folder prefix and the CSV alias column ``fit-scaling`` defaults to).
 SHORT: dict[str, str] = {"refine.k": "K", "warmstart.d": "d", REFINE_SEED: "refine_seed"}
-#: Top-level config sections (or fields) the warm start depends on (``recipe.stages`` trains it from these).
-WARM_SECTIONS = ("seed", "data", "model", "pretrain", "train", "warmstart")
 CSV_COLUMNS = ("param", "value", "seed", "metric", "y", "unit", "n_samples", "n_valid", "n_invalid", "n_fallback",
                "reused", "cell")
 
@@ -158,6 +156,14 @@ def check_values(cfg: RecipeConfig, param: str, values: Sequence[Any]) -> list[A
     if len(set(out)) != len(out):
         raise ValueError(f"ablation of {param}: duplicate values in {list(values)}")
     return out
+
+
+def warm_depends_on(param: str) -> bool:
+    """Whether the warm start depends on the swept field (its section is one of
+    :data:`rbencore_nav.recipe.stages.WARMSTART_SECTIONS`), so that each value needs a warm start of its own."""
+    from rbencore_nav.recipe.stages import WARMSTART_SECTIONS
+
+    return param.split(".")[0] in WARMSTART_SECTIONS
 
 
 def _fmt_value(v: Any) -> str:
@@ -551,8 +557,8 @@ def run_study(cfg: RecipeConfig, out_dir: str | Path, *, param: str, values: Seq
 
     vals, seed_list = check_values(cfg, param, values), _check_seeds(seeds)
     presets = study_presets(cfg)
-    top = param.split(".")[0]
-    cells = plan_cells(param, vals, seed_list, warm_per_value=top in WARM_SECTIONS, warm_per_seed=warmstart_per_seed)
+    per_value = warm_depends_on(param)
+    cells = plan_cells(param, vals, seed_list, warm_per_value=per_value, warm_per_seed=warmstart_per_seed)
     out = Path(out_dir)
     root = Path(data_root) if data_root is not None else out
     data = prepare_data(cfg, root)
@@ -562,7 +568,7 @@ def run_study(cfg: RecipeConfig, out_dir: str | Path, *, param: str, values: Seq
     base = resolve_base(cfg, root, data.train, data.types)
     gt = load_planning_gt(data.eval_gt).subset([d.id for d in data.val]) if cfg.data.domain == "driving" else None
     ctx = _Ctx(cfg, param, out, data, base, gt, overwrite, presets, warmstart_per_seed,
-               shared_warm=top not in WARM_SECTIONS and not warmstart_per_seed)
+               shared_warm=not per_value and not warmstart_per_seed)
     headline = fit_metric or headline_metric(cfg, presets)
     records, run_times = [], []
     with progress_bar(len(cells), desc=f"ablate {param}", unit="cell") as bar:

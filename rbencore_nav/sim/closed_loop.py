@@ -23,9 +23,10 @@ from typing import Any
 import numpy as np
 
 from rbencore_nav.core.provenance import env_block
+from rbencore_nav.core.records import DRIVING_DT
 from rbencore_nav.datasets.highway import env as henv
 from rbencore_nav.datasets.highway.demo_builder import ego_state, scene_view
-from rbencore_nav.datasets.highway.frames import DT_PLAN, constant_velocity_plan, ego_to_world, history_points
+from rbencore_nav.datasets.highway.frames import constant_velocity_plan, ego_to_world, history_points
 from rbencore_nav.sim.planners import Planner, PlannerObservation, PlanOutput
 from rbencore_nav.sim.tracking import TrackerConfig, track_action
 
@@ -190,8 +191,8 @@ def run_closed_loop(planner: Planner, *, n_episodes: int, seed: int, duration_s:
     """
     cfg = henv.resolve_config(henv.CLOSED_LOOP_CONFIG, config)
     tracker = tracker or TrackerConfig()
-    per_tick = int(round(DT_PLAN * cfg["policy_frequency"]))
-    if per_tick < 1 or abs(per_tick - DT_PLAN * cfg["policy_frequency"]) > 1e-9:
+    per_tick = int(round(DRIVING_DT * cfg["policy_frequency"]))
+    if per_tick < 1 or abs(per_tick - DRIVING_DT * cfg["policy_frequency"]) > 1e-9:
         raise ValueError(f"policy_frequency {cfg['policy_frequency']} Hz is not a multiple of 2 Hz replanning")
     render = planner.needs_image or strip_episodes > 0
     if render and work_dir is None:

@@ -16,10 +16,10 @@ from typing import Any
 
 import numpy as np
 
-from rbencore_nav.core.records import Demonstration
+from rbencore_nav.core.records import DRIVING_DT, DRIVING_HORIZON, Demonstration
 from rbencore_nav.core.registry import Registry
 from rbencore_nav.datasets.highway.demo_builder import build_context
-from rbencore_nav.datasets.highway.frames import DT_PLAN, N_FUTURE, constant_velocity_plan, world_to_ego
+from rbencore_nav.datasets.highway.frames import constant_velocity_plan, world_to_ego
 from rbencore_nav.datasets.highway.texts import EgoState, SceneView
 
 
@@ -63,7 +63,7 @@ class PlannerObservation:
         """
         ctx = build_context(self.state, self.history, self.image, self.scene)
         return Demonstration(id=f"closed-loop-e{self.episode:05d}-k{self.tick:04d}", domain="driving", context=ctx,
-                             action=np.zeros((N_FUTURE, 2)), meta={"closed_loop": True, "episode": self.episode,
+                             action=np.zeros((DRIVING_HORIZON, 2)), meta={"closed_loop": True, "episode": self.episode,
                                                                   "tick": self.tick})
 
 
@@ -85,7 +85,7 @@ class PlanOutput:
 
     def __post_init__(self) -> None:
         traj = np.array(self.traj, dtype=np.float64)
-        if traj.shape != (N_FUTURE, 2):
+        if traj.shape != (DRIVING_HORIZON, 2):
             raise ValueError(f"PlanOutput.traj must have shape (6, 2), got {traj.shape}")
         traj.setflags(write=False)
         object.__setattr__(self, "traj", traj)
@@ -161,9 +161,9 @@ class ExpertPlanner(Planner):
         env = o.sim
         road, ego = self._copy_road(env)
         freq = int(env.config["simulation_frequency"])
-        per_step = int(round(DT_PLAN * freq))
+        per_step = int(round(DRIVING_DT * freq))
         pts = []
-        for k in range(N_FUTURE * per_step):
+        for k in range(DRIVING_HORIZON * per_step):
             road.act()
             road.step(1.0 / freq)
             if (k + 1) % per_step == 0:

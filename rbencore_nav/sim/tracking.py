@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from rbencore_nav.datasets.highway.frames import DT_PLAN
+from rbencore_nav.core.records import DRIVING_DT
 
 ACCEL_MAX = 5.0
 """ContinuousAction acceleration range [m/s^2]."""
@@ -86,8 +86,8 @@ def planned_speed(world_plan: np.ndarray, speed0: float, elapsed: float) -> floa
         speed0: Speed at planning time [m/s].
         elapsed: Time since planning [s].
     """
-    seg = np.linalg.norm(np.diff(np.asarray(world_plan, dtype=np.float64), axis=0), axis=1) / DT_PLAN
-    times = np.concatenate([[0.0], DT_PLAN * (np.arange(len(seg)) + 0.5)])
+    seg = np.linalg.norm(np.diff(np.asarray(world_plan, dtype=np.float64), axis=0), axis=1) / DRIVING_DT
+    times = np.concatenate([[0.0], DRIVING_DT * (np.arange(len(seg)) + 0.5)])
     return float(np.interp(elapsed, times, np.concatenate([[speed0], seg])))
 
 

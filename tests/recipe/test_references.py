@@ -4,7 +4,8 @@ import numpy as np
 import pytest
 
 from rbencore_nav.core.records import Context, Demonstration
-from rbencore_nav.recipe.references import ContextFeaturizer, RidgePlanner
+from rbencore_nav.datasets.highway.frames import constant_velocity_plan
+from rbencore_nav.recipe.references import ContextFeaturizer, RidgePlanner, constant_velocity_predictions
 
 
 def _demo(i: int, vy: float, gap: float | None) -> Demonstration:
@@ -38,3 +39,17 @@ def test_ridge_recovers_a_linear_relation():
 def test_ridge_refuses_no_training_data():
     with pytest.raises(ValueError, match="no training demonstrations"):
         RidgePlanner.fit([])
+
+
+def test_constant_velocity_is_one_rule_for_the_tables_and_the_closed_loop():
+    """10 m/s along the road, and 10 m/s heading 0.6435 rad to the right (sin 0.6, cos 0.8): waypoints every 0.5 s."""
+    yaw = float(np.arcsin(0.6))
+    np.testing.assert_allclose(constant_velocity_plan(10.0), [[0.0, 5.0 * k] for k in range(1, 7)])
+    np.testing.assert_allclose(constant_velocity_plan(10.0, yaw), [[3.0 * k, 4.0 * k] for k in range(1, 7)])
+    demos = [Demonstration("a", "driving", Context(text=""), np.zeros((6, 2)), meta={"ego_state": {"speed": 10.0,
+                                                                                               "yaw": yaw}}),
+             Demonstration("b", "driving", Context(text=" - Velocity (vx,vy): (0.50,4.00)"), np.zeros((6, 2)))]
+    pred = constant_velocity_predictions(demos)
+    np.testing.assert_allclose(pred["a"], [[3.0 * k, 4.0 * k] for k in range(1, 7)], atol=1e-12)
+    assert pred["a"] == constant_velocity_plan(10.0, yaw).round(4).tolist()  # the same function, rounded to 0.1 mm
+    np.testing.assert_allclose(pred["b"], [[0.5 * k, 4.0 * k] for k in range(1, 7)])  # no ego state: the context

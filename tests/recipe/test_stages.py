@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from rbencore_nav.recipe.config import load_config
-from rbencore_nav.recipe.stages import STAGE_FILE, adapter_digest, run_refine, run_train_stage
+from rbencore_nav.recipe.stages import STAGE_FILE, WARMSTART_SECTIONS, adapter_digest, run_refine, run_train_stage
 
 REPO = Path(__file__).resolve().parents[2]
 TINY_OVERRIDES = ["data.max_train=4", "data.max_val=3", "warmstart.m=2", "train.max_steps=3", "train.batch_size=4",
@@ -29,6 +29,7 @@ def test_warmstart_record_and_adapter(tiny_recipe: dict) -> None:
     assert "trained 3 steps" in (warm / "log.txt").read_text()
     saved = json.loads((warm / STAGE_FILE).read_text())
     assert saved["config"]["recipe"]["warmstart"]["d"] == 0.5 and saved["env"]["versions"]["torch"]
+    assert tuple(saved["config"]["recipe"]) == WARMSTART_SECTIONS  # the study's per-value rule reads this list
 
 
 def test_finished_stage_is_skipped_by_its_recorded_hash(tiny_recipe: dict, tiny_cfg) -> None:

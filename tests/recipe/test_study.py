@@ -22,6 +22,7 @@ from rbencore_nav.recipe.study import (
     plan_cells,
     run_study,
     tidy_rows,
+    warm_depends_on,
     with_value,
 )
 
@@ -144,6 +145,14 @@ def test_plan_cells_protocols() -> None:
                                              ("d0.5_s1", "d0.5")]
     per_seed = plan_cells("refine.k", [4], [0, 1], warm_per_value=False, warm_per_seed=True)
     assert [c.warm for c in per_seed] == ["shared_s0", "shared_s1"]
+
+
+def test_warm_start_per_value_exactly_for_the_fields_it_is_trained_from() -> None:
+    assert [warm_depends_on(p) for p in ("warmstart.d", "train.lr", "model.lora_r", "data.max_train", "seed")] == [
+        True] * 5
+    # pretrain shapes only the base checkpoint, which the study builds once; refine / predict come after the warm start
+    assert [warm_depends_on(p) for p in ("pretrain.steps", "refine.k", "refine.seed", "predict.batch_size")] == [
+        False] * 4
 
 
 def test_values_are_typed_like_the_field(tiny_cfg) -> None:

@@ -11,9 +11,9 @@ from typing import Any
 
 import numpy as np
 
-from rbencore_nav.core.records import Context
+from rbencore_nav.core.records import DRIVING_DT, DRIVING_HORIZON, Context
 from rbencore_nav.datasets.highway import texts
-from rbencore_nav.datasets.highway.frames import DT_PLAN, N_FUTURE, heading_to_ego, world_to_ego
+from rbencore_nav.datasets.highway.frames import heading_to_ego, world_to_ego
 from rbencore_nav.datasets.highway.recorder import (
     EGO_COL,
     EpisodeRecord,
@@ -110,9 +110,9 @@ def collidable_hits(rec: EpisodeRecord, t: int, headway: float = HEADWAY_S) -> l
     now = others_now(rec, t)[:, :2]
     hits = []
     for m in range(boxes.shape[1]):
-        for k in range(N_FUTURE):
+        for k in range(DRIVING_HORIZON):
             x, y, yaw, length, width = boxes[k, m]
-            tau = DT_PLAN * (k + 1)
+            tau = DRIVING_DT * (k + 1)
             ego_c = v * tau + 0.5 * v * headway
             if abs(x) > 4.0 or abs(y - ego_c) > 30.0:
                 continue
@@ -127,7 +127,7 @@ def demo_part(rec: EpisodeRecord, t: int, *, seed: int, split: str, weather: str
     """The demonstration of step ``t`` (without Experience)."""
     future, history, state = ego_future(rec, t), ego_history(rec, t), _state_at(rec, t)
     goal = texts.mission_goal(future)
-    speed_lbl = texts.speed_label(state.speed, float(rec.ego[t + N_FUTURE, EGO_COL["speed"]]))
+    speed_lbl = texts.speed_label(state.speed, float(rec.ego[t + DRIVING_HORIZON, EGO_COL["speed"]]))
     scene = texts.SceneView(int(rec.ego[t, EGO_COL["lane"]]), rec.n_lanes, others_now(rec, t))
     prims = {
         "Mission Goal": goal,

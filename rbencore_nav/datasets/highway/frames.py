@@ -17,10 +17,9 @@ from collections.abc import Sequence
 
 import numpy as np
 
-DT_PLAN = 0.5
-"""Spacing of the planning waypoints and history points [s]."""
-N_FUTURE = 6
-"""Future waypoints per action (0.5 ... 3.0 s)."""
+from rbencore_nav.core.records import DRIVING_DT, DRIVING_HORIZON
+
+# The planning waypoints (DRIVING_HORIZON future points, 0.5 ... 3.0 s) and the history points are DRIVING_DT apart.
 N_HISTORY = 4
 """History points (-2.0, -1.5, -1.0, -0.5 s)."""
 
@@ -69,7 +68,7 @@ def heading_to_ego(heading: np.ndarray | float, road_heading: float) -> np.ndarr
 
 def history_points(past_positions: Sequence[np.ndarray], past_velocities: Sequence[np.ndarray],
                    now_position: np.ndarray, now_velocity: np.ndarray, road_heading: float,
-                   n: int = N_HISTORY, dt: float = DT_PLAN) -> np.ndarray:
+                   n: int = N_HISTORY, dt: float = DRIVING_DT) -> np.ndarray:
     """The ``n`` past ego positions at ``-n*dt ... -dt`` in the current ego frame.
 
     ``past_positions[-1]`` must be the position one planning step (``dt``) ago, not "now". When fewer than ``n``
@@ -100,7 +99,8 @@ def history_points(past_positions: Sequence[np.ndarray], past_velocities: Sequen
     return world_to_ego(world, now_position, road_heading)
 
 
-def constant_velocity_plan(speed: float, yaw: float = 0.0, n: int = N_FUTURE, dt: float = DT_PLAN) -> np.ndarray:
+def constant_velocity_plan(speed: float, yaw: float = 0.0, n: int = DRIVING_HORIZON, dt: float = DRIVING_DT
+                           ) -> np.ndarray:
     """Constant-velocity future waypoints in the ego frame.
 
     Args:

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from rbencore_nav.core.records import DRIVING_HORIZON
+
 MAX_RANGE_M = 60.0
 """Boxes whose centre is farther than this (in x or y) cannot touch the 100 m x 100 m grid."""
 
@@ -21,12 +23,12 @@ def boxes_to_occupancy(boxes: np.ndarray) -> np.ndarray:
     from rbencore_nav.metrics.planning.occupancy import occupancy_from_boxes
 
     b = np.asarray(boxes, dtype=np.float64)
-    if b.ndim != 3 or b.shape[0] != 6 or b.shape[2] != 5:
-        raise ValueError(f"future boxes must have shape (6, M, 5), got {b.shape}")
+    if b.ndim != 3 or b.shape[0] != DRIVING_HORIZON or b.shape[2] != 5:
+        raise ValueError(f"future boxes must have shape ({DRIVING_HORIZON}, M, 5), got {b.shape}")
     frames = []
     for step in b:
         near = step[(np.abs(step[:, 0]) < MAX_RANGE_M) & (np.abs(step[:, 1]) < MAX_RANGE_M)]
         # metric-frame yaw is counter-clockwise from +x; ours is from +y towards +x
         frames.append([(float(x), float(y), float(w), float(length), float(np.pi / 2 - yaw), "car")
                        for x, y, yaw, length, w in near])
-    return np.asarray(occupancy_from_boxes(frames, valid_frames=[True] * 6), dtype=np.uint8)
+    return np.asarray(occupancy_from_boxes(frames, valid_frames=[True] * DRIVING_HORIZON), dtype=np.uint8)

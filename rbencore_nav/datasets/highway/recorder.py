@@ -16,8 +16,9 @@ from typing import Any
 
 import numpy as np
 
+from rbencore_nav.core.records import DRIVING_HORIZON
 from rbencore_nav.datasets.highway import env as henv
-from rbencore_nav.datasets.highway.frames import N_FUTURE, N_HISTORY, heading_to_ego, history_points, world_to_ego
+from rbencore_nav.datasets.highway.frames import N_HISTORY, heading_to_ego, history_points, world_to_ego
 
 _ENV_CACHE: dict[str, Any] = {}
 
@@ -77,7 +78,7 @@ def _get_env(env_id: str, config: Mapping[str, Any]) -> Any:
 
 def record_episode(episode: int, *, seed: int, steps: int, env_id: str, config: Mapping[str, Any],
                    diversity: henv.DiversityConfig, image_dir: Path | None) -> EpisodeRecord:
-    """Drive ``steps + N_FUTURE`` 2 Hz steps with the expert; save a frame (PNG) for each of the first ``steps``.
+    """Drive ``steps + DRIVING_HORIZON`` 2 Hz steps with the expert; save a frame (PNG) for each of the first ``steps``.
 
     The episode stops early when the ego crashes. Frames are ``images/ep{episode:05d}_t{t:03d}.png``.
     """
@@ -90,12 +91,12 @@ def record_episode(episode: int, *, seed: int, steps: int, env_id: str, config: 
     ego = henv.install_expert(env, float(rng.uniform(*diversity.ego_speed)), diversity.time_wanted)
     next_resample = float(rng.uniform(*diversity.resample_s))
     ego_log, others_log, n_cmds = [], [], 0
-    for t in range(steps + N_FUTURE + 1):
+    for t in range(steps + DRIVING_HORIZON + 1):
         ego_log.append(ego_arrays(ego, henv.road_heading(ego)))
         others_log.append(others_array(env))
         if image_dir is not None and t < steps:
             Image.fromarray(env.render()).save(image_dir / f"ep{episode:05d}_t{t:03d}.png", optimize=False)
-        if ego.crashed or t == steps + N_FUTURE:
+        if ego.crashed or t == steps + DRIVING_HORIZON:
             break
         if env.time >= next_resample:
             ego.target_speed = float(rng.uniform(*diversity.ego_speed))
@@ -111,7 +112,8 @@ def valid_steps(rec: EpisodeRecord, steps: int) -> list[int]:
     """Steps ``t < steps`` whose full 3 s future was recorded without an ego crash."""
     crashed = rec.ego[:, EGO_COL["crashed"]] > 0
     last = len(rec.ego) - 1
-    return [t for t in range(min(steps, len(rec.ego))) if t + N_FUTURE <= last and not crashed[t:t + N_FUTURE + 1].any()]
+    h = DRIVING_HORIZON
+    return [t for t in range(min(steps, len(rec.ego))) if t + h <= last and not crashed[t:t + h + 1].any()]
 
 
 def frame_at(rec: EpisodeRecord, t: int) -> tuple[np.ndarray, float]:
@@ -122,7 +124,7 @@ def frame_at(rec: EpisodeRecord, t: int) -> tuple[np.ndarray, float]:
 def ego_future(rec: EpisodeRecord, t: int) -> np.ndarray:
     """``(6, 2)`` ego-frame future positions at 0.5 ... 3.0 s after step ``t``."""
     origin, rh = frame_at(rec, t)
-    return world_to_ego(rec.ego[t + 1:t + N_FUTURE + 1, [EGO_COL["x"], EGO_COL["y"]]], origin, rh)
+    return world_to_ego(rec.ego[t + 1:t + DRIVING_HORIZON + 1, [EGO_COL["x"], EGO_COL["y"]]], origin, rh)
 
 
 def ego_history(rec: EpisodeRecord, t: int) -> np.ndarray:
@@ -137,7 +139,7 @@ def ego_history(rec: EpisodeRecord, t: int) -> np.ndarray:
 def future_boxes(rec: EpisodeRecord, t: int) -> np.ndarray:
     """``(6, M, 5)`` other vehicles' future boxes ``(x, y, yaw, length, width)`` in the ego frame of step ``t``."""
     origin, rh = frame_at(rec, t)
-    fut = rec.others[t + 1:t + N_FUTURE + 1]
+    fut = rec.others[t + 1:t + DRIVING_HORIZON + 1]
     xy = world_to_ego(fut[..., :2], origin, rh)
     yaw = heading_to_ego(fut[..., 2], rh)
     return np.concatenate([xy, yaw[..., None], fut[..., 3:5]], axis=-1)
