@@ -13,11 +13,11 @@ Writes:
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 
 import numpy as np
 
+from rbencore_nav.core.provenance import atomic_write_json
 from rbencore_nav.datasets.navitrace.samples import make_navitrace_samples
 from rbencore_nav.datasets.nuscenes.samples import make_nuscenes_samples
 from rbencore_nav.evaluation.reference_files import load_planning_gt
@@ -35,7 +35,7 @@ def planning_predictions(bundle: Path, out_dir: Path, seed: int = 0) -> None:
              for t, traj in zip(gt.tokens, gt.traj, strict=True)}
     out_dir.mkdir(parents=True, exist_ok=True)
     for name, preds in (("constant_velocity", cv), ("noisy_gt", noisy)):
-        (out_dir / f"{name}.json").write_text(json.dumps(preds, indent=1) + "\n")
+        atomic_write_json(out_dir / f"{name}.json", preds, indent=1)
 
 
 def main() -> None:

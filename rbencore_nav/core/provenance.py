@@ -106,19 +106,20 @@ def atomic_write_text(path: str | Path, text: str) -> Path:
     return atomic_write(path, lambda tmp: write_text_synced(tmp, text))
 
 
-def atomic_write_json(path: str | Path, obj: Any, *, allow_nan: bool = True) -> Path:
-    """Write ``obj`` as indented JSON atomically.
+def atomic_write_json(path: str | Path, obj: Any, *, allow_nan: bool = True, indent: int | None = 2) -> Path:
+    """Write ``obj`` as JSON (indented, one value a line) atomically, with a final newline: the one JSON writer.
 
     Args:
         path: Destination file.
         obj: JSON-serialisable object (numpy arrays / scalars, sets and paths are converted).
         allow_nan: When False a NaN / infinity anywhere is a ``ValueError`` instead of a bare ``NaN`` token,
             which strict JSON readers reject; result writers clean such values to null first.
+        indent: Spaces per nesting level (None: the whole document on one line).
 
     Returns:
         ``path``.
     """
-    text = json.dumps(obj, indent=2, sort_keys=False, default=_json_default, allow_nan=allow_nan)
+    text = json.dumps(obj, indent=indent, sort_keys=False, default=_json_default, allow_nan=allow_nan)
     return atomic_write_text(path, text + "\n")
 
 

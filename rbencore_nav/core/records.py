@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import json
 import re
-from collections.abc import Iterable, Iterator, Mapping, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -347,24 +347,36 @@ def parse_blocks(text: str, types: Sequence[PrimitiveType], stop: str | None = N
     return out
 
 
-def write_jsonl(path: str | Path, records: Iterable[Any]) -> int:
-    """Write records (objects with ``to_dict`` or plain dicts) as JSON lines; returns the count."""
+def jsonl_line(record: Any, *, allow_nan: bool = True) -> str:
+    """One JSON-lines line (with its ``\\n``) of a record: an object with ``to_dict`` or a plain dict / list.
+
+    The one JSONL serialisation of the package (:func:`write_jsonl`, and writers that append line by line): UTF-8
+    text as it is (``ensure_ascii=False``); read back with :func:`rbencore_nav.core.strict_json.iter_jsonl`.
+
+    Args:
+        record: The record.
+        allow_nan: When False a NaN / infinity is a ``ValueError`` instead of a bare ``NaN`` token.
+
+    Returns:
+        The line.
+    """
+    obj = record.to_dict() if hasattr(record, "to_dict") else record
+    return json.dumps(obj, ensure_ascii=False, allow_nan=allow_nan) + "\n"
+
+
+def write_jsonl(path: str | Path, records: Iterable[Any], *, allow_nan: bool = True) -> int:
+    """Write records (objects with ``to_dict`` or plain dicts) as JSON lines, atomically: the one JSONL writer.
+
+    Args:
+        path: Destination file (replaced whole; a reader never sees a half-written file).
+        records: The records, one :func:`jsonl_line` each.
+        allow_nan: When False a NaN / infinity is a ``ValueError`` (nothing is written).
+
+    Returns:
+        The number of lines written.
+    """
     from rbencore_nav.core.provenance import atomic_write_text
 
-    lines = [json.dumps(r.to_dict() if hasattr(r, "to_dict") else r, ensure_ascii=False) for r in records]
-    atomic_write_text(path, "".join(line + "\n" for line in lines))
+    lines = [jsonl_line(r, allow_nan=allow_nan) for r in records]
+    atomic_write_text(path, "".join(lines))
     return len(lines)
-
-
-def read_jsonl(path: str | Path) -> Iterator[dict[str, Any]]:
-    """Yield the JSON objects of a JSON-lines file; a bad line raises naming the file and line number."""
-    with open(path, encoding="utf-8") as fh:
-        for lineno, line in enumerate(fh, 1):
-            if not line.strip():
-                continue
-            try:
-                yield json.loads(line)
-            except json.JSONDecodeError as exc:
-                raise ValueError(f"{path}:{lineno}: invalid JSON ({exc.msg})") from None
-            except RecursionError:
-                raise ValueError(f"{path}:{lineno}: JSON nested too deeply") from None

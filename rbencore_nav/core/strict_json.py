@@ -111,15 +111,37 @@ def load_json(path: str | Path) -> Any:
 
 
 def iter_jsonl(path: str | Path) -> Iterator[tuple[int, dict[str, Any]]]:
-    """Yield ``(line number, object)`` for every non-blank line of a JSON-lines file.
+    """Yield ``(line number, object)`` for every non-blank line of a JSON-lines file: the one JSONL reader.
 
-    Every line must be one JSON object; invalid JSON, a repeated key or a non-object names the file and line.
+    Lines are split at ``\\n`` only (a JSON string may hold U+2028 or a form feed, which :meth:`str.splitlines`
+    would split at) and numbered as an editor numbers them, blank lines included. The file is read line by line,
+    with the checks of :func:`read_text` (no BOM, no NUL byte, UTF-8). Every non-blank line must be one JSON
+    object; invalid JSON, a repeated key or a non-object names the file and line.
     """
     p = Path(path)
-    for lineno, line in enumerate(read_text(p, "JSON lines").splitlines(), 1):
-        if not line.strip():
-            continue
-        row = loads(line, f"{p}:{lineno}", one_line=True)
-        if not isinstance(row, dict):
-            raise ValueError(f"{p}:{lineno}: expected a JSON object per line, got {type(row).__name__}")
-        yield lineno, row
+    offset = 0
+    with open(p, "rb") as fh:
+        for lineno, raw in enumerate(fh, 1):
+            line = _decode_line(p, raw, lineno, offset)
+            offset += len(raw)
+            if not line.strip():
+                continue
+            row = loads(line, f"{p}:{lineno}", one_line=True)
+            if not isinstance(row, dict):
+                raise ValueError(f"{p}:{lineno}: expected a JSON object per line, got {type(row).__name__}")
+            yield lineno, row
+
+
+def _decode_line(p: Path, raw: bytes, lineno: int, offset: int) -> str:
+    """One JSON-lines line as text, refused as :func:`read_text` refuses a file (``offset``: its first byte)."""
+    if offset == 0 and raw.startswith(UTF8_BOM):
+        raise ValueError(f"{p}: starts with a UTF-8 byte-order mark (BOM); save it as UTF-8 without a BOM")
+    nul = raw.find(b"\x00")
+    if nul >= 0:
+        raise ValueError(f"{p}:{lineno}: binary data (NUL byte at offset {offset + nul}); expected a JSON lines "
+                         "text file")
+    try:
+        return raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise ValueError(f"{p}:{lineno}: not UTF-8 text (byte 0x{raw[exc.start]:02x} at offset {offset + exc.start}); "
+                         "expected a JSON lines text file") from None

@@ -33,7 +33,8 @@ from typing import Any
 
 from rbencore_nav.core.locks import folder_lock
 from rbencore_nav.core.progress import progress_bar
-from rbencore_nav.core.records import read_jsonl, write_jsonl
+from rbencore_nav.core.records import jsonl_line, write_jsonl
+from rbencore_nav.core.strict_json import iter_jsonl
 from rbencore_nav.encore.refine import RefineRecord, refine
 
 log = logging.getLogger(__name__)
@@ -167,7 +168,7 @@ def _scan_existing(path: Path, run: Mapping[str, Any], shard_ids: set[str]) -> t
     if truncated:
         log.warning("%s: removed a partial last line (%d bytes) left by an interrupted run", path, truncated)
     done: set[str] = set()
-    for lineno, d in enumerate(read_jsonl(path), 1):
+    for lineno, d in iter_jsonl(path):
         rid = d.get("demo_id")
         if d.get("run") != dict(run):
             raise ValueError(f"{path}:{lineno}: record {rid!r} comes from run {d.get('run')}, not {dict(run)}; "
@@ -245,8 +246,7 @@ def _refine_locked(chunks: list[list[Any]], shard_ids: set[str], run: dict[str, 
             for rec in records:
                 if rec.demo_id in done:
                     continue
-                line = json.dumps({**rec.to_dict(trace_to_dict), "run": run}, ensure_ascii=False, allow_nan=False)
-                fh.write(line + "\n")
+                fh.write(jsonl_line({**rec.to_dict(trace_to_dict), "run": run}, allow_nan=False))
                 written += 1
                 bar.update(1)
                 if on_record is not None:
@@ -277,7 +277,7 @@ def merge_shards(shard_paths: Sequence[str | Path], out_path: str | Path, expect
     found: dict[str, tuple[dict[str, Any], str]] = {}
     runs: set[str] = set()
     for sp in shard_paths:
-        for lineno, d in enumerate(read_jsonl(sp), 1):
+        for lineno, d in iter_jsonl(sp):
             rid = d.get("demo_id")
             where = f"{sp}:{lineno}"
             if rid in found:
@@ -302,7 +302,7 @@ def merge_shards(shard_paths: Sequence[str | Path], out_path: str | Path, expect
 def read_refined(path: str | Path, trace_from_dict: Callable[[Any], Any]) -> list[RefineRecord]:
     """Read a refine JSONL file (a shard or a merged file) back into :class:`RefineRecord` objects."""
     out = []
-    for lineno, d in enumerate(read_jsonl(path), 1):
+    for lineno, d in iter_jsonl(path):
         try:
             out.append(RefineRecord.from_dict(d, trace_from_dict))
         except (KeyError, TypeError, ValueError) as exc:

@@ -12,7 +12,8 @@ from pathlib import Path
 
 from rbencore_nav.core.locks import folder_lock
 from rbencore_nav.core.paths import contained_path
-from rbencore_nav.core.records import Demonstration, PrimitiveType, primitive_set, read_jsonl
+from rbencore_nav.core.records import Demonstration, PrimitiveType, primitive_set
+from rbencore_nav.core.strict_json import iter_jsonl
 from rbencore_nav.recipe.config import RecipeConfig
 
 log = logging.getLogger(__name__)
@@ -60,7 +61,7 @@ def load_demos_jsonl(path: str | Path, *, allow_external_paths: bool = False) ->
     if not path.is_file():
         raise FileNotFoundError(f"demonstrations file not found: {path}")
     out = []
-    for i, rec in enumerate(read_jsonl(path), 1):
+    for i, rec in iter_jsonl(path):
         try:
             demo = Demonstration.from_dict(rec)
         except (ValueError, TypeError, KeyError) as exc:

@@ -412,15 +412,13 @@ def _baseline_record(ctx: _Ctx, ev: Mapping[str, Any], where: str) -> dict[str, 
 
 
 def _constant_velocity(ctx: _Ctx) -> dict[str, Any]:
-    import json
-
-    from rbencore_nav.core.provenance import atomic_write_text
+    from rbencore_nav.core.records import write_jsonl
     from rbencore_nav.recipe.references import constant_velocity_predictions
 
     pdir = ctx.out / "baselines" / "predict" / "constant_velocity"
     rows = [{"token": t, "trajectory": traj, "parse_failed": False}
             for t, traj in constant_velocity_predictions(list(ctx.data.val)).items()]
-    atomic_write_text(pdir / "predictions.jsonl", "".join(json.dumps(r) + "\n" for r in rows))
+    write_jsonl(pdir / "predictions.jsonl", rows)
     ev = {"eval": ctx.evaluate(pdir / "predictions.jsonl")}
     return _baseline_record(ctx, ev, str(pdir))
 

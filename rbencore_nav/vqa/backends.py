@@ -23,9 +23,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from rbencore_nav.core.records import read_jsonl
 from rbencore_nav.core.redact import redact, register_secret
 from rbencore_nav.core.registry import Registry
+from rbencore_nav.core.strict_json import iter_jsonl
 from rbencore_nav.vqa.endpoint import JSONEndpoint, RetryPolicy, body_excerpt
 
 logger = logging.getLogger(__name__)
@@ -107,13 +107,13 @@ class PrecomputedBackend(VQABackend):
         if not self.path.is_file():
             raise FileNotFoundError(f"precomputed VQA responses file {self.path} does not exist")
         self._texts: dict[tuple[str, str], str] = {}
-        for lineno, rec in enumerate(read_jsonl(self.path), 1):
+        for lineno, rec in iter_jsonl(self.path):
             if not isinstance(rec, dict) or not all(isinstance(rec.get(k), str)
                                                     for k in ("sample_id", "embodiment", "text")):
-                raise ValueError(f"{self.path}: record {lineno} needs string fields sample_id, embodiment, text")
+                raise ValueError(f"{self.path}:{lineno}: the record needs string fields sample_id, embodiment, text")
             key = (rec["sample_id"], rec["embodiment"])
             if key in self._texts:
-                raise ValueError(f"{self.path}: record {lineno} repeats key {key}")
+                raise ValueError(f"{self.path}:{lineno}: the record repeats key {key}")
             self._texts[key] = rec["text"]
         self._digest = hashlib.sha256(self.path.read_bytes()).hexdigest()[:16]
 

@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 
 from rbencore_nav.cli.convert import navitrace as convert_navitrace
-from rbencore_nav.core.records import NAVIGATION_PRIMITIVES, Demonstration, read_jsonl
+from rbencore_nav.core.records import NAVIGATION_PRIMITIVES, Demonstration
+from rbencore_nav.core.strict_json import iter_jsonl
 from rbencore_nav.datasets.navitrace.convert import image_filename
 from rbencore_nav.datasets.navitrace.samples import make_navitrace_samples
 from rbencore_nav.evaluation.navitrace_files import iter_navitrace
@@ -35,7 +36,7 @@ def test_convert_writes_demos_images_report(tmp_path, dataset, capsys):
     out = tmp_path / "run"
     assert _run(_argv(dataset, out, "--batch-size", "4")) == 0
     samples = list(iter_navitrace(dataset.root, split="validation"))
-    demos = [Demonstration.from_dict(d) for d in read_jsonl(out / "demos.jsonl")]
+    demos = [Demonstration.from_dict(d) for _, d in iter_jsonl(out / "demos.jsonl")]
     assert [d.id for d in demos] == [f"{s.sample_id}|{e}" for s in samples for e in s.embodiments]
     by_id = {s.sample_id: s for s in samples}
     for d in demos:
@@ -101,7 +102,7 @@ def test_convert_via_main(tmp_path, dataset):
 
     assert main(["convert", "navitrace", *_argv(dataset, tmp_path / "m", "--limit", "1")]) == 0
     first = pq.read_table(dataset.parquet).slice(0, 1).to_pylist()[0]  # the parquet row, read directly
-    ids = [d["id"] for d in read_jsonl(tmp_path / "m" / "demos.jsonl")]
+    ids = [d["id"] for _, d in iter_jsonl(tmp_path / "m" / "demos.jsonl")]
     assert ids == [f"{first['sample_id']}|{e}" for e in first["embodiments"]]
     report = json.loads((tmp_path / "m" / "report.json").read_text())
     assert (report["n_samples"], report["n_demos"]) == (1, len(first["embodiments"]))
@@ -115,7 +116,7 @@ def test_convert_hand_instance_fields(tmp_path, hand_navitrace):
     out = tmp_path / "conv"
     assert main(["convert", "navitrace", "--parquet", str(h.root), "--out", str(out), "--backend", "precomputed",
                  "--responses", str(h.responses), "--max-failed-frac", "0"]) == 0
-    demos = [Demonstration.from_dict(d) for d in read_jsonl(out / "demos.jsonl")]
+    demos = [Demonstration.from_dict(d) for _, d in iter_jsonl(out / "demos.jsonl")]
     assert [d.id for d in demos] == ["hand_000|Human", "hand_000|Bicycle"]
     # action = GT #1 of the embodiment / (W, H) = / (100, 80): Human's first GT is the far one (x = 10 px)
     np.testing.assert_allclose(demos[0].action, [[0.1, 0.875], [0.1, 0.125]], rtol=0, atol=1e-15)

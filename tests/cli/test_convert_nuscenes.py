@@ -11,7 +11,7 @@ import pytest
 
 from rbencore_nav.cli.main import main
 from rbencore_nav.core.paths import safe_file_name
-from rbencore_nav.core.records import read_jsonl
+from rbencore_nav.core.strict_json import iter_jsonl
 from rbencore_nav.datasets.nuscenes.samples import make_nuscenes_samples
 
 
@@ -27,7 +27,7 @@ def test_convert_nuscenes_end_to_end(samples, tmp_path, capsys):
     assert rc == 0
     text = capsys.readouterr().out
     assert "converted: 4" in text and "Collidable Objects" in text and "eval bundle:" in text
-    rows = list(read_jsonl(out / "demos.jsonl"))
+    rows = [r for _, r in iter_jsonl(out / "demos.jsonl")]
     assert [r["id"] for r in rows] == list(samples.val_tokens)
     report = json.loads((out / "report.json").read_text())
     assert report["n_converted"] == 4 and report["config"]["split"] == "val"
@@ -66,7 +66,7 @@ def test_skip_invalid_threshold(samples, tmp_path, capsys):
     assert main(args) == 1  # 1 of 4 skipped > 5 %
     assert f"skipped {token} [planning_target]" in capsys.readouterr().out
     assert main([*args, "--max-invalid-frac", "0.5"]) == 0
-    assert len(list(read_jsonl(tmp_path / "o" / "demos.jsonl"))) == 3
+    assert len(list(iter_jsonl(tmp_path / "o" / "demos.jsonl"))) == 3
 
 
 def test_help_and_missing_source(capsys):
@@ -103,7 +103,7 @@ def test_convert_bundled_val_counts_and_fields(tmp_path, capsys):
     assert (prim["Experience"]["present"], prim["Experience"]["absent"]) == (n_exp, 8 - n_exp)
     assert prim["Experience"]["absent_tokens"] == [r["token"] for r in raw if r.get("experiences") is None]
     assert report["images"] == {"source": "images_dir", "found": 8}
-    rows = list(read_jsonl(out / "demos.jsonl"))
+    rows = [r for _, r in iter_jsonl(out / "demos.jsonl")]
     assert [r["id"] for r in rows] == [r["token"] for r in raw]
     first = rows[0]
     assert first["action"] == PAPER_PLAN
@@ -210,7 +210,7 @@ def test_tokens_escaping_the_images_dir_are_refused(hostile, tmp_path, capsys):
     assert report["n_converted"] == len(records) - 3
     out = tmp_path / "c"
     assert main([*argv, "--out", str(out), "--allow-external-paths"]) == 0
-    rows = list(read_jsonl(out / "demos.jsonl"))
+    rows = [r for _, r in iter_jsonl(out / "demos.jsonl")]
     assert len(rows) == len(records)
     for r in rows:  # every image lies inside --out, so the demonstrations load without the flag
         assert (out / r["context"]["images"][0]).resolve().is_relative_to(out.resolve())

@@ -12,11 +12,12 @@ from rbencore_nav.core.records import (
     Demonstration,
     PrimitiveType,
     ReasoningTrace,
+    jsonl_line,
     parse_blocks,
     primitive_set,
-    read_jsonl,
     write_jsonl,
 )
+from rbencore_nav.core.strict_json import iter_jsonl
 
 # The paper's App. D example, verbatim (including the missing newline before the driving-plan tag).
 PAPER_AV_EXAMPLE = """<What is the mission goal?> FORWARD
@@ -72,7 +73,7 @@ def _demo(domain: str = "driving") -> Demonstration:
 def test_jsonl_round_trip_small_records(tmp_path, record):
     path = tmp_path / "r.jsonl"
     assert write_jsonl(path, [record, record]) == 2
-    rows = list(read_jsonl(path))
+    rows = [r for _, r in iter_jsonl(path)]
     assert [type(record).from_dict(r) for r in rows] == [record, record]
 
 
@@ -80,17 +81,32 @@ def test_jsonl_round_trip_small_records(tmp_path, record):
 def test_jsonl_round_trip_demonstration(tmp_path, domain):
     demo = _demo(domain)
     write_jsonl(tmp_path / "d.jsonl", [demo])
-    (row,) = read_jsonl(tmp_path / "d.jsonl")
+    ((_, row),) = iter_jsonl(tmp_path / "d.jsonl")
     back = Demonstration.from_dict(row)
     assert back == demo
     assert np.array_equal(back.action, demo.action) and back.action.dtype == np.float64
 
 
-def test_read_jsonl_names_the_bad_line(tmp_path):
+def test_the_jsonl_reader_names_the_true_line_after_blank_lines(tmp_path):
     p = tmp_path / "bad.jsonl"
-    p.write_text('{"a": 1}\n{oops\n', encoding="utf-8")
-    with pytest.raises(ValueError, match=r"bad\.jsonl:2"):
-        list(read_jsonl(p))
+    p.write_text('{"a": 1}\n\n   \n{"b": 2}\n{oops\n', encoding="utf-8")  # the bad row is line 5, the 3rd non-blank
+    rows = iter_jsonl(p)
+    assert next(rows) == (1, {"a": 1}) and next(rows) == (4, {"b": 2})
+    with pytest.raises(ValueError, match=r"bad\.jsonl:5: invalid JSON"):
+        next(rows)
+
+
+def test_the_jsonl_writer_keeps_text_that_str_splitlines_would_split(tmp_path):
+    rows = [{"text": "a\u2028b\x0cc\u00e9", "x": float("nan")}, {"text": "\r"}]
+    assert jsonl_line(rows[1]) == '{"text": "\\r"}\n'
+    assert write_jsonl(tmp_path / "t.jsonl", rows) == 2
+    assert (tmp_path / "t.jsonl").read_text(encoding="utf-8").count("\n") == 2 and "\u00e9" in (
+        tmp_path / "t.jsonl").read_text(encoding="utf-8")  # UTF-8 as it is, one record a line
+    back = list(iter_jsonl(tmp_path / "t.jsonl"))
+    assert [n for n, _ in back] == [1, 2] and back[0][1]["text"] == rows[0]["text"] and back[1][1] == rows[1]
+    with pytest.raises(ValueError, match="Out of range float"):
+        write_jsonl(tmp_path / "strict.jsonl", rows, allow_nan=False)
+    assert not (tmp_path / "strict.jsonl").exists()
 
 
 def test_demonstration_rejects_wrong_action_shape():

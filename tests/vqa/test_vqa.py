@@ -199,11 +199,11 @@ def test_precomputed_backend(tmp_path):
     with pytest.raises(VQABatchError) as exc:
         b.generate([VQARequest(("a", "Human"), "p", img), VQARequest(("b", "Bicycle"), "p", img)])
     assert exc.value.results == {0: "<Plan>go</Plan>"} and "('b', 'Bicycle')" in exc.value.errors[1]
-    path.write_text(path.read_text() * 2)
-    with pytest.raises(ValueError, match="record 2 repeats key"):
+    path.write_text(path.read_text() + "\n" + path.read_text())  # the repeat is on line 3, after a blank line
+    with pytest.raises(ValueError, match=r"r\.jsonl:3: the record repeats key"):
         PrecomputedBackend(path)
     path.write_text('{"sample_id": "a", "embodiment": "Human"}\n')
-    with pytest.raises(ValueError, match="record 1 needs string fields"):
+    with pytest.raises(ValueError, match=r"r\.jsonl:1: the record needs string fields"):
         PrecomputedBackend(path)
 
 

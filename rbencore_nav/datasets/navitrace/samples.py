@@ -24,7 +24,8 @@ from typing import Any
 
 import numpy as np
 
-from rbencore_nav.core.provenance import atomic_write, atomic_write_text
+from rbencore_nav.core.provenance import atomic_write
+from rbencore_nav.core.records import write_jsonl
 from rbencore_nav.metrics.navitrace.presets import EMBODIMENTS
 
 H, W = 96, 128
@@ -277,11 +278,10 @@ def make_navitrace_samples(out_dir: str | Path, n: int = 8, seed: int = 0, n_tes
     preds = {}
     for name, lines in _pred_lines(rows, rng).items():
         preds[name] = out / "preds" / f"{name}.jsonl"
-        atomic_write_text(preds[name], "".join(json.dumps(x) + "\n" for x in lines))
+        write_jsonl(preds[name], lines)
     pairs = [(r, e) for r in rows for e in r["embodiments"]]
     responses = out / "responses.jsonl"
-    atomic_write_text(responses, "".join(
-        json.dumps({"sample_id": r["sample_id"], "embodiment": e, "text": _response_text(r, e, k),
-                    "source": "synthetic template (make_navitrace_samples)"}) + "\n"
-        for k, (r, e) in enumerate(pairs)))
+    write_jsonl(responses, ({"sample_id": r["sample_id"], "embodiment": e, "text": _response_text(r, e, k),
+                             "source": "synthetic template (make_navitrace_samples)"}
+                            for k, (r, e) in enumerate(pairs)))
     return SampleFiles(root=out, parquet=parquet, preds=preds, responses=responses, n_samples=n)

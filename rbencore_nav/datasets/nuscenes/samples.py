@@ -31,7 +31,6 @@ Output layout (``make_nuscenes_samples``)::
 from __future__ import annotations
 
 import hashlib
-import json
 import pickle
 from dataclasses import dataclass
 from pathlib import Path
@@ -39,7 +38,7 @@ from typing import Any
 
 import numpy as np
 
-from rbencore_nav.core.provenance import atomic_write_text
+from rbencore_nav.core.provenance import atomic_write_json
 from rbencore_nav.datasets.nuscenes.convert import boxes_occupancy
 from rbencore_nav.metrics.planning.conventions import UNIAD
 
@@ -467,10 +466,10 @@ def make_nuscenes_samples(out_dir: str | Path, n_train: int = 24, n_val: int = 1
                         root / "images" / f"{rec['token']}.jpg")
             records[split].append(rec)
     for split in ("train", "val"):
-        atomic_write_text(root / f"data_samples_{split}.json", json.dumps(records[split], indent=2) + "\n")
+        atomic_write_json(root / f"data_samples_{split}.json", records[split])
     tokens = {s: tuple(r["token"] for r in records[s]) for s in records}
-    atomic_write_text(root / "split.json", json.dumps({"train": list(tokens["train"]), "val": list(tokens["val"]),
-                                                       "val_all": list(tokens["val"])}) + "\n")
+    atomic_write_json(root / "split.json", {"train": list(tokens["train"]), "val": list(tokens["val"]),
+                                            "val_all": list(tokens["val"])}, indent=None)
     write_reference_metrics(root / "metrics", records["val"])
     _write_bundle(root / "eval_bundle", records["val"], seed)
     return NuscenesSamples(root, root / "data_samples_train.json", root / "data_samples_val.json",

@@ -9,7 +9,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from rbencore_nav.core.records import Demonstration, read_jsonl
+from rbencore_nav.core.records import Demonstration
+from rbencore_nav.core.strict_json import iter_jsonl
 from rbencore_nav.datasets.highway import texts
 from rbencore_nav.datasets.highway.convert import generate_highway_demos, retrieve_experience, split_episodes
 from rbencore_nav.datasets.highway.frames import ego_to_world, history_points, world_to_ego
@@ -125,7 +126,7 @@ def test_byte_identical_for_1_and_2_workers(runs):
 
 def test_demos_content(runs):
     base, report = runs[0], runs[1][1]
-    rows = list(read_jsonl(base / "w1" / "demos.jsonl"))
+    rows = [r for _, r in iter_jsonl(base / "w1" / "demos.jsonl")]
     assert len(rows) == report.n_demos == report.n_train + report.n_dev + report.n_test and report.n_dev == 6
     names = {p.name for p in texts.HIGHWAY_PRIMITIVES}
     for row in rows:
@@ -149,7 +150,7 @@ def test_eval_bundle_loads_and_gt_replay_is_perfect(runs, tmp_path):
 
     base, report = runs[0], runs[1][1]
     gt = load_planning_gt(report.bundle)
-    val = [Demonstration.from_dict(r) for r in read_jsonl(base / "w1" / "dev.jsonl")]
+    val = [Demonstration.from_dict(r) for _, r in iter_jsonl(base / "w1" / "dev.jsonl")]
     assert list(gt.tokens) == [d.id for d in val]
     np.testing.assert_allclose(gt.traj, np.stack([d.action for d in val]))
     assert gt.occ.any() and gt.occ.max() == 1  # other cars rasterised, no 255 frames

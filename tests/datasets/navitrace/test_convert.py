@@ -12,7 +12,8 @@ import pyarrow.parquet as pq
 import pytest
 from PIL import Image
 
-from rbencore_nav.core.records import Demonstration, read_jsonl
+from rbencore_nav.core.records import Demonstration
+from rbencore_nav.core.strict_json import iter_jsonl
 from rbencore_nav.datasets.navitrace.convert import image_filename, navitrace_demos, sample_summary
 from rbencore_nav.datasets.navitrace.samples import CATEGORIES, make_navitrace_samples
 from rbencore_nav.evaluation.navitrace_files import NaviTraceSample, iter_navitrace, navitrace_files
@@ -105,19 +106,19 @@ def test_generator_is_deterministic(tmp_path, dataset):
 
 def test_prediction_and_response_files(dataset, samples):
     keys = [(s.sample_id, e) for s in samples for e in s.embodiments]
-    straight = list(read_jsonl(dataset.preds["straight_forward"]))
+    straight = [r for _, r in iter_jsonl(dataset.preds["straight_forward"])]
     assert [(p["sample_id"], p["embodiment"]) for p in straight] == keys
     tr = np.array(straight[0]["trace"])
     assert np.all(tr[:, 0] == 0.5) and tr[0, 1] == 0.95 and np.all(np.diff(tr[:, 1]) < 0)
     by_key = {(s.sample_id, e): s for s in samples for e in s.embodiments}
-    for p in read_jsonl(dataset.preds["noisy_gt"]):
+    for _, p in iter_jsonl(dataset.preds["noisy_gt"]):
         s = by_key[(p["sample_id"], p["embodiment"])]
         gt = s.gt_traces(p["embodiment"])[0] / [s.width, s.height]
         err = np.abs(np.array(p["trace"]) - gt)
         assert err.max() < 0.06 and err.max() > 0
-    text = list(read_jsonl(dataset.preds["noisy_gt_text"]))
+    text = [r for _, r in iter_jsonl(dataset.preds["noisy_gt_text"])]
     assert len(text) == len(keys) and all("[[" in t["text"] and "trace" not in t for t in text)
-    resp = list(read_jsonl(dataset.responses))
+    resp = [r for _, r in iter_jsonl(dataset.responses)]
     assert [(r["sample_id"], r["embodiment"]) for r in resp] == keys
     joined = [r["text"] for r in resp]
     assert any("<Weather>" not in t for t in joined)

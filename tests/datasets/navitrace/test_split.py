@@ -13,7 +13,8 @@ import pytest
 from PIL import Image
 
 from rbencore_nav.cli.convert import navitrace as convert_navitrace
-from rbencore_nav.core.records import Demonstration, read_jsonl
+from rbencore_nav.core.records import Demonstration
+from rbencore_nav.core.strict_json import iter_jsonl
 from rbencore_nav.datasets.navitrace.samples import make_navitrace_samples
 from rbencore_nav.datasets.navitrace.split import (
     parse_id_list,
@@ -80,7 +81,7 @@ def test_convert_writes_a_split_with_no_scene_on_both_sides(shared, converted: P
     assert len(test_scenes) == 2 and len(split.test_samples) == 4  # round(0.4 * 5) scenes of 2 tasks
     raw = json.loads((converted / "split.json").read_text())
     assert raw["test"]["scene_ids"] == sorted(test_scenes) and raw["seed"] == 3 and raw["holdout"] == 0.4
-    demos = [Demonstration.from_dict(d) for d in read_jsonl(converted / "demos.jsonl")]
+    demos = [Demonstration.from_dict(d) for _, d in iter_jsonl(converted / "demos.jsonl")]
     assert all(d.meta["scene_id"] == expect[d.meta["sample_id"]] for d in demos)
     report = json.loads((converted / "report.json").read_text())
     assert report["holdout"]["test"] == {"n_scenes": 2, "n_samples": 4}
@@ -126,7 +127,7 @@ def test_bad_split_files_name_the_field(converted: Path, tmp_path: Path) -> None
     (tmp_path / "b3.json").write_text(json.dumps({**good, "format": "other"}))
     with pytest.raises(ValueError, match="b3.json: not a NaviTrace scene split"):
         parse_id_list(str(tmp_path / "b3.json"))
-    demo = Demonstration.from_dict(next(iter(read_jsonl(converted / "demos.jsonl"))))
+    demo = Demonstration.from_dict(next(iter_jsonl(converted / "demos.jsonl"))[1])
     stray = Demonstration(demo.id, demo.domain, demo.context, demo.action, demo.primitives,
                           {**demo.meta, "sample_id": "elsewhere"})
     with pytest.raises(ValueError, match="belong to no sample of the split"):
@@ -183,6 +184,6 @@ def test_predict_keeps_the_held_out_demonstrations(converted: Path, tmp_path: Pa
     split = read_split(converted / "split.json")
     assert main(["predict", "--run-dir", str(tmp_path), "--demos", str(converted / "demos.jsonl"), "--out",
                  str(tmp_path / "p"), "--sample-ids", str(converted / "split.json")]) == 0
-    held = [d["meta"]["sample_id"] for d in read_jsonl(converted / "demos.jsonl")
+    held = [d["meta"]["sample_id"] for _, d in iter_jsonl(converted / "demos.jsonl")
             if d["meta"]["sample_id"] in split.test_samples]
     assert seen["ids"] == held and sorted(set(held)) == list(split.test_samples)

@@ -9,7 +9,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from rbencore_nav.core.records import DRIVING_PRIMITIVES, Demonstration, ReasoningTrace, read_jsonl
+from rbencore_nav.core.records import DRIVING_PRIMITIVES, Demonstration, ReasoningTrace
+from rbencore_nav.core.strict_json import iter_jsonl
 from rbencore_nav.datasets.nuscenes.convert import (
     boxes_occupancy,
     convert_nuscenes,
@@ -66,7 +67,7 @@ def converted(samples, tmp_path_factory):
     out = tmp_path_factory.mktemp("conv")
     report = convert_nuscenes(samples.val, split_file=samples.split, split="val", images_dir=samples.images,
                               out_dir=out)
-    return report, [Demonstration.from_dict(r) for r in read_jsonl(out / "demos.jsonl")], out
+    return report, [Demonstration.from_dict(r) for _, r in iter_jsonl(out / "demos.jsonl")], out
 
 
 def test_samples_convert_with_counts_matching_the_raw_fields(samples, converted):
@@ -88,7 +89,7 @@ def test_samples_convert_with_counts_matching_the_raw_fields(samples, converted)
 def test_context_never_contains_mission_goal(samples, converted, tmp_path):
     _, demos, _ = converted
     train = convert_nuscenes(samples.train, out_dir=tmp_path)
-    demos = demos + [Demonstration.from_dict(r) for r in read_jsonl(tmp_path / "demos.jsonl")]
+    demos = demos + [Demonstration.from_dict(r) for _, r in iter_jsonl(tmp_path / "demos.jsonl")]
     assert train.n_converted == 8 and len(demos) == 14
     for d in demos:
         assert "mission goal" not in d.context.text.lower()
@@ -202,7 +203,7 @@ def test_numeric_array_is_preferred_over_text(tmp_path):
     fut = np.array([[0.05, 4.55], [0.09, 9.14], [0.12, 12.84], [0.19, 17.51], [0.22, 22.14], [0.25, 26.6]]) + 0.004
     convert_nuscenes(_write(tmp_path, [_record("a", ego_fut_traj=np.vstack([[0, 0], fut]).tolist())]),
                      out_dir=tmp_path / "o")
-    (row,) = read_jsonl(tmp_path / "o" / "demos.jsonl")
+    ((_, row),) = iter_jsonl(tmp_path / "o" / "demos.jsonl")
     np.testing.assert_array_equal(row["action"], fut)
 
 
@@ -213,7 +214,7 @@ def test_split_filter_and_seeded_limit(samples, tmp_path):
     a = convert_nuscenes(both, limit=5, seed=1, out_dir=tmp_path / "a")
     convert_nuscenes(both, limit=5, seed=1, out_dir=tmp_path / "b")
     convert_nuscenes(both, limit=5, seed=2, out_dir=tmp_path / "c")
-    ids = [[r["id"] for r in read_jsonl(tmp_path / x / "demos.jsonl")] for x in "abc"]
+    ids = [[r["id"] for _, r in iter_jsonl(tmp_path / x / "demos.jsonl")] for x in "abc"]
     assert a.n_converted == 5 and ids[0] == ids[1] != ids[2]
     order = [r["token"] for r in load_annotations(both)]
     assert ids[0] == sorted(ids[0], key=order.index)
@@ -239,7 +240,7 @@ def test_relative_image_paths_inside_out_dir(samples, tmp_path):
 
     shutil.copytree(samples.images, tmp_path / "images")
     convert_nuscenes(samples.val, images_dir=tmp_path / "images", out_dir=tmp_path)
-    rows = list(read_jsonl(tmp_path / "demos.jsonl"))
+    rows = [r for _, r in iter_jsonl(tmp_path / "demos.jsonl")]
     assert all(r["context"]["images"] == [f"images/{r['id']}.jpg"] for r in rows)
 
 

@@ -73,7 +73,8 @@ def _occupancy(bundle: Path) -> dict[str, np.ndarray]:
 
 def test_dataroot_route_matches_the_gt_boxes_route(tmp_path: Path) -> None:
     from rbencore_nav.core.paths import safe_file_name
-    from rbencore_nav.core.records import Demonstration, read_jsonl
+    from rbencore_nav.core.records import Demonstration
+    from rbencore_nav.core.strict_json import iter_jsonl
 
     python = devkit_python()
     root = _factory().write_dataroot(tmp_path / "nuscenes")
@@ -84,7 +85,7 @@ def test_dataroot_route_matches_the_gt_boxes_route(tmp_path: Path) -> None:
              "--out", tmp_path / "devkit")
     _convert(sys.executable, "--annotations", tmp_path / "boxed.json", "--out", tmp_path / "boxes")
 
-    demos = [Demonstration.from_dict(d) for d in read_jsonl(tmp_path / "devkit" / "demos.jsonl")]
+    demos = [Demonstration.from_dict(d) for _, d in iter_jsonl(tmp_path / "devkit" / "demos.jsonl")]
     assert [d.id for d in demos] == list(root.tokens)
     # each CAM_FRONT file, placed inside --out under the token's one-to-one name
     assert [d.context.images for d in demos] == [(f"images/{safe_file_name(t, '.jpg')}",) for t in root.tokens]
