@@ -78,3 +78,14 @@ def test_demonstration_images_must_stay_in_the_jsonl_folder(tree):
         with pytest.raises(ExternalPathError, match=rf"{path}:2: field 'context.images\[0\]': "):
             load_demos_jsonl(path)
         assert len(load_demos_jsonl(path, allow_external_paths=True)) == 2
+
+
+def test_demonstration_errors_name_the_file_line_after_blank_lines(tree):
+    path = _demos(tree / "gap.jsonl", ["in.jpg", "../outside/secret.jpg"])
+    first, second = path.read_text().splitlines()
+    path.write_text(f"{first}\n\n{second}\n")  # the escaping row is on line 3 of the file, the 2nd row
+    with pytest.raises(ExternalPathError, match=rf"{path}:3: field 'context.images\[0\]': "):
+        load_demos_jsonl(path)
+    path.write_text(f"\n{first}\n\n{second.replace('[[0.0, 1.0]', '[[0.0]')}\n")  # a bad action on line 4
+    with pytest.raises(ValueError, match=rf"{path}:4: "):
+        load_demos_jsonl(path)
