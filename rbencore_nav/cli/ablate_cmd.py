@@ -110,11 +110,11 @@ def run(args: argparse.Namespace) -> int:
         return 2
     from rbencore_nav.cli.recipe_args import memory_check
     from rbencore_nav.recipe.config import load_config
-    from rbencore_nav.recipe.study import REFINE_SEED, aggregate_metrics, check_values, run_study, with_value
+    from rbencore_nav.recipe.study import aggregate_metrics, check_values, run_study, value_config
 
     cfg = load_config(args.config, args.overrides)
     for value in check_values(cfg, args.param, args.values):  # every cell's train / refine phases, before any work
-        memory_check(args, cfg if args.param == REFINE_SEED else with_value(cfg, args.param, value), "train", "refine")
+        memory_check(args, value_config(cfg, args.param, value), "train", "refine")
     report = run_study(cfg, args.out, param=args.param, values=args.values, seeds=args.seeds,
                        data_root=args.data_root, fit_metric=args.fit_metric, n_boot=args.n_boot,
                        baselines=not args.no_baselines, warmstart_per_seed=args.warmstart_per_seed,

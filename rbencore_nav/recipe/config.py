@@ -21,7 +21,7 @@ import difflib
 import json
 import math
 import re
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -504,35 +504,78 @@ def parse_override(text: str) -> tuple[str, Any]:
     if "=" not in text:
         raise ConfigError(f"{where}: must look like section.key=value (e.g. refine.k=8)")
     key, raw = (part.strip() for part in text.split("=", 1))
+    _known_key(key, where)
+    return key, _yaml_value(raw, key, where)
+
+
+def _known_key(key: str, where: str) -> dataclasses.Field:
+    """The field of dotted ``key``; a section or an unknown key is a :class:`ConfigError` (with a suggestion)."""
     keys = field_keys()
     if key in _SECTIONS:
         raise ConfigError(f"{where}: {key} is a section; set one of its keys ({key}.KEY=VALUE)")
     if key not in keys:
         raise ConfigError(f"{where}: {key}: unknown key{_suggest(key, list(keys))}")
+    return keys[key]
+
+
+def _yaml_value(raw: str, key: str, where: str) -> Any:
+    """``raw`` read as a YAML scalar or flow value (how ``--set`` reads its value)."""
     try:
-        value = yaml.load(raw, Loader=_Loader)  # noqa: S506 - _Loader is a SafeLoader
+        return yaml.load(raw, Loader=_Loader)  # noqa: S506 - _Loader is a SafeLoader
     except yaml.YAMLError as exc:
         raise ConfigError(f"{where}: {key}: the value is not valid YAML: "
                           f"{one_line(getattr(exc, 'problem', None) or exc)}") from None
     except RecursionError:
         raise ConfigError(f"{where}: {key}: the value is nested too deeply") from None
-    return key, value
+
+
+def _checked(dotted: str, value: Any, where: str) -> Any:
+    """:func:`check_value` of one dotted key, its problem a :class:`ConfigError` naming ``where`` and the key."""
+    try:
+        return check_value(field_keys()[dotted], value)
+    except _Problem as exc:
+        raise ConfigError(f"{where}: {dotted}: {exc}") from None
 
 
 def _build(values: dict[str, tuple[Any, str]]) -> RecipeConfig:
-    keys = field_keys()
     sections: dict[str, dict[str, Any]] = {name: {} for name in _SECTIONS}
     root: dict[str, Any] = {}
     for dotted, (value, where) in values.items():
-        try:
-            checked = check_value(keys[dotted], value)
-        except _Problem as exc:
-            raise ConfigError(f"{where}: {dotted}: {exc}") from None
         section, _, name = dotted.rpartition(".")
-        (sections[section] if section else root)[name] = checked
+        (sections[section] if section else root)[name] = _checked(dotted, value, where)
     cfg = RecipeConfig(**root, **{n: _SECTIONS[n](**kw) for n, kw in sections.items()})
     _check_across(cfg, values)
     return cfg
+
+
+def config_with(cfg: RecipeConfig, changes: Mapping[str, Any], where: str) -> RecipeConfig:
+    """``cfg`` with dotted keys set to new values, each checked exactly as the resolver checks a YAML or ``--set``
+    value (:func:`check_value`: the type without coercion, then range / choices / items, then the checks across
+    keys); the keys not named keep their values.
+
+    Args:
+        cfg: A resolved config.
+        changes: ``{dotted key: value}``; a string is read as YAML, as ``--set`` reads its value (``"8"`` is the
+            integer 8, ``"1"`` is the integer 1 and therefore no boolean); any other value is checked as it is.
+        where: What the error messages name as the source (e.g. ``ablation refine.k=8``).
+
+    Returns:
+        The new config (``cfg`` is not changed).
+
+    Raises:
+        ConfigError: An unknown key, a value that is not valid YAML, or one the resolver refuses.
+    """
+    values: dict[str, tuple[Any, str]] = {}
+    out = cfg
+    for key, raw in changes.items():
+        _known_key(key, where)
+        value = _checked(key, _yaml_value(raw, key, where) if isinstance(raw, str) else raw, where)
+        values[key] = (value, where)
+        section, _, name = key.rpartition(".")
+        out = (dataclasses.replace(out, **{section: dataclasses.replace(getattr(out, section), **{name: value})})
+               if section else dataclasses.replace(out, **{name: value}))
+    _check_across(out, values)
+    return out
 
 
 def _check_across(cfg: RecipeConfig, values: dict[str, tuple[Any, str]]) -> None:

@@ -112,48 +112,32 @@ def field_value(cfg: RecipeConfig, param: str) -> Any:
     return node
 
 
-def with_value(cfg: RecipeConfig, param: str, value: Any) -> RecipeConfig:
-    """``cfg`` with the dotted field ``param`` replaced by ``value`` (nested frozen dataclasses rebuilt)."""
-    head, _, rest = param.partition(".")
-    if not rest:
-        return dataclasses.replace(cfg, **{head: value})
-    return dataclasses.replace(cfg, **{head: with_value(getattr(cfg, head), rest, value)})
+def _field_key(param: str) -> str:
+    """The config key a swept value is written to (``refine.seed`` values are the recipe's ``seed``)."""
+    return "seed" if param == REFINE_SEED else param
 
 
-def _coerce(param: str, current: Any, v: Any) -> Any:
-    """``v`` as the type of the field's current value; numbers must be finite."""
-    if isinstance(current, bool):
-        if str(v).lower() not in ("true", "false", "1", "0"):
-            raise ValueError(f"ablation of {param}: {v!r} is not a boolean")
-        return str(v).lower() in ("true", "1")
-    if isinstance(current, (int, float)):
-        try:
-            f = float(v)
-        except (TypeError, ValueError):
-            raise ValueError(f"ablation of {param}: value {v!r} is not a number") from None
-        if not math.isfinite(f):
-            raise ValueError(f"ablation of {param}: value {v!r} is not finite")
-        if isinstance(current, int):
-            if f != int(f):
-                raise ValueError(f"ablation of {param}: {v!r} is not an integer")
-            return int(f)
-        return f
-    if isinstance(current, str):
-        return str(v)
-    raise ValueError(f"ablation of {param}: fields of type {type(current).__name__} cannot be swept")
+def value_config(cfg: RecipeConfig, param: str, value: Any) -> RecipeConfig:
+    """``cfg`` with the swept ``param`` set to ``value``, built by the config resolver
+    (:func:`rbencore_nav.recipe.config.config_with`: the same coercion and range checks as ``--set``).
+
+    Raises:
+        ConfigError: A value the resolver refuses (``"1"`` for a boolean, ``2.5`` for an integer, out of range).
+    """
+    from rbencore_nav.recipe.config import config_with
+
+    return config_with(cfg, {_field_key(param): value}, f"ablation {param}={value}")
 
 
 def check_values(cfg: RecipeConfig, param: str, values: Sequence[Any]) -> list[Any]:
-    """Validated values of ``param`` typed like the field (``refine.seed``: non-negative ints); distinct."""
+    """The values of ``param`` as the config resolver reads them (strings as ``--set`` values), each checked by
+    building its config (:func:`value_config`); distinct. ``refine.seed`` values are checked as ``seed``."""
     if not values:
         raise ValueError(f"ablation of {param}: no values given")
-    current = 0 if param == REFINE_SEED else field_value(cfg, param)
-    out = [_coerce(param, current, v) for v in values]
-    if param in ("refine.k", REFINE_SEED) and any(v < (1 if param == "refine.k" else 0) for v in out):
-        raise ValueError(f"ablation of {param}: values must be integers >= {1 if param == 'refine.k' else 0}")
-    if param == "warmstart.d" and any(not 0.0 <= v <= 1.0 for v in out):
-        raise ValueError(f"ablation of warmstart.d: d must be in [0, 1], got {list(values)}")
-    if len(set(out)) != len(out):
+    if param != REFINE_SEED:
+        field_value(cfg, param)  # an unknown field: KeyError naming the valid ones
+    out = [field_value(value_config(cfg, param, v), _field_key(param)) for v in values]
+    if len(set(map(repr, out))) != len(out):
         raise ValueError(f"ablation of {param}: duplicate values in {list(values)}")
     return out
 
@@ -185,14 +169,11 @@ def plan_cells(param: str, values: Sequence[Any], seeds: Sequence[int], *, warm_
     return cells
 
 
-def _check_seeds(seeds: Sequence[Any]) -> list[int]:
-    try:
-        out = [int(s) for s in seeds]
-    except (TypeError, ValueError):
-        raise ValueError(f"ablation seeds must be integers, got {list(seeds)}") from None
-    if not out or any(s < 0 for s in out) or len(set(out)) != len(out):
-        raise ValueError(f"ablation seeds must be distinct non-negative integers, got {list(seeds)}")
-    return out
+def _check_seeds(cfg: RecipeConfig, seeds: Sequence[Any]) -> list[int]:
+    """The refinement seeds, each checked as the config's ``seed`` (:func:`check_values` of ``refine.seed``)."""
+    if not seeds:
+        raise ValueError("ablation seeds: none given")
+    return check_values(cfg, REFINE_SEED, seeds)
 
 
 # ------------------------------------------------------------------------------------------ one cell
@@ -316,15 +297,16 @@ def _warm(ctx: _Ctx, cell: Cell, cell_cfg: RecipeConfig) -> tuple[Path, dict[str
 
     wcfg = ctx.cfg if cell.warm.startswith("shared") else cell_cfg
     if ctx.param != "seed":
-        wcfg = dataclasses.replace(wcfg, seed=cell.seed if ctx.warm_per_seed else ctx.cfg.seed)
+        wcfg = value_config(wcfg, REFINE_SEED, cell.seed if ctx.warm_per_seed else ctx.cfg.seed)
     wdir = ctx.out / "warmstart" / cell.warm
     return wdir, run_train_stage(wcfg, "warmstart", wdir, ctx.data, ctx.base, overwrite=ctx.overwrite)
 
 
 def cell_config(cfg: RecipeConfig, param: str, cell: Cell) -> RecipeConfig:
-    """The resolved config of one cell: the swept value and the refinement seed applied."""
-    vcfg = cfg if param == REFINE_SEED else with_value(cfg, param, cell.value)
-    return vcfg if param == "seed" else dataclasses.replace(vcfg, seed=cell.seed)
+    """The resolved config of one cell: the swept value and the refinement seed applied (both through the config
+    resolver, :func:`value_config`)."""
+    vcfg = value_config(cfg, param, cell.value)
+    return vcfg if param in ("seed", REFINE_SEED) else value_config(vcfg, REFINE_SEED, cell.seed)
 
 
 def run_cell(ctx: _Ctx, cell: Cell) -> dict[str, Any]:
@@ -553,7 +535,7 @@ def run_study(cfg: RecipeConfig, out_dir: str | Path, *, param: str, values: Seq
     from rbencore_nav.recipe.base import resolve_base
     from rbencore_nav.recipe.data import prepare_data
 
-    vals, seed_list = check_values(cfg, param, values), _check_seeds(seeds)
+    vals, seed_list = check_values(cfg, param, values), _check_seeds(cfg, seeds)
     presets = study_presets(cfg)
     per_value = warm_depends_on(param)
     cells = plan_cells(param, vals, seed_list, warm_per_value=per_value, warm_per_seed=warmstart_per_seed)

@@ -22,8 +22,8 @@ from rbencore_nav.recipe.study import (
     plan_cells,
     run_study,
     tidy_rows,
+    value_config,
     warm_depends_on,
-    with_value,
 )
 
 KS = [1, 2]
@@ -155,21 +155,45 @@ def test_warm_start_per_value_exactly_for_the_fields_it_is_trained_from() -> Non
         False] * 4
 
 
-def test_values_are_typed_like_the_field(tiny_cfg) -> None:
-    assert check_values(tiny_cfg, "refine.k", ["2", 4.0]) == [2, 4]
+def test_values_are_read_as_the_config_resolver_reads_them(tiny_cfg) -> None:
+    assert check_values(tiny_cfg, "refine.k", ["2", 4]) == [2, 4]
     assert check_values(tiny_cfg, "refine.temperature", ["0.7", 1]) == [0.7, 1.0]
-    assert check_values(tiny_cfg, "warmstart.shuffle", ["true", "0"]) == [True, False]
+    assert check_values(tiny_cfg, "warmstart.shuffle", ["true", "no"]) == [True, False]
+    assert check_values(tiny_cfg, "warmstart.shuffle", [True, False]) == [True, False]
+    assert check_values(tiny_cfg, "refine.seed", ["3", 0]) == [3, 0]
     assert field_value(tiny_cfg, "refine.k") == 3
-    assert with_value(tiny_cfg, "warmstart.d", 0.3).warmstart.d == 0.3 and tiny_cfg.warmstart.d == 0.5
-    assert with_value(tiny_cfg, "seed", 7).seed == 7
+    assert value_config(tiny_cfg, "warmstart.d", "0.3").warmstart.d == 0.3 and tiny_cfg.warmstart.d == 0.5
+    assert value_config(tiny_cfg, "seed", 7).seed == 7 and value_config(tiny_cfg, "refine.seed", 7).seed == 7
+
+
+@pytest.mark.parametrize(("key", "text", "problem"), [
+    ("warmstart.shuffle", "1", "expected true or false, got the integer 1"),
+    ("warmstart.shuffle", "0", "expected true or false, got the integer 0"),
+    ("refine.k", "2.0", "expected an integer, got the number 2.0"),
+    ("refine.k", "0", "must be >= 1, got 0"),
+    ("warmstart.d", "1.5", "must be in [0.0, 1.0], got 1.5"),
+    ("refine.temperature", "inf", "expected a number, got the string 'inf' (numbers are written without quotes)"),
+    ("refine.temperature", ".inf", "expected a finite number, got inf"),
+])
+def test_a_study_value_is_refused_exactly_as_set_refuses_it(tiny_cfg, key, text, problem) -> None:
+    from rbencore_nav.recipe.config import ConfigError, load_config
+
+    with pytest.raises(ConfigError) as by_set:
+        load_config(None, [f"{key}={text}"])
+    with pytest.raises(ConfigError) as by_study:
+        check_values(tiny_cfg, key, [text])
+    assert str(by_set.value) == f"--set {key}={text}: {key}: {problem}"
+    assert str(by_study.value) == f"ablation {key}={text}: {key}: {problem}"
 
 
 @pytest.mark.parametrize(("param", "values", "exc", "match"), [
     ("refine.nope", [1], KeyError, "no config field 'nope'"),
-    ("refine.k", [0, 2], ValueError, "integers >= 1"),
-    ("refine.k", [2.5], ValueError, "not an integer"),
+    ("refine.k", [0, 2], ValueError, "refine.k: must be >= 1, got 0"),
+    ("refine.k", [2.5], ValueError, "refine.k: expected an integer, got the number 2.5"),
     ("refine.k", [2, 2], ValueError, "duplicate"),
-    ("warmstart.d", [1.5], ValueError, r"in \[0, 1\]"),
+    ("refine.k", ["2", 2], ValueError, "duplicate"),
+    ("warmstart.d", [1.5], ValueError, r"warmstart.d: must be in \[0.0, 1.0\], got 1.5"),
+    ("refine.seed", [-1], ValueError, "seed: must be >= 0, got -1"),
     ("refine.k", [], ValueError, "no values"),
     ("model.primitives", [1], KeyError, "no config field"),
 ])
