@@ -80,16 +80,16 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def format_table(report: Any, metrics: list[str]) -> str:
-    """Plain-text table: value, seed, reused, the given metrics, fallbacks / samples, ESS."""
-    head = ["value", "seed", "reused", *metrics, "fallback", "ESS"]
-    lines = [" | ".join(f"{h:>12}" for h in head)]
-    for c in report.cells:
-        vals = [c["metrics"].get(m) for m in metrics]
-        cells = [str(c["value"]), str(c["seed"]), "yes" if c["reused"] else "no",
-                 *("-" if v is None else f"{v:.3f}" for v in vals),
-                 f"{c['counts']['n_fallback']}/{c['counts']['n_samples']}", f"{c['mean_ess']:.2f}"]
-        lines.append(" | ".join(f"{x:>12}" for x in cells))
-    return "\n".join(lines)
+    """The study's console table (:func:`rbencore_nav.evaluation.tables.render_rich`): one row per cell with its
+    value, seed, whether it was reused, the given metrics, fallbacks / samples and the mean ESS."""
+    from rbencore_nav.evaluation.tables import TableData, format_number, render_rich
+
+    rows = tuple((str(c["value"]), str(c["seed"]), "yes" if c["reused"] else "no",
+                  *(format_number(c["metrics"].get(m), 3, missing="-") for m in metrics),
+                  f"{c['counts']['n_fallback']}/{c['counts']['n_samples']}", f"{c['mean_ess']:.2f}")
+                 for c in report.cells)
+    return render_rich(TableData(f"ablation of {report.param}", ("value", "seed", "reused", *metrics, "fallback",
+                                                                  "ESS"), 3, rows))
 
 
 def _print_fit(fit: Any) -> None:
@@ -120,7 +120,7 @@ def run(args: argparse.Namespace) -> int:
                        baselines=not args.no_baselines, warmstart_per_seed=args.warmstart_per_seed,
                        overwrite=not args.refuse_changed)
     presets = list(dict.fromkeys(m.split(".")[0] for c in report.cells[:1] for m in c["metrics"]))
-    print(format_table(report, aggregate_metrics(report.cells, presets)))
+    print(format_table(report, aggregate_metrics(report.cells, presets)), end="")
     print(f"{len(report.cells)} cells: {report.n_reused} reused, {len(report.cells) - report.n_reused} run")
     for f in report.files:
         print(f"wrote {f}")

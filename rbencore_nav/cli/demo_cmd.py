@@ -72,9 +72,10 @@ def run(args: argparse.Namespace) -> int:
 
 def closed_loop_table(closed: dict) -> str:
     """Markdown: crash and off-road rates [%] and progress per closed-loop planner."""
-    lines = ["| Planner | episodes | crash % | off-road % | progress m | fallback plans |", "|---|---|---|---|---|---|"]
-    for name, rep in closed.items():
-        s, c = rep["summary"], rep["counts"]
-        lines.append(f"| {name} | {c['n_episodes']} | {100 * s['crash_rate']:.1f} | {100 * s['offroad_rate']:.1f} | "
-                     f"{s['progress_m']:.1f} | {c.get('n_fallback', 0)}/{c['n_plans']} |")
-    return "\n".join(lines)
+    from rbencore_nav.evaluation.tables import TableData, render_markdown_plain
+
+    rows = tuple((name, str(rep["counts"]["n_episodes"]), f"{100 * rep['summary']['crash_rate']:.1f}",
+                  f"{100 * rep['summary']['offroad_rate']:.1f}", f"{rep['summary']['progress_m']:.1f}",
+                  f"{rep['counts'].get('n_fallback', 0)}/{rep['counts']['n_plans']}") for name, rep in closed.items())
+    headers = ("Planner", "episodes", "crash %", "off-road %", "progress m", "fallback plans")
+    return render_markdown_plain(TableData("closed loop (highway-env)", headers, 1, rows))

@@ -203,3 +203,23 @@ def render_tables(reports: Sequence[EvalReport]) -> str:
 def render_markdown(reports: Sequence[EvalReport]) -> str:
     """Every metric's table as markdown (the content of ``summary.md``)."""
     return "\n".join(render_markdown_table(t) for t in tables(reports))
+
+
+def format_number(value: Any, digits: int = 2, *, missing: str = "n/a", sign: bool = False) -> str:
+    """One numeric table cell: ``digits`` decimals (``sign``: with ``+`` or ``-`` always), ``missing`` for None,
+    NaN or infinity (never a bare ``nan``)."""
+    if value is None or not math.isfinite(float(value)):
+        return missing
+    return f"{float(value):{'+' if sign else ''}.{digits}f}"
+
+
+def render_markdown_plain(data: TableData) -> str:
+    """A table as bare GitHub markdown: the header row, a ``|---|`` rule and the rows, without the title line,
+    column alignment or notes of :func:`render_markdown_table`, and without a final newline (the layout of the
+    demo's, the miniature's and the closed-loop tables in ``demo.md`` / ``miniature.md`` and on the console)."""
+    lines = [_md_row(data.headers), "|" + "---|" * len(data.headers)]
+    return "\n".join(lines + [_md_row(row) for row in data.rows])
+
+
+def _md_row(cells: Sequence[Any]) -> str:
+    return "| " + " | ".join(_md_cell(c) for c in cells) + " |"

@@ -118,7 +118,9 @@ def test_cli_ablate_resumes_and_exits_1_on_a_degenerate_fit(k_study: dict, tiny_
     cap = capsys.readouterr()
     assert rc == 1 and "4 cells: 4 reused, 0 run" in cap.out and "few_k" in cap.err
     assert "wrote " + str(k_study["out"] / "metrics_vs_K.png") in cap.out
-    assert math.isfinite(float(cap.out.split("\n")[1].split("|")[3]))  # the first cell's uniad.l2.avg
+    rows = [[c.strip() for c in ln.replace("┃", "│").split("│")[1:-1]] for ln in cap.out.splitlines()
+            if ln[:1] in "│┃"]  # the table's header row, then one row per cell
+    assert math.isfinite(float(rows[1][rows[0].index("uniad.l2.avg")]))  # the first cell's uniad.l2.avg
 
 
 def test_changed_refine_input_reruns_cells_but_not_the_warm_start(k_study: dict, abl_cfg, tiny_recipe: dict
