@@ -222,4 +222,5 @@ def render_markdown_plain(data: TableData) -> str:
 
 
 def _md_row(cells: Sequence[Any]) -> str:
-    return "| " + " | ".join(_md_cell(c) for c in cells) + " |"
+    """``| a | b |``; an empty cell is ``| |``."""
+    return "|" + "|".join(f" {_md_cell(c)} " if str(c) else " " for c in cells) + "|"

@@ -14,10 +14,10 @@ from rbencore_nav.evaluation.tables import TableData, format_number, render_mark
 
 
 def test_plain_markdown_is_header_rule_rows_without_title_or_notes() -> None:
-    data = TableData("ignored title", ("Method", "L2 1s", "a|b"), 1, (("CV", "0.50", "x"), ("R&B", "-", "y|z")),
-                     ("ignored note",))
-    assert render_markdown_plain(data) == ("| Method | L2 1s | a\\|b |\n|---|---|---|\n| CV | 0.50 | x |\n"
-                                           "| R&B | - | y\\|z |")
+    data = TableData("ignored title", ("Method", "L2 1s", "a|b", ""), 1,
+                     (("CV", "0.50", "x", "pass"), ("R&B", "-", "y|z", "")), ("ignored note",))
+    assert render_markdown_plain(data) == ("| Method | L2 1s | a\\|b | |\n|---|---|---|---|\n| CV | 0.50 | x | pass |\n"
+                                           "| R&B | - | y\\|z | |")
 
 
 @pytest.mark.parametrize(("value", "kwargs", "text"), [
