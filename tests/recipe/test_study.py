@@ -168,24 +168,26 @@ def test_values_are_read_as_the_config_resolver_reads_them(tiny_cfg) -> None:
     assert value_config(tiny_cfg, "seed", 7).seed == 7 and value_config(tiny_cfg, "refine.seed", 7).seed == 7
 
 
-@pytest.mark.parametrize(("key", "text", "problem"), [
-    ("warmstart.shuffle", "1", "expected true or false, got the integer 1"),
-    ("warmstart.shuffle", "0", "expected true or false, got the integer 0"),
-    ("refine.k", "2.0", "expected an integer, got the number 2.0"),
-    ("refine.k", "0", "must be >= 1, got 0"),
-    ("warmstart.d", "1.5", "must be in [0.0, 1.0], got 1.5"),
-    ("refine.temperature", "inf", "expected a number, got the string 'inf' (numbers are written without quotes)"),
-    ("refine.temperature", ".inf", "expected a finite number, got inf"),
-])
-def test_a_study_value_is_refused_exactly_as_set_refuses_it(tiny_cfg, key, text, problem) -> None:
+# one value per field kind the study sweeps, and what the resolver says of it (the same words from --set)
+REFUSED = {"warmstart.shuffle=1": "expected true or false, got the integer 1",
+           "warmstart.shuffle=0": "expected true or false, got the integer 0",
+           "refine.k=2.0": "expected an integer, got the number 2.0", "refine.k=0": "must be >= 1, got 0",
+           "warmstart.d=1.5": "must be in [0.0, 1.0], got 1.5",
+           "refine.temperature=.inf": "expected a finite number, got inf",
+           "refine.temperature=inf": "expected a number, got the string 'inf' (numbers are written without quotes)"}
+
+
+@pytest.mark.parametrize("setting", list(REFUSED))
+def test_a_study_value_is_refused_exactly_as_set_refuses_it(tiny_cfg, setting: str) -> None:
     from rbencore_nav.recipe.config import ConfigError, load_config
 
+    key, text = setting.split("=")
     with pytest.raises(ConfigError) as by_set:
-        load_config(None, [f"{key}={text}"])
+        load_config(None, [setting])
     with pytest.raises(ConfigError) as by_study:
         check_values(tiny_cfg, key, [text])
-    assert str(by_set.value) == f"--set {key}={text}: {key}: {problem}"
-    assert str(by_study.value) == f"ablation {key}={text}: {key}: {problem}"
+    assert str(by_set.value) == f"--set {setting}: {key}: {REFUSED[setting]}"
+    assert str(by_study.value) == f"ablation {setting}: {key}: {REFUSED[setting]}"
 
 
 @pytest.mark.parametrize(("param", "values", "exc", "match"), [
