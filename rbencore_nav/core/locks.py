@@ -28,6 +28,7 @@ from collections.abc import Iterator
 from pathlib import Path
 
 from rbencore_nav.core.provenance import umask_mode
+from rbencore_nav.core.records import jsonl_line
 
 logger = logging.getLogger(__name__)
 
@@ -75,7 +76,7 @@ def _record(fd: int) -> None:
             "since": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
     os.ftruncate(fd, 0)
     os.lseek(fd, 0, os.SEEK_SET)
-    os.write(fd, (json.dumps(info) + "\n").encode("utf-8"))
+    os.write(fd, jsonl_line(info).encode("utf-8"))
     os.fsync(fd)
 
 

@@ -193,7 +193,8 @@ def run_closed_loop(planner: Planner, *, n_episodes: int, seed: int, duration_s:
     tracker = tracker or TrackerConfig()
     per_tick = int(round(DRIVING_DT * cfg["policy_frequency"]))
     if per_tick < 1 or abs(per_tick - DRIVING_DT * cfg["policy_frequency"]) > 1e-9:
-        raise ValueError(f"policy_frequency {cfg['policy_frequency']} Hz is not a multiple of 2 Hz replanning")
+        raise ValueError(f"policy_frequency {cfg['policy_frequency']} Hz is not a multiple of {1 / DRIVING_DT:g} Hz "
+                         "replanning")
     render = planner.needs_image or strip_episodes > 0
     if render and work_dir is None:
         raise ValueError("work_dir is required for image planners and frame strips")

@@ -86,7 +86,7 @@ class PlanOutput:
     def __post_init__(self) -> None:
         traj = np.array(self.traj, dtype=np.float64)
         if traj.shape != (DRIVING_HORIZON, 2):
-            raise ValueError(f"PlanOutput.traj must have shape (6, 2), got {traj.shape}")
+            raise ValueError(f"PlanOutput.traj must have shape ({DRIVING_HORIZON}, 2), got {traj.shape}")
         traj.setflags(write=False)
         object.__setattr__(self, "traj", traj)
 

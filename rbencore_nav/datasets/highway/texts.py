@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 
-from rbencore_nav.core.records import PrimitiveType, primitive_set
+from rbencore_nav.core.records import DRIVING_DT, PrimitiveType, primitive_set
 
 WEATHER = PrimitiveType("Weather", "<What is the weather like?>", "driving", "question",
                         "Distractor: random weather text unrelated to the driving decision.")
@@ -152,7 +152,7 @@ def context_text(state: EgoState, history: np.ndarray, scene: SceneView | None =
     h = np.asarray(history, dtype=np.float64)
     steps = np.diff(np.vstack([h, np.zeros((1, 2))]), axis=0)
     ax, ay = steps[-1] - steps[-2]
-    vx, vy = 0.5 * state.speed * np.sin(state.yaw), 0.5 * state.speed * np.cos(state.yaw)
+    vx, vy = DRIVING_DT * state.speed * np.sin(state.yaw), DRIVING_DT * state.speed * np.cos(state.yaw)  # m per step
     hist = "[" + ", ".join(f"({x:.1f},{y:.1f})" for x, y in h) + "]"
     return "\n".join([
         "*****Ego States:*****",
