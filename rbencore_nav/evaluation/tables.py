@@ -216,7 +216,7 @@ def format_number(value: Any, digits: int = 2, *, missing: str = "n/a", sign: bo
 def render_markdown_plain(data: TableData) -> str:
     """A table as bare GitHub markdown: the header row, a ``|---|`` rule and the rows, without the title line,
     column alignment or notes of :func:`render_markdown_table`, and without a final newline (the layout of the
-    demo's, the miniature's and the closed-loop tables in ``demo.md`` / ``miniature.md`` and on the console)."""
+    demo's, the miniature's and the closed-loop tables in ``miniature.md``, the README and on the console)."""
     lines = [_md_row(data.headers), "|" + "---|" * len(data.headers)]
     return "\n".join(lines + [_md_row(row) for row in data.rows])
 
