@@ -18,7 +18,8 @@ from typing import Any
 from rbencore_nav.core.locks import folder_lock
 from rbencore_nav.core.paths import contained_path
 from rbencore_nav.core.provenance import atomic_write_json, check_cache, file_digest, identity_record
-from rbencore_nav.core.records import Demonstration, PrimitiveType, primitive_set, read_jsonl
+from rbencore_nav.core.records import Demonstration, PrimitiveType, primitive_set
+from rbencore_nav.core.strict_json import iter_jsonl
 from rbencore_nav.recipe.config import RecipeConfig
 
 log = logging.getLogger(__name__)
@@ -67,16 +68,16 @@ def load_demos_jsonl(path: str | Path, *, allow_external_paths: bool = False) ->
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"demonstrations file not found: {path}")
-    return demos_from_records(read_jsonl(path), path, allow_external_paths=allow_external_paths)
+    return demos_from_records(iter_jsonl(path), path, allow_external_paths=allow_external_paths)
 
 
-def demos_from_records(records: Iterable[Mapping[str, Any]], path: str | Path, *,
+def demos_from_records(records: Iterable[tuple[int, Mapping[str, Any]]], path: str | Path, *,
                        allow_external_paths: bool = False) -> list[Demonstration]:
     """Demonstrations from ``Demonstration.to_dict()`` records: those of the JSONL file ``path`` (read, or still in
     memory from the writer that wrote them there), image paths resolved as :func:`load_demos_jsonl` resolves them.
 
     Args:
-        records: The records, in the file's line order.
+        records: ``(line number, record)`` pairs, in the file's line order.
         path: The JSONL file they belong to (errors name its lines; image paths are resolved against its folder).
         allow_external_paths: See :func:`load_demos_jsonl`.
 
@@ -85,7 +86,7 @@ def demos_from_records(records: Iterable[Mapping[str, Any]], path: str | Path, *
     """
     path = Path(path)
     out = []
-    for i, rec in enumerate(records, 1):
+    for i, rec in records:
         try:
             demo = Demonstration.from_dict(rec)
         except (ValueError, TypeError, KeyError) as exc:
@@ -156,7 +157,8 @@ def _highway(cfg: RecipeConfig, root: Path) -> DataBundle:
         """One split: the records just generated (still in memory), else the cached folder's file."""
         if report is None:
             return load_demos_jsonl(out / f"{name}.jsonl")
-        return demos_from_records([r for r in report.records if r["meta"]["split"] == name], out / f"{name}.jsonl")
+        rows = [r for r in report.records if r["meta"]["split"] == name]  # written one per line, in this order
+        return demos_from_records(enumerate(rows, 1), out / f"{name}.jsonl")
 
     types = _types(cfg, primitive_set("driving", extra=[WEATHER, *cfg.data.extra_primitives]))
     held = out / f"{cfg.data.eval_split}.jsonl"

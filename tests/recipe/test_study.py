@@ -22,7 +22,8 @@ from rbencore_nav.recipe.study import (
     plan_cells,
     run_study,
     tidy_rows,
-    with_value,
+    value_config,
+    warm_depends_on,
 )
 
 KS = [1, 2]
@@ -117,7 +118,9 @@ def test_cli_ablate_resumes_and_exits_1_on_a_degenerate_fit(k_study: dict, tiny_
     cap = capsys.readouterr()
     assert rc == 1 and "4 cells: 4 reused, 0 run" in cap.out and "few_k" in cap.err
     assert "wrote " + str(k_study["out"] / "metrics_vs_K.png") in cap.out
-    assert math.isfinite(float(cap.out.split("\n")[1].split("|")[3]))  # the first cell's uniad.l2.avg
+    rows = [[c.strip() for c in ln.replace("┃", "│").split("│")[1:-1]] for ln in cap.out.splitlines()
+            if ln[:1] in "│┃"]  # the table's header row, then one row per cell
+    assert math.isfinite(float(rows[1][rows[0].index("uniad.l2.avg")]))  # the first cell's uniad.l2.avg
 
 
 def test_changed_refine_input_reruns_cells_but_not_the_warm_start(k_study: dict, abl_cfg, tiny_recipe: dict
@@ -146,21 +149,55 @@ def test_plan_cells_protocols() -> None:
     assert [c.warm for c in per_seed] == ["shared_s0", "shared_s1"]
 
 
-def test_values_are_typed_like_the_field(tiny_cfg) -> None:
-    assert check_values(tiny_cfg, "refine.k", ["2", 4.0]) == [2, 4]
+def test_warm_start_per_value_exactly_for_the_fields_it_is_trained_from() -> None:
+    assert [warm_depends_on(p) for p in ("warmstart.d", "train.lr", "model.lora_r", "data.max_train", "seed")] == [
+        True] * 5
+    # pretrain shapes only the base checkpoint, which the study builds once; refine / predict come after the warm start
+    assert [warm_depends_on(p) for p in ("pretrain.steps", "refine.k", "refine.seed", "predict.batch_size")] == [
+        False] * 4
+
+
+def test_values_are_read_as_the_config_resolver_reads_them(tiny_cfg) -> None:
+    assert check_values(tiny_cfg, "refine.k", ["2", 4]) == [2, 4]
     assert check_values(tiny_cfg, "refine.temperature", ["0.7", 1]) == [0.7, 1.0]
-    assert check_values(tiny_cfg, "warmstart.shuffle", ["true", "0"]) == [True, False]
+    assert check_values(tiny_cfg, "warmstart.shuffle", ["true", "no"]) == [True, False]
+    assert check_values(tiny_cfg, "warmstart.shuffle", [True, False]) == [True, False]
+    assert check_values(tiny_cfg, "refine.seed", ["3", 0]) == [3, 0]
     assert field_value(tiny_cfg, "refine.k") == 3
-    assert with_value(tiny_cfg, "warmstart.d", 0.3).warmstart.d == 0.3 and tiny_cfg.warmstart.d == 0.5
-    assert with_value(tiny_cfg, "seed", 7).seed == 7
+    assert value_config(tiny_cfg, "warmstart.d", "0.3").warmstart.d == 0.3 and tiny_cfg.warmstart.d == 0.5
+    assert value_config(tiny_cfg, "seed", 7).seed == 7 and value_config(tiny_cfg, "refine.seed", 7).seed == 7
+
+
+# one value per field kind the study sweeps, and what the resolver says of it (the same words from --set)
+REFUSED = {"warmstart.shuffle=1": "expected true or false, got the integer 1",
+           "warmstart.shuffle=0": "expected true or false, got the integer 0",
+           "refine.k=2.0": "expected an integer, got the number 2.0", "refine.k=0": "must be >= 1, got 0",
+           "warmstart.d=1.5": "must be in [0.0, 1.0], got 1.5",
+           "refine.temperature=.inf": "expected a finite number, got inf",
+           "refine.temperature=inf": "expected a number, got the string 'inf' (numbers are written without quotes)"}
+
+
+@pytest.mark.parametrize("setting", list(REFUSED))
+def test_a_study_value_is_refused_exactly_as_set_refuses_it(tiny_cfg, setting: str) -> None:
+    from rbencore_nav.recipe.config import ConfigError, load_config
+
+    key, text = setting.split("=")
+    with pytest.raises(ConfigError) as by_set:
+        load_config(None, [setting])
+    with pytest.raises(ConfigError) as by_study:
+        check_values(tiny_cfg, key, [text])
+    assert str(by_set.value) == f"--set {setting}: {key}: {REFUSED[setting]}"
+    assert str(by_study.value) == f"ablation {setting}: {key}: {REFUSED[setting]}"
 
 
 @pytest.mark.parametrize(("param", "values", "exc", "match"), [
     ("refine.nope", [1], KeyError, "no config field 'nope'"),
-    ("refine.k", [0, 2], ValueError, "integers >= 1"),
-    ("refine.k", [2.5], ValueError, "not an integer"),
+    ("refine.k", [0, 2], ValueError, "refine.k: must be >= 1, got 0"),
+    ("refine.k", [2.5], ValueError, "refine.k: expected an integer, got the number 2.5"),
     ("refine.k", [2, 2], ValueError, "duplicate"),
-    ("warmstart.d", [1.5], ValueError, r"in \[0, 1\]"),
+    ("refine.k", ["2", 2], ValueError, "duplicate"),
+    ("warmstart.d", [1.5], ValueError, r"warmstart.d: must be in \[0.0, 1.0\], got 1.5"),
+    ("refine.seed", [-1], ValueError, "seed: must be >= 0, got -1"),
     ("refine.k", [], ValueError, "no values"),
     ("model.primitives", [1], KeyError, "no config field"),
 ])
