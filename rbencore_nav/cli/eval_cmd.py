@@ -127,16 +127,26 @@ def bundled_inputs(root: Path) -> dict[str, Any]:
     return found
 
 
+def input_flags() -> dict[Any, tuple[str, str]]:
+    """``{metric family: (prediction flag, GT flag)}``: which inputs each family's metrics read."""
+    from rbencore_nav.metrics.navitrace.scoring import NAVITRACE_FAMILY
+    from rbencore_nav.metrics.planning.scoring import PLANNING
+
+    return {PLANNING: ("pred", "gt"), NAVITRACE_FAMILY: ("nav_pred", "nav_gt")}
+
+
 def resolve_inputs(args: argparse.Namespace) -> dict[str, Any]:
-    """Turn the flags into ``run_eval`` keyword arguments (metrics, pred, gt, nav_pred, nav_gt)."""
+    """Turn the flags into the inputs of :func:`evaluate_inputs` (metric_names, pred, gt, nav_pred, nav_gt)."""
     from rbencore_nav.metrics.registry import get_metric
 
     pred, nav_pred = named_paths(args.pred), named_paths(args.nav_pred)
     gt, nav_gt = args.gt, args.nav_gt
     metrics = list(args.metric or [])
-    kinds = {m: get_metric(m).kind for m in metrics}
+    flags = {input_flags()[get_metric(m).family][0] for m in metrics}
     if not (pred or gt or nav_pred or nav_gt):
-        root = args.samples_root or Path(__file__).resolve().parents[1] / "data" / "samples"
+        from rbencore_nav.api import sample_path
+
+        root = args.samples_root or sample_path()
         found = bundled_inputs(root)
         if not found:
             raise FileNotFoundError(f"no inputs given and no bundled samples under {root}; pass --pred/--gt "
@@ -145,7 +155,7 @@ def resolve_inputs(args: argparse.Namespace) -> dict[str, Any]:
         nav_pred, nav_gt = found.get("nav_pred", []), found.get("nav_gt")
         if not metrics:
             metrics = (["uniad", "stp3"] if pred else []) + (["navitrace"] if nav_pred else [])
-    elif metrics and set(kinds.values()) == {"navitrace"} and not (nav_pred or nav_gt):
+    elif metrics and flags == {"nav_pred"} and not (nav_pred or nav_gt):
         pred, gt, nav_pred, nav_gt = [], None, pred, gt  # NaviTrace only: --pred/--gt mean the NaviTrace inputs
     elif not metrics:
         metrics = (["uniad", "stp3"] if pred or gt else []) + (["navitrace"] if nav_pred or nav_gt else [])
@@ -184,7 +194,6 @@ def run(args: argparse.Namespace) -> int:
 
         print(render_metric_list())
         return 0
-    from rbencore_nav.evaluation.planning import run_eval
     from rbencore_nav.evaluation.results import write_results
     from rbencore_nav.evaluation.tables import render_tables
 
@@ -194,15 +203,14 @@ def run(args: argparse.Namespace) -> int:
         _check_csv_names(inputs)
     config = _config(args, inputs)
     logger.debug("eval config: %s", json.dumps(config, sort_keys=True))
-    reports = run_eval(**inputs, allow_pickle=args.allow_pickle, allow_missing=args.allow_missing,
-                       split=args.split, sample_ids=parse_sample_ids(args.sample_ids))
+    reports = evaluate_inputs(inputs, args)
     print(render_tables(reports))
     if args.out:
         print(f"wrote {write_results(reports, args.out, config)}")
     failed = False
     for r in reports:
-        counts = (f"n_invalid={r.counts['n_invalid']}, n_fallback={r.counts.get('n_fallback', 0)}, "
-                  f"n_missing={r.counts['n_missing']}, n_samples={r.counts['n_samples']}")
+        c = r.counts
+        counts = f"n_invalid={c.n_invalid}, n_fallback={c.n_fallback}, n_missing={c.n_missing}, n_samples={c.n_samples}"
         if r.invalid_fraction > args.max_invalid_frac:
             failed = True
             print(f"rbencore-nav eval: {r.metric}/{r.pred_name}: invalid fraction {r.invalid_fraction:.3f} of the "
@@ -214,13 +222,35 @@ def run(args: argparse.Namespace) -> int:
     return 1 if failed else 0
 
 
+def evaluate_inputs(inputs: dict[str, Any], args: argparse.Namespace) -> list[Any]:
+    """Score the resolved inputs through :func:`rbencore_nav.api.evaluate`, once per metric family (each family
+    reads its own flags, :func:`input_flags`); reports in ``--metric`` order, then prediction order."""
+    from rbencore_nav.api import evaluate
+    from rbencore_nav.metrics.registry import get_metric
+
+    specs = [get_metric(m) for m in inputs["metric_names"]]
+    groups = {f: [s for s in specs if s.family is f] for f in dict.fromkeys(s.family for s in specs)}
+    for family, sel in groups.items():
+        pred_flag, gt_flag = input_flags()[family]
+        if not inputs[pred_flag] or inputs[gt_flag] is None:
+            raise ValueError(f"{family.name} metrics {[s.name for s in sel]} need prediction files and a GT path")
+    sample_ids = parse_sample_ids(args.sample_ids)
+    reports = []
+    for family, sel in groups.items():
+        pred_flag, gt_flag = input_flags()[family]
+        reports += evaluate(sel, dict(inputs[pred_flag]), inputs[gt_flag], allow_pickle=args.allow_pickle,
+                            allow_missing=args.allow_missing, split=args.split, sample_ids=sample_ids).reports
+    order = {s.name: i for i, s in enumerate(specs)}
+    return sorted(reports, key=lambda r: order[r.metric])
+
+
 def _check_csv_names(inputs: dict[str, Any]) -> None:
     from rbencore_nav.evaluation.results import check_csv_names
     from rbencore_nav.metrics.registry import get_metric
 
     pairs = []
     for m in inputs["metric_names"]:
-        preds = inputs["pred"] if get_metric(m).kind == "planning" else inputs["nav_pred"]
+        preds = inputs[input_flags()[get_metric(m).family][0]]
         pairs += [(m, name) for name, _ in preds]
     check_csv_names(pairs)
 

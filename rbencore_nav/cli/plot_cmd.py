@@ -132,10 +132,10 @@ def bev_inputs(args: argparse.Namespace, preds: list[tuple[str, Path]]) -> list[
     from rbencore_nav.evaluation.planning import planning_occupancy
     from rbencore_nav.evaluation.predictions import load_planning_predictions
     from rbencore_nav.evaluation.reference_files import load_planning_gt
-    from rbencore_nav.evaluation.report import resolve_metric
-    from rbencore_nav.metrics.planning.scoring import evaluate_planning
+    from rbencore_nav.metrics.planning.scoring import PLANNING, evaluate_planning
+    from rbencore_nav.metrics.registry import get_metric_of
 
-    spec = resolve_metric(args.metric, "planning")
+    spec = get_metric_of(args.metric, PLANNING)
     gt = load_planning_gt(args.gt, allow_pickle=args.allow_pickle)
     occ, _ = planning_occupancy(spec, gt)
     idx = _select_tokens(gt.tokens, args.tokens, args.first)
@@ -156,11 +156,12 @@ def bev_inputs(args: argparse.Namespace, preds: list[tuple[str, Path]]) -> list[
 
 
 def _run_bev(args: argparse.Namespace, preds: list[tuple[str, Path]]) -> list[Path]:
-    from rbencore_nav.evaluation.report import resolve_metric
+    from rbencore_nav.metrics.planning.scoring import PLANNING
+    from rbencore_nav.metrics.registry import get_metric_of
     from rbencore_nav.viz.bev import plot_bev, plot_bev_grid
     from rbencore_nav.viz.style import method_colors
 
-    preset = resolve_metric(args.metric, "planning").preset
+    preset = get_metric_of(args.metric, PLANNING).preset
     items = bev_inputs(args, preds)
     colors = method_colors([n for n, _ in preds])
     if args.grid:
@@ -199,15 +200,15 @@ def _nav_pixels(pred: Any, sample: Any, spec: Any) -> Any:
 
 
 def _run_navitrace(args: argparse.Namespace, preds: list[tuple[str, Path]]) -> list[Path]:
-    from rbencore_nav.evaluation.navitrace_files import iter_navitrace
+    from rbencore_nav.evaluation.navitrace_parquet import iter_navitrace
     from rbencore_nav.evaluation.predictions import load_navitrace_predictions
-    from rbencore_nav.evaluation.report import resolve_metric
     from rbencore_nav.metrics.navitrace.geometry import penalty_mask
-    from rbencore_nav.metrics.navitrace.scoring import score_trace
+    from rbencore_nav.metrics.navitrace.scoring import NAVITRACE_FAMILY, score_trace
+    from rbencore_nav.metrics.registry import get_metric_of
     from rbencore_nav.viz.navitrace_overlay import plot_trace_overlay
     from rbencore_nav.viz.style import method_colors
 
-    spec = resolve_metric(args.metric, "navitrace")
+    spec = get_metric_of(args.metric, NAVITRACE_FAMILY)
     colors = method_colors([n for n, _ in preds])
     loaded = {n: load_navitrace_predictions(p) for n, p in preds}
     from rbencore_nav.datasets.navitrace.split import parse_id_list

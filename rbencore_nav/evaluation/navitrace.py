@@ -1,20 +1,30 @@
-"""NaviTrace evaluation: prediction JSONLs scored against the parquet dataset, one :class:`EvalReport` each.
+"""NaviTrace evaluation: prediction sets scored against the parquet dataset, one :class:`EvalReport` each.
 
-The counting rules (including the ``sample_ids`` filter) are in the docstring of
-:mod:`rbencore_nav.evaluation.planning`; the score itself is described in ``docs/metrics.md``.
+Entry point: :func:`evaluate_navitrace_sets` (bound as the NaviTrace family's evaluator; ``rbencore_nav.api.evaluate``,
+``rbencore-nav eval`` and the studies score through it). The parquet reader is
+:mod:`rbencore_nav.evaluation.navitrace_parquet`; the score itself is :mod:`rbencore_nav.metrics.navitrace`
+(``docs/metrics.md``). The counting rules (including the ``sample_ids`` filter) are in the docstring of
+:mod:`rbencore_nav.evaluation.planning`.
 """
 
 from __future__ import annotations
 
 import logging
 import math
-from collections.abc import Collection, Mapping, Sequence
-from pathlib import Path
+from collections.abc import Mapping, Sequence
+from os import PathLike
 from typing import Any
 
-from rbencore_nav.evaluation.predictions import NaviTracePrediction, load_navitrace_predictions
-from rbencore_nav.evaluation.report import EvalReport, resolve_metric
-from rbencore_nav.metrics.registry import MetricSpec
+from rbencore_nav.evaluation.predictions import (
+    NaviTracePrediction,
+    load_navitrace_predictions,
+    navitrace_predictions_from,
+)
+from rbencore_nav.evaluation.report import EvalCounts, EvalOptions, EvalReport
+from rbencore_nav.evaluation.results import navitrace_summary_rows
+from rbencore_nav.evaluation.tables import navitrace_table
+from rbencore_nav.metrics.navitrace.scoring import NAVITRACE_FAMILY
+from rbencore_nav.metrics.registry import Evaluation, MetricSpec, as_list, as_specs, bind_evaluation
 
 logger = logging.getLogger(__name__)
 
@@ -22,43 +32,44 @@ NAV_COLUMNS = ("sample_id", "embodiment", "categories", "valid", "score", "cost"
                "best_gt", "error")
 
 
-def evaluate_navitrace_files(spec: str | MetricSpec, pred_path: str | Path, gt_path: str | Path, *,
-                             allow_missing: bool = False, split: str | None = "validation",
-                             name: str | None = None, sample_ids: Collection[str] | None = None) -> EvalReport:
-    """Score one NaviTrace prediction JSONL against the parquet dataset (see :func:`evaluate_navitrace_many`)."""
-    return evaluate_navitrace_many([spec], {name or Path(pred_path).stem: pred_path}, gt_path,
-                                   allow_missing=allow_missing, split=split, sample_ids=sample_ids)[0]
-
-
-def evaluate_navitrace_many(specs: Sequence[str | MetricSpec], preds: Mapping[str, str | Path],
-                            gt_path: str | Path, *, allow_missing: bool = False,
-                            split: str | None = "validation",
-                            sample_ids: Collection[str] | None = None) -> list[EvalReport]:
-    """Score several NaviTrace presets x prediction files in one pass over the dataset.
+def evaluate_navitrace_sets(specs: Sequence[str | MetricSpec], preds: Mapping[str, Any], gt: Any,
+                            options: EvalOptions = EvalOptions()) -> list[EvalReport]:
+    """Score several NaviTrace presets x prediction sets in one pass over the dataset.
 
     Args:
-        specs: NaviTrace metric names or specs.
-        preds: ``{name: JSONL path}`` of ``{"sample_id", "embodiment", "trace" | "text"}`` rows.
-        gt_path: NaviTrace parquet folder or file (:func:`rbencore_nav.datasets.navitrace.convert.iter_navitrace`).
-        allow_missing: Count rows without a prediction as invalid instead of failing.
-        split: Dataset split to score (``None``: every split; the hidden test split cannot be scored).
-        sample_ids: Score only these scenarios (``None``: all). Every id must exist in ``gt_path``/``split``
-            (``ValueError`` otherwise); predictions for other samples count as ``n_extra``.
+        specs: NaviTrace metric names or specs (a list: a bare string is refused).
+        preds: ``{name: predictions}``; each is a JSONL path of ``{"sample_id", "embodiment", "trace" | "text"}``
+            rows, a loaded ``{(sample_id, embodiment): NaviTracePrediction}`` table, or ``{(sample_id, embodiment):
+            (n, 2) trace}`` in normalised image coordinates.
+        gt: NaviTrace parquet folder or file (:func:`rbencore_nav.evaluation.navitrace_parquet.iter_navitrace`).
+        options: ``allow_missing`` (count rows without a prediction as invalid instead of failing), ``split``
+            (``None``: every split; the hidden test split cannot be scored), ``sample_ids`` (score only these
+            scenarios; every id must exist in ``gt``/``split``, ``ValueError`` otherwise; predictions for other
+            samples count as ``n_extra``).
 
     Returns:
-        One :class:`EvalReport` per (spec, prediction file), specs outer.
-    """
-    from rbencore_nav.evaluation.navitrace_files import iter_navitrace
+        One :class:`EvalReport` per (spec, prediction set), specs outer.
 
-    resolved = [resolve_metric(s, "navitrace") for s in specs]
-    wanted = None if sample_ids is None else frozenset(sample_ids)
+    Raises:
+        TypeError: ``specs`` or ``options.sample_ids`` is a bare string, or ``preds`` is not a mapping.
+        ValueError: A spec is not a NaviTrace metric; malformed inputs; unknown or empty ``sample_ids``.
+    """
+    from rbencore_nav.evaluation.navitrace_parquet import iter_navitrace
+
+    resolved = as_specs(specs, "specs")
+    wrong = [s.name for s in resolved if s.family is not NAVITRACE_FAMILY]
+    if wrong:
+        raise ValueError(f"metrics {wrong} are not NaviTrace metrics")
+    if not isinstance(preds, Mapping):
+        raise TypeError(f"preds: expected {{name: predictions}}, got {type(preds).__name__}")
+    wanted = None if options.sample_ids is None else frozenset(as_list(options.sample_ids, "sample_ids"))
     if wanted is not None and not wanted:
         raise ValueError("sample_ids is empty: nothing to score (pass None to score every sample)")
-    loaded = {n: load_navitrace_predictions(p) for n, p in preds.items()}
+    loaded = {n: _predictions(v, str(n)) for n, v in preds.items()}
     rows: dict[tuple[str, str], list[Any]] = {(s.name, n): [] for s in resolved for n in loaded}
     gt_keys: list[tuple[str, str]] = []
     seen: set[str] = set()
-    for sample in iter_navitrace(gt_path, split=split):
+    for sample in iter_navitrace(gt, split=options.split):
         if wanted is not None and sample.sample_id not in wanted:
             continue
         seen.add(sample.sample_id)
@@ -69,17 +80,34 @@ def evaluate_navitrace_many(specs: Sequence[str | MetricSpec], preds: Mapping[st
                 for s in resolved:
                     rows[(s.name, n)].append(_score_nav_row(s, pred, sample, emb))
     if wanted is not None and wanted - seen:
-        raise ValueError(f"{gt_path} (split {split!r}): sample_ids not in the dataset: {sorted(wanted - seen)[:5]}")
-    _check_missing(loaded, preds, gt_keys, allow_missing)
+        raise ValueError(f"{gt} (split {options.split!r}): sample_ids not in the dataset: "
+                         f"{sorted(wanted - seen)[:5]}")
+    _check_missing(loaded, {n: _where(v, n) for n, v in preds.items()}, gt_keys, options.allow_missing)
     reports = []
     key_set = set(gt_keys)
     selected = None if wanted is None else sorted(wanted)
     for s in resolved:
         for n, table in loaded.items():
             n_extra = sum(1 for k in table if k not in key_set)
-            reports.append(_nav_report(s, n, rows[(s.name, n)], n_extra, str(preds[n]), str(gt_path), split,
-                                       selected))
+            reports.append(_nav_report(s, n, rows[(s.name, n)], n_extra, _where(preds[n], n), str(gt),
+                                       options.split, selected))
     return reports
+
+
+def _predictions(value: Any, name: str) -> Mapping[tuple[str, str], NaviTracePrediction]:
+    if isinstance(value, (str, PathLike)):
+        return load_navitrace_predictions(value)
+    if not isinstance(value, Mapping):
+        raise TypeError(f"predictions {name!r}: expected a JSONL path or a {{(sample_id, embodiment): trace}} dict, "
+                        f"got {type(value).__name__}")
+    if all(isinstance(v, NaviTracePrediction) for v in value.values()):
+        return value
+    return navitrace_predictions_from(value, f"predictions {name!r}")
+
+
+def _where(value: Any, name: str) -> str:
+    """A prediction set's source as text: its path, or ``<name> (in memory)``."""
+    return str(value) if isinstance(value, (str, PathLike)) else f"{name} (in memory)"
 
 
 def _check_missing(loaded: Mapping[str, Mapping[tuple[str, str], Any]], paths: Mapping[str, Any],
@@ -133,9 +161,8 @@ def _nav_report(spec: MetricSpec, name: str, rows: Sequence[Any], n_extra: int, 
     summary = aggregate(rows, spec.preset)
     n_missing = sum(1 for r in rows if r.result.reason == "missing")
     n_valid = sum(1 for r in rows if r.result.valid)
-    counts = {"n_samples": len(rows), "n_valid": n_valid, "n_invalid": len(rows) - n_valid - n_missing,
-              "n_missing": n_missing, "n_extra": n_extra, "n_scenarios": len({r.sample_id for r in rows}),
-              "n_gt_collision": None, "n_masked_steps": None}
+    counts = EvalCounts(len(rows), n_valid, len(rows) - n_valid - n_missing, n_missing, n_extra=n_extra,
+                        n_scenarios=len({r.sample_id for r in rows}))
     table = []
     for r in rows:
         d = r.result.to_dict()
@@ -148,9 +175,11 @@ def _nav_report(spec: MetricSpec, name: str, rows: Sequence[Any], n_extra: int, 
         inputs["sample_ids"] = sample_ids
         notes.append(f"scored only the {len(sample_ids)} selected samples (sample_ids filter); predictions for "
                      f"other samples count as extra ({n_extra})")
-    return EvalReport(spec.name, "navitrace", name, spec.to_dict(), summary.to_dict(), counts, tuple(table),
-                      NAV_COLUMNS, inputs, tuple(notes))
+    return EvalReport(spec, name, summary, counts, tuple(table), NAV_COLUMNS, inputs, tuple(notes))
 
 
 def _blank(v: Any) -> Any:
     return "" if v is None else v
+
+
+bind_evaluation(NAVITRACE_FAMILY, Evaluation(evaluate_navitrace_sets, navitrace_table, navitrace_summary_rows))

@@ -19,7 +19,10 @@ Counting rules (both kinds):
   split): every row of a selected sample counts as above, unselected samples are not GT rows at all (their
   predictions count in ``n_extra``). Unlike ``allow_missing`` this keeps ``n_missing`` honest.
 
-Outputs (:func:`write_results`, all staged in a temporary folder and moved into place together):
+Entry point: :func:`evaluate_planning_sets` (bound as the planning family's evaluator; ``rbencore_nav.api.evaluate``,
+``rbencore-nav eval``, the demo and the studies all score through it).
+
+Outputs (:func:`rbencore_nav.evaluation.results.write_results`, all staged in a temporary folder and moved into place together):
 ``summary.json`` (every report's metric preset + parameters + version, counts, aggregates, notes; the
 resolved config; the ``env`` block with package versions, git SHA and a config hash that leaves out output
 locations), ``summary.csv`` (tidy: one row per metric x method x group x horizon x quantity, see
@@ -30,45 +33,67 @@ locations), ``summary.csv`` (tidy: one row per metric x method x group x horizon
 from __future__ import annotations
 
 import logging
-from collections.abc import Collection, Sequence
+from collections.abc import Mapping, Sequence
+from os import PathLike
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from rbencore_nav.evaluation.gt_bundle import PlanningGT
-from rbencore_nav.evaluation.navitrace import evaluate_navitrace_many
-from rbencore_nav.evaluation.predictions import PlanningPredictions, align_planning, load_planning_predictions
+from rbencore_nav.evaluation.predictions import (
+    PlanningAlignment,
+    PlanningPredictions,
+    align_planning,
+    load_planning_predictions,
+    planning_predictions_from,
+)
 from rbencore_nav.evaluation.reference_files import load_planning_gt
-from rbencore_nav.evaluation.report import EvalReport, resolve_metric
-from rbencore_nav.metrics.registry import MetricSpec, get_metric
+from rbencore_nav.evaluation.report import EvalCounts, EvalOptions, EvalReport
+from rbencore_nav.evaluation.results import planning_summary_rows
+from rbencore_nav.evaluation.tables import planning_table
+from rbencore_nav.metrics.planning.scoring import PLANNING, PlanningResult, evaluate_planning
+from rbencore_nav.metrics.registry import Evaluation, MetricSpec, as_specs, bind_evaluation
 
 logger = logging.getLogger(__name__)
 
 
-# --------------------------------------------------------------------------------------------- planning
-
-
-def evaluate_planning_files(spec: str | MetricSpec, pred_path: str | Path, gt_path: str | Path, *,
-                            allow_pickle: bool = False, allow_missing: bool = False, name: str | None = None,
-                            gt: PlanningGT | None = None) -> EvalReport:
-    """Score one planning prediction file against a GT bundle or reference folder.
+def evaluate_planning_sets(specs: Sequence[str | MetricSpec], preds: Mapping[str, Any], gt: Any,
+                           options: EvalOptions = EvalOptions()) -> list[EvalReport]:
+    """Score planning prediction sets with planning presets; the GT is loaded once.
 
     Args:
-        spec: Planning metric name or spec (``uniad``, ``stp3``, ...).
-        pred_path: Predictions (``.json`` / ``.jsonl`` / ``.pkl``; see :mod:`rbencore_nav.evaluation.predictions`).
-        gt_path: GT bundle folder or reference folder.
-        allow_pickle: Allow pickle inputs (they can run code).
-        allow_missing: Count GT tokens without a prediction instead of failing.
-        name: Prediction-set name (default: the file stem).
-        gt: Already loaded GT for ``gt_path`` (skips re-loading when scoring several files).
+        specs: Planning metric names or specs (a list: a bare string is refused).
+        preds: ``{name: predictions}``; each is a file (``.json`` / ``.jsonl`` / ``.pkl``, see
+            :mod:`rbencore_nav.evaluation.predictions`), loaded :class:`PlanningPredictions`, a
+            ``{token: (6, 2) array}`` dict or an ``(N, 6, 2)`` array in GT token order.
+        gt: GT bundle folder, reference folder, or a loaded :class:`PlanningGT`.
+        options: ``allow_pickle``, ``allow_missing``, ``exclude_fallback`` (split / sample_ids are NaviTrace's).
 
     Returns:
-        The :class:`EvalReport`.
+        One :class:`EvalReport` per (spec, prediction set), specs outer.
+
+    Raises:
+        TypeError: ``specs`` is a string, or ``preds`` is not a mapping.
+        ValueError: A spec is not a planning metric; malformed inputs (named by file / token / field).
     """
-    gt = gt if gt is not None else load_planning_gt(gt_path, allow_pickle=allow_pickle)
-    preds = load_planning_predictions(pred_path, allow_pickle=allow_pickle)
-    return evaluate_planning_data(spec, preds, gt, allow_missing=allow_missing, name=name or Path(pred_path).stem)
+    resolved = as_specs(specs, "specs")
+    wrong = [s.name for s in resolved if s.family is not PLANNING]
+    if wrong:
+        raise ValueError(f"metrics {wrong} are not planning metrics")
+    if not isinstance(preds, Mapping):
+        raise TypeError(f"preds: expected {{name: predictions}}, got {type(preds).__name__}")
+    gt_data = gt if isinstance(gt, PlanningGT) else load_planning_gt(gt, allow_pickle=options.allow_pickle)
+    loaded = {name: _predictions(value, gt_data, str(name), options) for name, value in preds.items()}
+    return [_report(s, p, gt_data, name, options) for s in resolved for name, p in loaded.items()]
+
+
+def _predictions(value: Any, gt: PlanningGT, name: str, options: EvalOptions) -> PlanningPredictions:
+    if isinstance(value, PlanningPredictions):
+        return value
+    if isinstance(value, (str, PathLike)):
+        return load_planning_predictions(value, allow_pickle=options.allow_pickle)
+    return planning_predictions_from(value, gt.tokens, f"predictions {name!r}")
 
 
 def planning_occupancy(spec: MetricSpec, gt: PlanningGT) -> tuple[np.ndarray, str | None]:
@@ -77,19 +102,14 @@ def planning_occupancy(spec: MetricSpec, gt: PlanningGT) -> tuple[np.ndarray, st
     return gt.occupancy("vehicle+pedestrian" if "pedestrian" in classes else "vehicle")
 
 
-def evaluate_planning_data(spec: str | MetricSpec, preds: PlanningPredictions, gt: PlanningGT, *,
-                           allow_missing: bool = False, name: str = "pred", exclude_fallback: bool = False
-                           ) -> EvalReport:
-    """Score loaded planning predictions (see :func:`evaluate_planning_files`).
-
-    Fallback rows (answers that did not parse, replaced by the predictor's fallback plan) are scored and counted in
-    ``n_fallback``; with ``exclude_fallback`` they are not scored (``n_invalid``) -- the "parsed only" view.
-    """
-    from rbencore_nav.metrics.planning.scoring import evaluate_planning
-
-    spec = resolve_metric(spec, "planning")
-    n_fallback = 0 if exclude_fallback else sum(t in preds.fallback for t in gt.tokens)
-    al = align_planning(gt, preds, allow_missing=allow_missing, exclude_fallback=exclude_fallback)
+def _report(spec: MetricSpec, preds: PlanningPredictions, gt: PlanningGT, name: str, options: EvalOptions
+            ) -> EvalReport:
+    """One preset on one loaded prediction set. Fallback rows (answers that did not parse, replaced by the
+    predictor's fallback plan) are scored and counted in ``n_fallback``; with ``exclude_fallback`` they are not
+    scored (``n_invalid``) -- the "parsed only" view."""
+    exclude = options.exclude_fallback
+    n_fallback = 0 if exclude else sum(t in preds.fallback for t in gt.tokens)
+    al = align_planning(gt, preds, allow_missing=options.allow_missing, exclude_fallback=exclude)
     occ, occ_note = planning_occupancy(spec, gt)
     notes = list(gt.notes) + list(preds.notes) + ([occ_note] if occ_note else [])
     result = None
@@ -101,22 +121,19 @@ def evaluate_planning_data(spec: str | MetricSpec, preds: PlanningPredictions, g
     else:
         notes.append("no token could be scored; aggregates are undefined")
     columns, rows = _planning_rows(spec, gt, al, result, preds.fallback)
-    counts = {"n_samples": len(gt), "n_valid": int(al.index.size), "n_invalid": len(al.invalid),
-              "n_missing": len(al.missing), "n_fallback": n_fallback, "n_extra": len(al.extra),
-              "n_gt_collision": None if result is None else int(result.n_gt_collision),
-              "n_masked_steps": None if result is None else int(result.n_masked_steps)}
-    summary = _planning_summary(result)
-    return EvalReport(spec.name, "planning", name, spec.to_dict(), summary, counts, tuple(rows), columns,
+    counts = EvalCounts(len(gt), int(al.index.size), len(al.invalid), len(al.missing), n_fallback, len(al.extra),
+                        None if result is None else int(result.n_gt_collision),
+                        None if result is None else int(result.n_masked_steps))
+    summary = None if result is None else _without_per_sample(result)
+    return EvalReport(spec, name, summary, counts, tuple(rows), columns,
                       {"pred": preds.path, "gt": gt.path, "gt_source": gt.source, "pred_format": preds.fmt},
                       tuple(notes))
 
 
-def _planning_summary(result: Any) -> dict[str, Any]:
-    if result is None:
-        return {"l2": None, "collision": None}
-    out = result.to_dict()
-    out.pop("per_sample", None)
-    return out
+def _without_per_sample(result: PlanningResult) -> PlanningResult:
+    from dataclasses import replace
+
+    return replace(result, per_sample=None)
 
 
 def _step_labels(spec: MetricSpec) -> list[str]:
@@ -124,8 +141,8 @@ def _step_labels(spec: MetricSpec) -> list[str]:
     return [f"{(t + 1) * p.dt:g}s" for t in range(p.horizon)]
 
 
-def _planning_rows(spec: MetricSpec, gt: PlanningGT, al: Any, result: Any, fallback: frozenset[str]
-                   ) -> tuple[tuple[str, ...], list[dict]]:
+def _planning_rows(spec: MetricSpec, gt: PlanningGT, al: PlanningAlignment, result: PlanningResult | None,
+                   fallback: frozenset[str]) -> tuple[tuple[str, ...], list[dict]]:
     labels = _step_labels(spec)
     metric_cols = [f"{m}_{lab}" for m in ("l2", "col", "gt_col") for lab in labels]
     columns = ("sample_id", "valid", "fallback", *metric_cols, "n_masked_steps", "error")
@@ -136,7 +153,7 @@ def _planning_rows(spec: MetricSpec, gt: PlanningGT, al: Any, result: Any, fallb
         row: dict[str, Any] = {c: "" for c in columns}
         row["sample_id"] = tok
         j = scored.get(i)
-        if j is None:
+        if j is None or result is None or result.per_sample is None:
             row["valid"] = False
             row["error"] = "missing prediction" if tok in missing else al.invalid.get(tok, "invalid")
             rows.append(row)
@@ -153,47 +170,4 @@ def _planning_rows(spec: MetricSpec, gt: PlanningGT, al: Any, result: Any, fallb
     return columns, rows
 
 
-# --------------------------------------------------------------------------------------------- NaviTrace
-
-# --------------------------------------------------------------------------------------------- run + write
-
-
-def run_eval(metric_names: Sequence[str], *, pred: Sequence[tuple[str, str | Path]] = (),
-             gt: str | Path | None = None, nav_pred: Sequence[tuple[str, str | Path]] = (),
-             nav_gt: str | Path | None = None, allow_pickle: bool = False, allow_missing: bool = False,
-             split: str | None = "validation", sample_ids: Collection[str] | None = None) -> list[EvalReport]:
-    """Evaluate every requested metric on every matching prediction set.
-
-    Args:
-        metric_names: Registered metric names; planning ones use ``pred``/``gt``, NaviTrace ones
-            ``nav_pred``/``nav_gt``.
-        pred: ``[(name, path)]`` planning prediction files.
-        gt: Planning GT bundle or reference folder (loaded once for all planning metrics and files).
-        nav_pred: ``[(name, path)]`` NaviTrace prediction JSONL files.
-        nav_gt: NaviTrace parquet folder or file.
-        allow_pickle: Allow pickle inputs.
-        allow_missing: Count missing predictions instead of failing.
-        split: NaviTrace split.
-        sample_ids: NaviTrace scenarios to score (``None``: all; see :func:`evaluate_navitrace_many`).
-
-    Returns:
-        Reports in metric order, then prediction order.
-    """
-    specs = [get_metric(m) for m in metric_names]
-    planning = [s for s in specs if s.kind == "planning"]
-    nav = [s for s in specs if s.kind == "navitrace"]
-    for kind, sel, p, g in (("planning", planning, pred, gt), ("navitrace", nav, nav_pred, nav_gt)):
-        if sel and (not p or g is None):
-            raise ValueError(f"{kind} metrics {[s.name for s in sel]} need prediction files and a GT path")
-    reports: list[EvalReport] = []
-    if planning:
-        gt_data = load_planning_gt(gt, allow_pickle=allow_pickle)
-        loaded = [(n, load_planning_predictions(path, allow_pickle=allow_pickle)) for n, path in pred]
-        for s in planning:
-            reports += [evaluate_planning_data(s, lp, gt_data, allow_missing=allow_missing, name=n) for n, lp in loaded]
-    if nav:
-        nav_reports = evaluate_navitrace_many(nav, dict(nav_pred), nav_gt, allow_missing=allow_missing, split=split,
-                                              sample_ids=sample_ids)
-        reports += nav_reports
-    order = {s.name: i for i, s in enumerate(specs)}
-    return sorted(reports, key=lambda r: order[r.metric])
+bind_evaluation(PLANNING, Evaluation(evaluate_planning_sets, planning_table, planning_summary_rows))

@@ -10,7 +10,7 @@ in ``n_fallback``; with ``"trajectory": null`` it is unscorable (``n_invalid``).
 from __future__ import annotations
 
 import logging
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -108,7 +108,54 @@ def load_planning_predictions(path: str | Path, *, allow_pickle: bool = False) -
     return _from_mapping(p, obj, fmt)
 
 
-def _from_mapping(p: Path, obj: Mapping[Any, Any], fmt: str) -> PlanningPredictions:
+def planning_predictions_from(value: Any, tokens: Sequence[str], where: str) -> PlanningPredictions:
+    """Planning predictions given in memory: ``{token: (6, 2) array-like}`` or an ``(N, 6, 2)`` array whose rows
+    follow ``tokens`` (the GT order).
+
+    Args:
+        value: The mapping or the array (metres, the GT's frame; validated like a file's rows).
+        tokens: The GT tokens (the row order of an array).
+        where: What to call the predictions in messages and ``PlanningPredictions.path``.
+
+    Raises:
+        ValueError: Wrong shape or row count, a non-string token, strings / booleans as coordinates.
+        TypeError: ``value`` is neither a mapping nor an array.
+    """
+    if isinstance(value, Mapping):
+        return _from_mapping(where, value, "arrays")
+    if not isinstance(value, (np.ndarray, list, tuple)):
+        raise TypeError(f"{where}: planning predictions must be a path, a {{token: array}} dict or an (N, 6, 2) "
+                        f"array, got {type(value).__name__}")
+    arr = real_array(value)
+    if arr.ndim != 3 or arr.shape[0] != len(tokens):
+        raise ValueError(f"{where}: an array of predictions must be (N, {HORIZON}, 2) with N = {len(tokens)} GT "
+                         f"tokens in GT order, got shape {arr.shape}")
+    return _from_mapping(where, dict(zip(tokens, arr)), "arrays")
+
+
+def navitrace_predictions_from(value: Mapping[Any, Any], where: str) -> dict[tuple[str, str], NaviTracePrediction]:
+    """NaviTrace predictions given in memory: ``{(sample_id, embodiment): (n, 2) trace}`` in normalised image
+    coordinates (x = col / W, y = row / H), as the JSONL ``trace`` field; None or a malformed trace is an invalid
+    row with a reason.
+
+    Raises:
+        ValueError: A key that is not a (sample_id, embodiment) pair of strings with a known embodiment.
+    """
+    from rbencore_nav.metrics.navitrace.presets import EMBODIMENTS
+
+    out: dict[tuple[str, str], NaviTracePrediction] = {}
+    for key, trace in value.items():
+        if not (isinstance(key, tuple) and len(key) == 2 and all(isinstance(k, str) for k in key)):
+            raise ValueError(f"{where}: keys must be (sample_id, embodiment) string pairs, got {key!r}")
+        if key[1] not in EMBODIMENTS:
+            raise ValueError(f"{where}: sample {key[0]!r}: embodiment must be one of {list(EMBODIMENTS)}, "
+                             f"got {key[1]!r}")
+        arr, error = (None, "no trace") if trace is None else _nav_trace(trace)
+        out[key] = NaviTracePrediction(key[0], key[1], arr, None, error)
+    return out
+
+
+def _from_mapping(p: str | Path, obj: Mapping[Any, Any], fmt: str) -> PlanningPredictions:
     bad = [k for k in obj if not isinstance(k, str) or not k]
     if bad:
         raise ValueError(f"{p}: keys must be non-empty token strings, got {bad[0]!r}")

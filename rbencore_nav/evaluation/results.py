@@ -22,7 +22,6 @@ from __future__ import annotations
 import csv
 import io
 import json
-import math
 import re
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -32,20 +31,14 @@ import numpy as np
 
 from rbencore_nav.core.provenance import env_block
 from rbencore_nav.core.staging import StagedOutputs
-from rbencore_nav.evaluation.report import EvalReport
+from rbencore_nav.evaluation.report import EvalReport, clean_float
 from rbencore_nav.evaluation.tables import render_markdown
 
 RESULTS_FORMAT = "rbencore-eval"
-RESULTS_VERSION = 1
+RESULTS_VERSION = 2
 OUTPUT_KEYS = ("out",)
 SUMMARY_COLUMNS = ("metric", "kind", "method", "group", "horizon", "quantity", "value", "n_rows", "n_scored",
                    "n_fallback", "n_unscored")
-
-
-def _clean(value: Any) -> Any:
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    return value
 
 
 def csv_name(report: EvalReport) -> str:
@@ -79,46 +72,55 @@ def per_sample_csv(report: EvalReport) -> str:
 
 
 def results_dict(reports: Sequence[EvalReport], config: Mapping[str, Any]) -> dict[str, Any]:
-    """The ``summary.json`` content: format, resolved config, env block and every report.
+    """The ``summary.json`` content (format version :data:`RESULTS_VERSION`).
 
-    The env block's config hash leaves out :data:`OUTPUT_KEYS` (where the results go is not what was computed).
+    Keys: ``format``, ``version``, ``config`` (resolved, paths as given), ``env`` (its config hash leaves out
+    :data:`OUTPUT_KEYS`: where the results go is not what was computed), ``metrics`` (``{name:
+    MetricSpec.to_dict()}``: every preset's parameters, stored once), ``records`` (the flat record of each
+    (prediction, metric), :meth:`EvalReport.record`, documented in ``docs/metrics.md``) and ``results`` (the full
+    result of each, in the same order: counts, aggregates, inputs, notes and its per-sample CSV name).
     """
     hashed = {k: v for k, v in config.items() if k not in OUTPUT_KEYS}
+    metrics = {r.metric: r.spec.to_dict() for r in reports}
+    results = []
+    for r in reports:
+        full = r.to_dict()
+        full.pop("spec")
+        results.append({**full, "per_sample_csv": csv_name(r)})
     return {"format": RESULTS_FORMAT, "version": RESULTS_VERSION, "config": dict(config),
-            "env": env_block(hashed),
-            "results": [{**r.to_dict(), "per_sample_csv": csv_name(r)} for r in reports]}
+            "env": env_block(hashed), "metrics": metrics, "records": [r.record() for r in reports],
+            "results": results}
 
 
-def _planning_summary_rows(r: EvalReport) -> list[dict[str, Any]]:
-    params = r.spec["parameters"]
-    horizons = [f"{(s + 1) * params['dt']:g}s" for s in params["reported_steps"]] + ["avg"]
+def planning_summary_rows(r: EvalReport) -> list[dict[str, Any]]:
+    """The tidy ``summary.csv`` rows of a planning report: ``l2_m`` and ``collision_pct`` per horizon."""
     c = r.counts
-    base = {"metric": r.metric, "kind": r.kind, "method": r.pred_name, "group": "all", "n_rows": c["n_samples"],
-            "n_scored": c["n_valid"], "n_fallback": c.get("n_fallback", 0),
-            "n_unscored": c["n_invalid"] + c["n_missing"]}
+    base = {"metric": r.metric, "kind": r.kind, "method": r.pred_name, "group": "all", "n_rows": c.n_samples,
+            "n_scored": c.n_valid, "n_fallback": c.n_fallback, "n_unscored": c.n_invalid + c.n_missing}
     rows = []
-    for h in horizons:
+    for h in (*r.spec.preset.reported_labels, "avg"):
         for key, quantity in (("l2", "l2_m"), ("collision", "collision_pct")):
-            value = (r.summary.get(key) or {}).get(h)
-            rows.append({**base, "horizon": h, "quantity": quantity, "value": _clean(value)})
+            rows.append({**base, "horizon": h, "quantity": quantity, "value": clean_float(r.value(key, h))})
     return rows
 
 
-def _navitrace_summary_rows(r: EvalReport) -> list[dict[str, Any]]:
-    groups = [("overall", r.summary.get("overall"))]
-    for key, prefix in (("per_embodiment", "embodiment"), ("per_category", "category")):
-        groups += [(f"{prefix}:{name}", stats) for name, stats in (r.summary.get(key) or {}).items()]
+def navitrace_summary_rows(r: EvalReport) -> list[dict[str, Any]]:
+    """The tidy ``summary.csv`` rows of a NaviTrace report: ``score`` overall, per embodiment, per category."""
+    s = r.result
+    groups = [("overall", s.overall)]
+    groups += [(f"embodiment:{name}", stats) for name, stats in s.per_embodiment.items()]
+    groups += [(f"category:{name}", stats) for name, stats in s.per_category.items()]
     return [{"metric": r.metric, "kind": r.kind, "method": r.pred_name, "group": group, "horizon": "",
-             "quantity": "score", "value": _clean(stats.get("mean")), "n_rows": stats["n_rows"],
-             "n_scored": stats["n_valid"], "n_fallback": 0, "n_unscored": stats["n_invalid"]}
+             "quantity": "score", "value": clean_float(stats.mean), "n_rows": stats.n_rows,
+             "n_scored": stats.n_valid, "n_fallback": 0, "n_unscored": stats.n_invalid}
             for group, stats in groups if stats]
 
 
 def summary_rows(reports: Sequence[EvalReport]) -> list[dict[str, Any]]:
-    """The tidy ``summary.csv`` rows (module docstring), reports in order."""
+    """The tidy ``summary.csv`` rows (module docstring), reports in order (each family's own rows)."""
     rows: list[dict[str, Any]] = []
     for r in reports:
-        rows += _planning_summary_rows(r) if r.kind == "planning" else _navitrace_summary_rows(r)
+        rows += r.spec.evaluation.summary_rows(r)
     return rows
 
 
@@ -178,4 +180,4 @@ def _jsonable(obj: Any) -> Any:
         obj = obj.item()
     if isinstance(obj, Path):
         return str(obj)
-    return _clean(obj)
+    return clean_float(obj)

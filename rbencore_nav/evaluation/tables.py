@@ -55,20 +55,18 @@ def planning_table(reports: Sequence[EvalReport]) -> TableData:
     """UniAD / ST-P3 layout for reports of one planning metric: per method, rows ``L2 (m)`` and ``Col. (%)``,
     columns ``1s 2s 3s Avg.``, with the counts beside and the notes as caption."""
     spec = reports[0].spec
-    params = spec["parameters"]
-    labels = [f"{(s + 1) * params['dt']:g}s" for s in params["reported_steps"]]
+    labels = list(spec.preset.reported_labels)
     rows: list[tuple[str, ...]] = []
     notes: list[str] = []
     for r in reports:
         c = r.counts
         for k, (key, label) in enumerate((("l2", "L2 (m)"), ("collision", "Col. (%)"))):
-            vals = r.summary.get(key) or {}
-            counts = [str(c["n_valid"]), str(c.get("n_fallback", 0)), str(c["n_invalid"]), str(c["n_missing"]),
-                      str(c["n_gt_collision"]) if c["n_gt_collision"] is not None else "n/a"] if k == 0 else [""] * 5
-            rows.append((r.pred_name if k == 0 else "", label, *[_fmt(vals.get(lab)) for lab in labels],
-                         _fmt(vals.get("avg")), *counts))
+            counts = [str(c.n_valid), str(c.n_fallback), str(c.n_invalid), str(c.n_missing),
+                      str(c.n_gt_collision) if c.n_gt_collision is not None else "n/a"] if k == 0 else [""] * 5
+            rows.append((r.pred_name if k == 0 else "", label, *[_fmt(r.value(key, lab)) for lab in labels],
+                         _fmt(r.value(key, "avg")), *counts))
         notes += [n for n in r.notes if n not in notes]
-    return TableData(f"{spec['name']} (metric v{spec['version']}): {params.get('averaging_rule', '')}",
+    return TableData(f"{spec.name} (metric v{spec.version}): {spec.preset.to_dict().get('averaging_rule', '')}",
                      ("Method", "Metric", *labels, "Avg.", "n_valid", "n_fallback", "n_invalid", "n_missing",
                       "n_gt_col"), 2,
                      tuple(rows), tuple(notes))
@@ -85,26 +83,24 @@ def navitrace_table(reports: Sequence[EvalReport]) -> TableData:
     for section, key in (("embodiment", "per_embodiment"), ("category", "per_category")):
         names: list[str] = []
         for r in reports:
-            names += [n for n in r.summary.get(key, {}) if n not in names]
+            names += [n for n in getattr(r.result, key) if n not in names]
         groups += [(f"{section}: {n}", key, n) for n in names]
     rows = []
     for label, key, sub in groups:
         cells = [label]
         for r in reports:
-            stats = r.summary.get(key) if not sub else r.summary.get(key, {}).get(sub)
-            cells += ([_fmt(stats.get("mean")), f"{stats['n_valid']}/{stats['n_invalid']}"] if stats
-                      else ["", ""])
+            stats = getattr(r.result, key) if not sub else getattr(r.result, key).get(sub)
+            cells += [_fmt(stats.mean), f"{stats.n_valid}/{stats.n_invalid}"] if stats else ["", ""]
         rows.append(tuple(cells))
     notes = tuple(f"{r.pred_name}: {n}" for r in reports for n in r.notes)
-    title = (f"{spec['name']} (metric v{spec['version']}, reference "
-             f"{spec['parameters'].get('reference_commit', '?')}): score, invalid rows dropped")
+    title = (f"{spec.name} (metric v{spec.version}, reference "
+             f"{spec.preset.to_dict().get('reference_commit', '?')}): score, invalid rows dropped")
     return TableData(title, tuple(headers), 1, tuple(rows), notes)
 
 
 def tables(reports: Sequence[EvalReport]) -> list[TableData]:
-    """One :class:`TableData` per metric, in report order."""
-    return [planning_table(reps) if reps[0].kind == "planning" else navitrace_table(reps)
-            for reps in group_by_metric(reports).values()]
+    """One :class:`TableData` per metric, in report order (each drawn by its family's table)."""
+    return [reps[0].spec.evaluation.table(reps) for reps in group_by_metric(reports).values()]
 
 
 def terminal_width() -> int | None:

@@ -12,7 +12,7 @@ from rbencore_nav.cli import convert_navitrace
 from rbencore_nav.core.records import NAVIGATION_PRIMITIVES, Demonstration, read_jsonl
 from rbencore_nav.datasets.navitrace.convert import image_filename
 from rbencore_nav.datasets.navitrace.samples import make_navitrace_samples
-from rbencore_nav.evaluation.navitrace_files import iter_navitrace
+from rbencore_nav.evaluation.navitrace_parquet import iter_navitrace
 
 
 @pytest.fixture(scope="module")

@@ -24,7 +24,7 @@ from rbencore_nav.core.records import (
     ReasoningTrace,
 )
 from rbencore_nav.datasets.navitrace.samples import make_navitrace_samples
-from rbencore_nav.evaluation.navitrace_files import iter_navitrace
+from rbencore_nav.evaluation.navitrace_parquet import iter_navitrace
 from rbencore_nav.vqa.backends import (
     VQA_BACKENDS,
     OpenAIBackend,

@@ -1,4 +1,4 @@
-"""NaviTrace samples (:mod:`rbencore_nav.evaluation.navitrace_files`) -> navigation demonstrations with VQA
+"""NaviTrace samples (:mod:`rbencore_nav.evaluation.navitrace_parquet`) -> navigation demonstrations with VQA
 primitives, images and an optional scene-grouped holdout.
 
 Frames: the benchmark's pixel traces (x = column, y = row, origin top-left) become the demonstrations' actions
@@ -20,7 +20,7 @@ import numpy as np
 from rbencore_nav.core.paths import FileNameRegistry, safe_file_name
 from rbencore_nav.core.records import Context, Demonstration
 from rbencore_nav.datasets.navitrace.split import scene_id
-from rbencore_nav.evaluation.navitrace_files import NaviTraceSample, iter_navitrace
+from rbencore_nav.evaluation.navitrace_parquet import NaviTraceSample, iter_navitrace
 
 logger = logging.getLogger(__name__)
 

@@ -75,7 +75,7 @@ def get_preset(preset: str | NaviTracePreset) -> NaviTracePreset:
     if isinstance(preset, NaviTracePreset):
         return preset
     spec = get_metric(preset)
-    if spec.kind != "navitrace":
+    if not isinstance(spec.preset, NaviTracePreset):
         raise ValueError(f"metric {preset!r} is a {spec.kind!r} metric, not a NaviTrace preset")
     return spec.preset
 

@@ -56,8 +56,8 @@ from rbencore_nav.metrics.navitrace.presets import (
     class_values,
     get_preset,
 )
-from rbencore_nav.metrics.navitrace.summary import TraceScore
-from rbencore_nav.metrics.registry import MetricSpec, register_metric
+from rbencore_nav.metrics.navitrace.summary import NaviTraceSummary, TraceScore
+from rbencore_nav.metrics.registry import MetricFamily, MetricSpec, Quantity, register_metric
 
 logger = logging.getLogger(__name__)
 
@@ -65,11 +65,26 @@ __all__ = ["score_response", "score_trace"]
 
 # ----------------------------------------------------------------------------------------------- presets
 
+
+
+def navitrace_quantities(result: NaviTraceSummary | None, preset: NaviTracePreset) -> list[Quantity]:
+    """The reported numbers of a NaviTrace summary: ``score`` (0-100) ``overall`` and per embodiment (NaN, the
+    mean of no valid row, as None)."""
+    if result is None:
+        return [Quantity("score", "overall", None, "score")]
+    groups = [("overall", result.overall), *result.per_embodiment.items()]
+    return [Quantity("score", g, float(st.mean) if math.isfinite(st.mean) else None, "score") for g, st in groups]
+
+
+NAVITRACE_FAMILY = MetricFamily("navitrace", domain="navigation", result_type=NaviTraceSummary,
+                                quantities=navitrace_quantities, headline=("score", "overall"),
+                                fallback_metric="navitrace")
+
 register_metric(MetricSpec(
-    "navitrace", "navitrace", NAVITRACE,
+    "navitrace", NAVITRACE_FAMILY, NAVITRACE,
     f"NaviTrace score exactly as EVAL {REFERENCE_COMMIT} (quirks Q1-Q3 reproduced; NaN rows dropped)"))
 register_metric(MetricSpec(
-    "navitrace-strict", "navitrace", NAVITRACE_STRICT,
+    "navitrace-strict", NAVITRACE_FAMILY, NAVITRACE_STRICT,
     "NaviTrace score with the reference's bugs fixed (no Q1-Q3; strict parsing; invalid rows counted)"))
 
 

@@ -1,7 +1,7 @@
 """Named open-loop planning conventions (``uniad``, ``stp3``, ``any_within_horizon``).
 
-Each convention is a frozen :class:`PlanningPreset` registered in :data:`rbencore_nav.metrics.registry.METRICS`
-at import time. The per-step quantities (L2 at step t, GT-masked box collision at step t) are identical for all
+Each convention is a frozen :class:`PlanningPreset`, registered in :data:`rbencore_nav.metrics.registry.METRICS`
+with the planning family by :mod:`rbencore_nav.metrics.planning.scoring`. The per-step quantities (L2 at step t, GT-masked box collision at step t) are identical for all
 presets; the presets differ in how the six 0.5 s steps are reduced to the reported 1 s / 2 s / 3 s columns and in
 which object classes the GT occupancy should contain (``docs/metrics.md``, "UniAD vs ST-P3").
 
@@ -17,7 +17,7 @@ from dataclasses import asdict, dataclass, fields
 from typing import Any
 
 from rbencore_nav.core.records import DRIVING_DT, DRIVING_HORIZON
-from rbencore_nav.metrics.registry import MetricSpec, get_metric, register_metric
+from rbencore_nav.metrics.registry import get_metric
 
 #: nuScenes detection classes counted as vehicles by UniAD's ``GenerateOccFlowLabels(only_vehicle=True)``.
 VEHICLE_CLASSES: tuple[str, ...] = ("car", "bus", "construction_vehicle", "bicycle", "motorcycle", "truck",
@@ -154,10 +154,6 @@ ANY_WITHIN_HORIZON = PlanningPreset(
 
 PRESETS: tuple[PlanningPreset, ...] = (UNIAD, STP3, ANY_WITHIN_HORIZON)
 
-for _preset in PRESETS:
-    register_metric(MetricSpec(_preset.name, "planning", _preset, _preset.description))
-
-
 def get_planning_preset(name: str | PlanningPreset) -> PlanningPreset:
     """Return the planning preset registered as ``name`` (a preset instance is returned unchanged).
 
@@ -168,6 +164,6 @@ def get_planning_preset(name: str | PlanningPreset) -> PlanningPreset:
     if isinstance(name, PlanningPreset):
         return name
     spec = get_metric(name)
-    if spec.kind != "planning" or not isinstance(spec.preset, PlanningPreset):
+    if not isinstance(spec.preset, PlanningPreset):
         raise ValueError(f"metric {name!r} is a {spec.kind!r} metric, not a planning convention")
     return spec.preset

@@ -38,7 +38,8 @@ from typing import Any
 
 import numpy as np
 
-from rbencore_nav.metrics.planning.conventions import PlanningPreset, get_planning_preset
+from rbencore_nav.metrics.planning.conventions import PRESETS, PlanningPreset, get_planning_preset
+from rbencore_nav.metrics.registry import MetricFamily, MetricSpec, Quantity, register_metric
 
 logger = logging.getLogger(__name__)
 
@@ -518,3 +519,27 @@ def evaluate_planning(pred: Any, gt: Any, gt_mask: Any, occupancy: Any, conventi
     logger.debug("planning %s: N=%d gt_collision=%d masked_steps=%d", preset.name, result.n_samples,
                  result.n_gt_collision, result.n_masked_steps)
     return result
+
+
+# ----------------------------------------------------------------------------------------------- registry
+
+_UNITS = (("l2", "m"), ("collision", "percent"))
+
+
+def planning_quantities(result: PlanningResult | None, preset: PlanningPreset) -> list[Quantity]:
+    """The reported numbers of a planning result: ``l2`` (m) and ``collision`` (percent) per reported horizon
+    and ``avg`` (values None when nothing was scored)."""
+    out = []
+    for quantity, unit in _UNITS:
+        values = None if result is None else getattr(result, quantity)
+        for label in (*preset.reported_labels, "avg"):
+            v = None if values is None else values.get(label)
+            out.append(Quantity(quantity, label, None if v is None else float(v), unit))
+    return out
+
+
+PLANNING = MetricFamily("planning", domain="driving", result_type=PlanningResult, quantities=planning_quantities,
+                        headline=("collision", "avg"))
+
+for _preset in PRESETS:
+    register_metric(MetricSpec(_preset.name, PLANNING, _preset, _preset.description))

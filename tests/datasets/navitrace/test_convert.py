@@ -15,7 +15,7 @@ from PIL import Image
 from rbencore_nav.core.records import Demonstration, read_jsonl
 from rbencore_nav.datasets.navitrace.convert import image_filename, navitrace_demos, sample_summary
 from rbencore_nav.datasets.navitrace.samples import CATEGORIES, make_navitrace_samples
-from rbencore_nav.evaluation.navitrace_files import NaviTraceSample, iter_navitrace, navitrace_files
+from rbencore_nav.evaluation.navitrace_parquet import NaviTraceSample, iter_navitrace, navitrace_files
 from rbencore_nav.metrics.navitrace.presets import EMBODIMENTS
 
 MAPILLARY_IDS = {27, 17, 13, 2, 15, 30}
