@@ -210,7 +210,7 @@ def run(args: argparse.Namespace) -> int:
     failed = False
     for r in reports:
         c = r.counts
-        counts = f"n_invalid={c.n_invalid}, n_fallback={c.n_fallback}, n_missing={c.n_missing}, n_samples={c.n_samples}"
+        counts = f"n_invalid={c.n_invalid}, n_fallback={c.n_fallback or 0}, n_missing={c.n_missing}, n_samples={c.n_samples}"
         if r.invalid_fraction > args.max_invalid_frac:
             failed = True
             print(f"rbencore-nav eval: {r.metric}/{r.pred_name}: invalid fraction {r.invalid_fraction:.3f} of the "

@@ -20,7 +20,7 @@ from rbencore_nav.evaluation.predictions import (
     load_navitrace_predictions,
     navitrace_predictions_from,
 )
-from rbencore_nav.evaluation.report import EvalCounts, EvalOptions, EvalReport
+from rbencore_nav.evaluation.report import DEFAULT_OPTIONS, EvalCounts, EvalOptions, EvalReport
 from rbencore_nav.evaluation.results import navitrace_summary_rows
 from rbencore_nav.evaluation.tables import navitrace_table
 from rbencore_nav.metrics.navitrace.scoring import NAVITRACE_FAMILY
@@ -33,7 +33,7 @@ NAV_COLUMNS = ("sample_id", "embodiment", "categories", "valid", "score", "cost"
 
 
 def evaluate_navitrace_sets(specs: Sequence[str | MetricSpec], preds: Mapping[str, Any], gt: Any,
-                            options: EvalOptions = EvalOptions()) -> list[EvalReport]:
+                            options: EvalOptions = DEFAULT_OPTIONS) -> list[EvalReport]:
     """Score several NaviTrace presets x prediction sets in one pass over the dataset.
 
     Args:
@@ -161,8 +161,8 @@ def _nav_report(spec: MetricSpec, name: str, rows: Sequence[Any], n_extra: int, 
     summary = aggregate(rows, spec.preset)
     n_missing = sum(1 for r in rows if r.result.reason == "missing")
     n_valid = sum(1 for r in rows if r.result.valid)
-    counts = EvalCounts(len(rows), n_valid, len(rows) - n_valid - n_missing, n_missing, n_extra=n_extra,
-                        n_scenarios=len({r.sample_id for r in rows}))
+    counts = EvalCounts(len(rows), n_valid, len(rows) - n_valid - n_missing, n_missing, n_fallback=None,
+                        n_extra=n_extra, n_scenarios=len({r.sample_id for r in rows}))
     table = []
     for r in rows:
         d = r.result.to_dict()
@@ -182,4 +182,10 @@ def _blank(v: Any) -> Any:
     return "" if v is None else v
 
 
-bind_evaluation(NAVITRACE_FAMILY, Evaluation(evaluate_navitrace_sets, navitrace_table, navitrace_summary_rows))
+def navitrace_gt(gt: Any, options: EvalOptions = DEFAULT_OPTIONS) -> Any:
+    """The NaviTrace GT source for repeated evaluations: the parquet path itself (each evaluation streams it)."""
+    return gt
+
+
+bind_evaluation(NAVITRACE_FAMILY, Evaluation(evaluate_navitrace_sets, navitrace_table, navitrace_summary_rows,
+                                             navitrace_gt))

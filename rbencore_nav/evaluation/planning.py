@@ -35,7 +35,6 @@ from __future__ import annotations
 import logging
 from collections.abc import Mapping, Sequence
 from os import PathLike
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -49,17 +48,17 @@ from rbencore_nav.evaluation.predictions import (
     planning_predictions_from,
 )
 from rbencore_nav.evaluation.reference_files import load_planning_gt
-from rbencore_nav.evaluation.report import EvalCounts, EvalOptions, EvalReport
+from rbencore_nav.evaluation.report import DEFAULT_OPTIONS, EvalCounts, EvalOptions, EvalReport
 from rbencore_nav.evaluation.results import planning_summary_rows
 from rbencore_nav.evaluation.tables import planning_table
 from rbencore_nav.metrics.planning.scoring import PLANNING, PlanningResult, evaluate_planning
-from rbencore_nav.metrics.registry import Evaluation, MetricSpec, as_specs, bind_evaluation
+from rbencore_nav.metrics.registry import Evaluation, MetricSpec, as_list, as_specs, bind_evaluation
 
 logger = logging.getLogger(__name__)
 
 
 def evaluate_planning_sets(specs: Sequence[str | MetricSpec], preds: Mapping[str, Any], gt: Any,
-                           options: EvalOptions = EvalOptions()) -> list[EvalReport]:
+                           options: EvalOptions = DEFAULT_OPTIONS) -> list[EvalReport]:
     """Score planning prediction sets with planning presets; the GT is loaded once.
 
     Args:
@@ -68,7 +67,8 @@ def evaluate_planning_sets(specs: Sequence[str | MetricSpec], preds: Mapping[str
             :mod:`rbencore_nav.evaluation.predictions`), loaded :class:`PlanningPredictions`, a
             ``{token: (6, 2) array}`` dict or an ``(N, 6, 2)`` array in GT token order.
         gt: GT bundle folder, reference folder, or a loaded :class:`PlanningGT`.
-        options: ``allow_pickle``, ``allow_missing``, ``exclude_fallback`` (split / sample_ids are NaviTrace's).
+        options: ``allow_pickle``, ``allow_missing``, ``exclude_fallback``; ``sample_ids`` scores only those GT
+            tokens, in that order (``split`` is NaviTrace's).
 
     Returns:
         One :class:`EvalReport` per (spec, prediction set), specs outer.
@@ -83,9 +83,20 @@ def evaluate_planning_sets(specs: Sequence[str | MetricSpec], preds: Mapping[str
         raise ValueError(f"metrics {wrong} are not planning metrics")
     if not isinstance(preds, Mapping):
         raise TypeError(f"preds: expected {{name: predictions}}, got {type(preds).__name__}")
-    gt_data = gt if isinstance(gt, PlanningGT) else load_planning_gt(gt, allow_pickle=options.allow_pickle)
+    gt_data = load_planning_sets_gt(gt, options)
     loaded = {name: _predictions(value, gt_data, str(name), options) for name, value in preds.items()}
     return [_report(s, p, gt_data, name, options) for s in resolved for name, p in loaded.items()]
+
+
+def load_planning_sets_gt(gt: Any, options: EvalOptions = DEFAULT_OPTIONS) -> PlanningGT:
+    """The planning GT of ``gt`` (a folder, or a loaded :class:`PlanningGT` passed through), restricted to
+    ``options.sample_ids`` in that order (``ValueError`` naming the tokens the GT lacks)."""
+    gt_data = gt if isinstance(gt, PlanningGT) else load_planning_gt(gt, allow_pickle=options.allow_pickle)
+    if options.sample_ids is not None:
+        ids = tuple(as_list(options.sample_ids, "sample_ids"))
+        if ids != gt_data.tokens:
+            gt_data = gt_data.subset(ids)
+    return gt_data
 
 
 def _predictions(value: Any, gt: PlanningGT, name: str, options: EvalOptions) -> PlanningPredictions:
@@ -170,4 +181,5 @@ def _planning_rows(spec: MetricSpec, gt: PlanningGT, al: PlanningAlignment, resu
     return columns, rows
 
 
-bind_evaluation(PLANNING, Evaluation(evaluate_planning_sets, planning_table, planning_summary_rows))
+bind_evaluation(PLANNING, Evaluation(evaluate_planning_sets, planning_table, planning_summary_rows,
+                                     load_planning_sets_gt))

@@ -130,7 +130,7 @@ def planning_predictions_from(value: Any, tokens: Sequence[str], where: str) -> 
     if arr.ndim != 3 or arr.shape[0] != len(tokens):
         raise ValueError(f"{where}: an array of predictions must be (N, {HORIZON}, 2) with N = {len(tokens)} GT "
                          f"tokens in GT order, got shape {arr.shape}")
-    return _from_mapping(where, dict(zip(tokens, arr)), "arrays")
+    return _from_mapping(where, dict(zip(tokens, arr, strict=True)), "arrays")
 
 
 def navitrace_predictions_from(value: Mapping[Any, Any], where: str) -> dict[tuple[str, str], NaviTracePrediction]:

@@ -26,7 +26,8 @@ class EvalOptions:
         exclude_fallback: Planning: leave fallback rows (answers that did not parse) unscored, counted as
             ``n_invalid`` (the "parsed only" view); NaviTrace has no fallback rows.
         split: NaviTrace dataset split (``None``: every split).
-        sample_ids: NaviTrace scenarios to score (``None``: all; see :mod:`rbencore_nav.evaluation.navitrace`).
+        sample_ids: The GT rows to score (``None``: all): planning tokens (in that order), NaviTrace scenarios
+            (see :mod:`rbencore_nav.evaluation.navitrace`). A list: a bare string is refused.
     """
 
     allow_pickle: bool = False
@@ -34,6 +35,9 @@ class EvalOptions:
     exclude_fallback: bool = False
     split: str | None = "validation"
     sample_ids: Collection[str] | None = None
+
+
+DEFAULT_OPTIONS = EvalOptions()
 
 
 @dataclass(frozen=True)
@@ -45,7 +49,8 @@ class EvalCounts:
         n_valid: Rows scored.
         n_invalid: Rows with a prediction that could not be scored.
         n_missing: GT rows without a prediction (only with ``allow_missing``).
-        n_fallback: Scored rows whose prediction is a fallback for an answer that did not parse (planning).
+        n_fallback: Scored rows whose prediction is a fallback for an answer that did not parse (planning; None
+            for NaviTrace, which has no fallback rows).
         n_extra: Predictions for rows the GT does not have.
         n_gt_collision: Planning: scored samples whose GT collides (None for NaviTrace or when nothing scored).
         n_masked_steps: Planning: (sample, step) pairs masked out by the GT (None as above).
@@ -56,21 +61,27 @@ class EvalCounts:
     n_valid: int
     n_invalid: int
     n_missing: int
-    n_fallback: int = 0
+    n_fallback: int | None = 0
     n_extra: int = 0
     n_gt_collision: int | None = None
     n_masked_steps: int | None = None
     n_scenarios: int | None = None
 
     def to_dict(self) -> dict[str, Any]:
-        """Every count by name."""
-        return asdict(self)
+        """Every count by name (``n_fallback`` only for planning, ``n_scenarios`` only for NaviTrace)."""
+        out = asdict(self)
+        for key in ("n_fallback", "n_scenarios"):
+            if out[key] is None:
+                del out[key]
+        return out
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> EvalCounts:
         """Inverse of :meth:`to_dict` (absent optional counts take their defaults)."""
         names = {f for f in cls.__dataclass_fields__}
-        return cls(**{k: v for k, v in data.items() if k in names})
+        kw = {k: v for k, v in data.items() if k in names}
+        kw.setdefault("n_fallback", None)
+        return cls(**kw)
 
 
 @dataclass(frozen=True)
@@ -115,7 +126,7 @@ class EvalReport:
         (:attr:`missing_fraction`)."""
         c = self.counts
         n = c.n_samples - c.n_missing
-        return (c.n_invalid + c.n_fallback) / n if n > 0 else 1.0
+        return (c.n_invalid + (c.n_fallback or 0)) / n if n > 0 else 1.0
 
     @property
     def missing_fraction(self) -> float:
@@ -143,7 +154,7 @@ class EvalReport:
         """The flat record of this (prediction, metric): identification, counts, fractions and every reported
         number as ``<quantity>_<group>`` (``docs/metrics.md``, "The flat record")."""
         rec: dict[str, Any] = {"prediction": self.pred_name, "metric": self.metric, "kind": self.kind,
-                               "metric_version": self.spec.version, **self.counts.to_dict(),
+                               "metric_version": self.spec.version, **asdict(self.counts),
                                "invalid_fraction": self.invalid_fraction, "missing_fraction": self.missing_fraction}
         for q in self.quantities():
             rec[f"{q.quantity}_{record_key(q.group)}"] = q.value
@@ -156,7 +167,8 @@ class EvalReport:
             return {q.quantity: None for q in self.quantities()}
         out = self.result.to_dict()
         out.pop("per_sample", None)
-        out.pop("preset", None) if isinstance(out.get("preset"), Mapping) else None
+        if isinstance(out.get("preset"), Mapping):  # the parameters: MetricSpec.to_dict holds them
+            out.pop("preset")
         return out
 
     def to_dict(self) -> dict[str, Any]:
@@ -178,7 +190,7 @@ class EvalReport:
         summary = data.get("summary") or {}
         result = None
         if any(v is not None for v in summary.values()):
-            result = spec.family.result_type.from_dict({**summary, "preset": spec.preset.to_dict()})
+            result = spec.family.result_type.from_dict({"preset": spec.preset.to_dict(), **summary})
         return cls(spec, str(data["pred_name"]), result, EvalCounts.from_dict(data["counts"]),
                    inputs=dict(data.get("inputs") or {}), notes=tuple(data.get("notes") or ()))
 

@@ -77,11 +77,15 @@ class Evaluation:
             sets inner; see :mod:`rbencore_nav.evaluation.planning` / :mod:`rbencore_nav.evaluation.navitrace`).
         table: ``reports of one metric -> TableData`` (console and ``summary.md``).
         summary_rows: ``report -> [row]`` of the tidy ``summary.csv``.
+        load_gt: ``(gt source, options) -> gt``: the GT read once for repeated evaluations with the same options
+            (planning: the loaded bundle, restricted to ``options.sample_ids``; NaviTrace: the parquet path, which
+            each evaluation streams).
     """
 
     evaluate: Callable[..., list[Any]]
     table: Callable[[Sequence[Any]], Any]
     summary_rows: Callable[[Any], list[dict[str, Any]]]
+    load_gt: Callable[[Any, Any], Any]
 
 
 EVALUATIONS: dict[str, Evaluation] = {}

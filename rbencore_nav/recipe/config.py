@@ -544,14 +544,13 @@ def _check_across(cfg: RecipeConfig, values: dict[str, tuple[Any, str]]) -> None
                 return values[k][1]
         return DEFAULT
 
-    from rbencore_nav.metrics.registry import list_metrics
+    from rbencore_nav.metrics.registry import family_for_domain, metrics_for_domain
 
-    kind = "planning" if cfg.data.domain == "driving" else "navitrace"
-    valid = [m.name for m in list_metrics() if m.kind == kind]
+    valid = [m.name for m in metrics_for_domain(cfg.data.domain)]
     unknown = [name for name in cfg.eval.metrics if name not in valid]
     if unknown and where("eval.metrics") != DEFAULT:  # the default (planning) list: navigation scores with navitrace
-        raise ConfigError(f"{where('eval.metrics')}: eval.metrics: unknown {kind} presets {unknown} for domain "
-                          f"{cfg.data.domain!r}; valid: {', '.join(valid)}")
+        raise ConfigError(f"{where('eval.metrics')}: eval.metrics: unknown {family_for_domain(cfg.data.domain).name} "
+                          f"presets {unknown} for domain {cfg.data.domain!r}; valid: {', '.join(valid)}")
     m = cfg.model
     if m.min_pixels > m.max_pixels:
         raise ConfigError(f"{where('model.min_pixels', 'model.max_pixels')}: model.min_pixels ({m.min_pixels}) "

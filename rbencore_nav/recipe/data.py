@@ -33,7 +33,7 @@ class DataBundle:
         eval_gt: Planning eval bundle / reference GT folder, or NaviTrace parquet folder ("" when none).
         source: Where the data came from.
         eval_samples: NaviTrace sample ids of ``val`` (sorted) -- pass them as ``sample_ids`` to
-            :func:`rbencore_nav.evaluation.planning.evaluate_navitrace_files` so that only held-out samples are
+            :func:`rbencore_nav.evaluation.evaluate.evaluate_reports` so that only held-out samples are
             scored; empty for the other sources (score every GT row).
     """
 

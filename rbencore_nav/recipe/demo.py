@@ -18,7 +18,7 @@ from __future__ import annotations
 import json
 import logging
 import time
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -27,6 +27,7 @@ from typing import Any
 import numpy as np
 
 from rbencore_nav.core.provenance import atomic_write_json, atomic_write_text, env_block
+from rbencore_nav.evaluation.report import EvalReport
 from rbencore_nav.recipe.config import RecipeConfig, load_config
 
 log = logging.getLogger(__name__)
@@ -193,26 +194,31 @@ def reference_predictions(data: Any, out: Path) -> dict[str, dict[str, Any]]:
     return results
 
 
-def evaluate_predictions(pred_file: Path, gt: Any, metrics: tuple[str, ...]) -> dict[str, Any]:
+def evaluate_predictions(pred_file: Path, gt: Any, metrics: tuple[str, ...],
+                         sample_ids: Sequence[str] | None = None) -> dict[str, Any]:
     """Score one method's predictions with the registered presets, through the same evaluation as ``rbencore-nav
-    eval``: every preset in ``metrics`` on all rows (fallbacks scored and counted), plus the headline preset
-    (``metrics[0]``) on the answers that parsed only.
+    eval`` (:func:`rbencore_nav.evaluation.evaluate.evaluate_reports`): every preset in ``metrics`` on all rows
+    (fallbacks scored and counted), plus the headline preset (``metrics[0]``) on the answers that parsed only.
 
     Args:
-        pred_file: A ``predictions.jsonl`` (``token``, ``trajectory``, ``parse_failed``).
-        gt: The evaluated rows' :class:`~rbencore_nav.evaluation.gt_bundle.PlanningGT` (already subset).
-        metrics: Registered planning presets, headline first.
+        pred_file: A ``predictions.jsonl`` (planning: ``token``, ``trajectory``, ``parse_failed``; NaviTrace:
+            ``sample_id``, ``embodiment``, ``trace``).
+        gt: The GT source of the presets' family (e.g. a loaded, already subset
+            :class:`~rbencore_nav.evaluation.gt_bundle.PlanningGT`, or a NaviTrace parquet folder).
+        metrics: Registered presets of one family, headline first.
+        sample_ids: The GT rows to score (``None``: every row of ``gt``).
 
     Returns:
         ``{preset: EvalReport.to_dict(), "parsed": EvalReport.to_dict() of metrics[0] without fallbacks}``.
     """
-    from rbencore_nav.evaluation.planning import evaluate_planning_data
-    from rbencore_nav.evaluation.predictions import load_planning_predictions
+    from rbencore_nav.evaluation.evaluate import evaluate_reports
+    from rbencore_nav.evaluation.report import EvalOptions
 
-    preds = load_planning_predictions(pred_file)
-    name = pred_file.parent.name
-    out = {m: evaluate_planning_data(m, preds, gt, name=name).to_dict() for m in metrics}
-    out["parsed"] = evaluate_planning_data(metrics[0], preds, gt, name=name, exclude_fallback=True).to_dict()
+    preds = {pred_file.parent.name: pred_file}
+    out: dict[str, Any] = {r.metric: r.to_dict()
+                           for r in evaluate_reports(metrics, preds, gt, EvalOptions(sample_ids=sample_ids))}
+    [parsed] = evaluate_reports(metrics[:1], preds, gt, EvalOptions(exclude_fallback=True, sample_ids=sample_ids))
+    out["parsed"] = parsed.to_dict()
     return out
 
 
@@ -260,15 +266,13 @@ def summary_table(methods: dict[str, dict[str, Any]], closed: dict[str, Any], me
             "| Col Avg | parse fail | tokens | crash % |")
     lines = [head, "|" + "---|" * 13]
     for name, m in methods.items():
-        ev = m["eval"][metric]
-        l2, col = ev["summary"]["l2"] or {}, ev["summary"]["collision"] or {}
-        parsed = (m["eval"]["parsed"]["summary"]["l2"] or {}).get("avg")
+        ev = EvalReport.from_dict(m["eval"][metric])
+        parsed = EvalReport.from_dict(m["eval"]["parsed"]).value("l2", "avg")
         crash = closed.get(name, {}).get("summary", {}).get("crash_rate")
-        n = ev["counts"]["n_samples"]
         lines.append("| " + " | ".join([
-            name, *(_fmt(l2.get(k)) for k in ("1s", "2s", "3s", "avg")), _fmt(parsed),
-            *(_fmt(col.get(k)) for k in ("1s", "2s", "3s", "avg")),
-            f"{ev['counts']['n_fallback']}/{n}", _fmt(m.get("mean_tokens"), 0),
+            name, *(_fmt(ev.value("l2", k)) for k in ("1s", "2s", "3s", "avg")), _fmt(parsed),
+            *(_fmt(ev.value("collision", k)) for k in ("1s", "2s", "3s", "avg")),
+            f"{ev.counts.n_fallback}/{ev.counts.n_samples}", _fmt(m.get("mean_tokens"), 0),
             _fmt(None if crash is None else 100 * crash, 1)]) + " |")
     return "\n".join(lines)
 

@@ -30,6 +30,7 @@ from typing import Any
 import numpy as np
 
 from rbencore_nav.core.provenance import atomic_write_json, atomic_write_text, env_block
+from rbencore_nav.evaluation.report import EvalReport
 from rbencore_nav.recipe.demo import RBE, Check, checks_table, demo_config
 
 log = logging.getLogger(__name__)
@@ -117,16 +118,15 @@ def paired_difference(a: Mapping[str, Sequence[tuple[float, float]]], b: Mapping
 def _scene_metrics(seed_summaries: Sequence[Mapping[str, Any]], gt: Any, metric: str
                    ) -> dict[str, dict[str, list[tuple[float, float]]]]:
     """``{method: {scene: [(l2_avg, col_avg) per seed]}}`` re-scored from each seed's predictions."""
-    from rbencore_nav.evaluation.planning import evaluate_planning_data
-    from rbencore_nav.evaluation.predictions import load_planning_predictions
+    from rbencore_nav.evaluation.evaluate import evaluate_reports
 
     out: dict[str, dict[str, list[tuple[float, float]]]] = {}
     for summary in seed_summaries:
         for label, m in summary["methods"].items():
             if label in REFERENCE_ROWS and label in out:
                 continue
-            preds = load_planning_predictions(Path(m["dir"]) / "predictions.jsonl")
-            rows = evaluate_planning_data(metric, preds, gt, name=label).rows
+            [report] = evaluate_reports([metric], {label: Path(m["dir"]) / "predictions.jsonl"}, gt)
+            rows = report.rows
             for scene, v in per_scene(rows).items():
                 out.setdefault(label, {}).setdefault(scene, []).append(v)
     return out
@@ -143,16 +143,17 @@ def method_table_rows(seed_summaries: Sequence[Mapping[str, Any]], metric: str) 
     rows = []
     for label in labels:
         ms = [s["methods"][label] for s in seed_summaries if label in s["methods"]]
-        evs = [m["eval"][metric] for m in ms]
+        evs = [EvalReport.from_dict(m["eval"][metric]) for m in ms]
         row: dict[str, Any] = {"method": label, "n_seeds": len(ms)}
         for q in ("l2", "collision"):
             for k in ("1s", "2s", "3s", "avg"):
-                row[f"{q}_{k}"] = _mean([(e["summary"][q] or {}).get(k) for e in evs])
-        row["l2_avg_sd"] = float(np.std([(e["summary"]["l2"] or {}).get("avg", np.nan) for e in evs], ddof=1)) \
+                row[f"{q}_{k}"] = _mean([e.value(q, k) for e in evs])
+        l2_avg = [e.value("l2", "avg") for e in evs]
+        row["l2_avg_sd"] = float(np.std([np.nan if v is None else v for v in l2_avg], ddof=1)) \
             if len(evs) > 1 and label not in REFERENCE_ROWS else None
-        row["l2_avg_parsed"] = _mean([(m["eval"]["parsed"]["summary"]["l2"] or {}).get("avg") for m in ms])
-        row["n_fallback"] = sum(int(e["counts"]["n_fallback"]) for e in evs)
-        row["n_rows"] = sum(int(e["counts"]["n_samples"]) for e in evs)
+        row["l2_avg_parsed"] = _mean([EvalReport.from_dict(m["eval"]["parsed"]).value("l2", "avg") for m in ms])
+        row["n_fallback"] = sum(e.counts.n_fallback for e in evs)
+        row["n_rows"] = sum(e.counts.n_samples for e in evs)
         row["tokens"] = _mean([m.get("mean_tokens") for m in ms])
         row["trained"] = bool(ms[0].get("trained"))
         row["reasoning"] = bool(ms[0].get("reasoning"))

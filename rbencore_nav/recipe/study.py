@@ -43,6 +43,7 @@ from pathlib import Path
 from typing import Any
 
 from rbencore_nav.core.provenance import atomic_write_json, config_hash, env_block
+from rbencore_nav.evaluation.report import EvalCounts, EvalOptions, EvalReport
 from rbencore_nav.recipe.config import RecipeConfig
 
 log = logging.getLogger(__name__)
@@ -195,55 +196,59 @@ def _check_seeds(seeds: Sequence[Any]) -> list[int]:
 def metric_values(ev: Mapping[str, Any], presets: Sequence[str]) -> tuple[dict[str, float | None], dict[str, str]]:
     """``{"<preset>.<quantity>.<group>": value}`` and their units from a cell's ``{preset: EvalReport dict}``.
 
-    Planning: the summary's mappings that have a unit (``l2`` in m, ``collision`` in percent) per horizon
-    (``1s`` .. ``avg``). NaviTrace: ``score`` (0-100, 100 = the expert's path) ``overall`` and per embodiment.
+    The quantities are each family's reported numbers (``EvalReport.quantities``): planning ``l2`` (m) and
+    ``collision`` (percent) per horizon (``1s`` .. ``avg``); NaviTrace ``score`` (0-100, 100 = the expert's path)
+    ``overall`` and per embodiment.
     """
     values: dict[str, float | None] = {}
     units: dict[str, str] = {}
-
-    def put(key: str, v: Any, unit: str) -> None:
-        values[key] = None if v is None or not math.isfinite(float(v)) else float(v)
-        units[key] = unit
-
     for p in presets:
-        rep = ev[p]
-        summary = rep["summary"]
-        if rep.get("kind") == "navitrace":
-            put(f"{p}.score.overall", (summary.get("overall") or {}).get("mean"), "score")
-            for emb, st in (summary.get("per_embodiment") or {}).items():
-                put(f"{p}.score.{emb}", st.get("mean"), "score")
-            continue
-        for q, unit in (summary.get("units") or {}).items():
-            if isinstance(summary.get(q), Mapping):
-                for h, v in summary[q].items():
-                    put(f"{p}.{q}.{h}", v, unit)
+        for q in EvalReport.from_dict(ev[p]).quantities():
+            key = f"{p}.{q.quantity}.{q.group}"
+            values[key] = None if q.value is None or not math.isfinite(q.value) else float(q.value)
+            units[key] = q.unit
     return values, units
 
 
 def study_presets(cfg: RecipeConfig) -> tuple[str, ...]:
-    """The registered presets of ``cfg.eval.metrics`` that fit the domain (planning for driving, NaviTrace for
-    navigation); a navigation recipe whose ``eval.metrics`` names no NaviTrace preset is scored with
-    ``navitrace``."""
-    from rbencore_nav.metrics.registry import get_metric
+    """The registered presets of ``cfg.eval.metrics`` that score the recipe's domain (planning for driving,
+    NaviTrace for navigation); when ``eval.metrics`` names none, the family's fallback metric (``navitrace`` for
+    navigation; a driving recipe without a planning preset is an error)."""
+    from rbencore_nav.metrics.registry import family_for_domain, metrics_for_domain
 
-    kind = "planning" if cfg.data.domain == "driving" else "navitrace"
-    presets = tuple(m for m in cfg.eval.metrics if get_metric(m).kind == kind)
+    valid = {s.name for s in metrics_for_domain(cfg.data.domain)}
+    presets = tuple(m for m in cfg.eval.metrics if m in valid)
     if presets:
         return presets
-    if kind == "navitrace":
-        log.info("eval.metrics %s has no NaviTrace preset; the study scores with 'navitrace'", cfg.eval.metrics)
-        return ("navitrace",)
-    raise ValueError(f"eval.metrics {cfg.eval.metrics} has no planning preset for a driving recipe")
+    family = family_for_domain(cfg.data.domain)
+    if family.fallback_metric is not None:
+        log.info("eval.metrics %s has no %s preset; the study scores with %r", cfg.eval.metrics, family.name,
+                 family.fallback_metric)
+        return (family.fallback_metric,)
+    raise ValueError(f"eval.metrics {cfg.eval.metrics} has no {family.name} preset for a {cfg.data.domain} recipe")
 
 
 def headline_metric(cfg: RecipeConfig, presets: Sequence[str]) -> str:
-    """The metric a study reports per cell (and fits for K): ``<preset>.collision.avg`` or ``.score.overall``."""
-    return f"{presets[0]}.collision.avg" if cfg.data.domain == "driving" else f"{presets[0]}.score.overall"
+    """The metric a study reports per cell (and fits for K): the family's headline, ``<preset>.collision.avg`` or
+    ``<preset>.score.overall``."""
+    from rbencore_nav.metrics.registry import get_metric
+
+    quantity, group = get_metric(presets[0]).family.headline
+    return f"{presets[0]}.{quantity}.{group}"
+
+
+def eval_rows(data: Any) -> list[str]:
+    """The GT rows a study scores: the evaluation demonstrations' rows in their order (``meta["sample_id"]``
+    where the dataset has several demonstrations per GT row, as NaviTrace's embodiments; else the id, a
+    planning token), or the data's ``eval_samples`` when it names them."""
+    if data.eval_samples:
+        return list(data.eval_samples)
+    return list(dict.fromkeys(d.meta.get("sample_id", d.id) for d in data.val))
 
 
 def _counts(ev: Mapping[str, Any], preset: str) -> dict[str, int]:
-    c = ev[preset]["counts"]
-    return {k: int(c.get(k) or 0) for k in ("n_samples", "n_valid", "n_invalid", "n_missing", "n_fallback")}
+    c = EvalCounts.from_dict(ev[preset]["counts"])
+    return {k: getattr(c, k) or 0 for k in ("n_samples", "n_valid", "n_invalid", "n_missing", "n_fallback")}
 
 
 def _cached_eval(cache: Path, key: Mapping[str, Any], make: Callable[[], dict[str, Any]]) -> tuple[dict, bool]:
@@ -290,17 +295,11 @@ class _Ctx:
         return {"predict": pred, "eval": self.evaluate(pdir / "predictions.jsonl")}
 
     def evaluate(self, pred_file: Path) -> dict[str, Any]:
-        """``{preset: EvalReport dict}`` of one predictions file (planning: the demo's evaluation; NaviTrace: the
-        held-out samples only)."""
-        if self.cfg.data.domain == "driving":
-            from rbencore_nav.recipe.demo import evaluate_predictions
+        """``{preset: EvalReport dict, "parsed": ...}`` of one predictions file: the demo's evaluation of the
+        evaluation rows (:func:`eval_rows`)."""
+        from rbencore_nav.recipe.demo import evaluate_predictions
 
-            return evaluate_predictions(pred_file, self.gt, self.presets)
-        from rbencore_nav.evaluation.navitrace import evaluate_navitrace_files
-
-        ids = self.data.eval_samples or None
-        return {p: evaluate_navitrace_files(p, pred_file, self.data.eval_gt, sample_ids=ids).to_dict()
-                for p in self.presets}
+        return evaluate_predictions(pred_file, self.gt, self.presets, sample_ids=eval_rows(self.data))
 
 
 def _warm(ctx: _Ctx, cell: Cell, cell_cfg: RecipeConfig) -> tuple[Path, dict[str, Any]]:
@@ -395,8 +394,8 @@ def run_baselines(ctx: _Ctx) -> dict[str, dict[str, Any]]:
             continue
         ev, _ = _cached_eval(pdir / "eval.json", key, make)
         out[m.label] = _baseline_record(ctx, ev, str(pdir))
-    if ctx.cfg.data.domain == "driving":
-        out["Constant velocity"] = _constant_velocity(ctx)
+    for label, make in REFERENCE_PLANNERS.get(ctx.cfg.data.domain, {}).items():
+        out[label] = make(ctx)
     return out
 
 
@@ -405,7 +404,7 @@ def _baseline_record(ctx: _Ctx, ev: Mapping[str, Any], where: str) -> dict[str, 
     return {"metrics": values, "units": units, "counts": _counts(ev["eval"], ctx.presets[0]), "dir": where}
 
 
-def _constant_velocity(ctx: _Ctx) -> dict[str, Any]:
+def _constant_velocity(ctx: Any) -> dict[str, Any]:
     import json
 
     from rbencore_nav.core.provenance import atomic_write_text
@@ -417,6 +416,11 @@ def _constant_velocity(ctx: _Ctx) -> dict[str, Any]:
     atomic_write_text(pdir / "predictions.jsonl", "".join(json.dumps(r) + "\n" for r in rows))
     ev = {"eval": ctx.evaluate(pdir / "predictions.jsonl")}
     return _baseline_record(ctx, ev, str(pdir))
+
+
+REFERENCE_PLANNERS: dict[str, dict[str, Callable[[Any], dict[str, Any]]]] = {
+    "driving": {"Constant velocity": _constant_velocity}}
+"""Reference rows that need no training, per demonstration domain (a study adds those of its domain)."""
 
 
 # ------------------------------------------------------------------------------------------ outputs
@@ -545,7 +549,7 @@ def run_study(cfg: RecipeConfig, out_dir: str | Path, *, param: str, values: Seq
         ValueError: Bad field, values or seeds, no preset for the domain, or no evaluation data.
     """
     from rbencore_nav.core.progress import progress_bar
-    from rbencore_nav.evaluation.reference_files import load_planning_gt
+    from rbencore_nav.evaluation.evaluate import load_gt
     from rbencore_nav.recipe.base import resolve_base
     from rbencore_nav.recipe.data import prepare_data
 
@@ -560,7 +564,7 @@ def run_study(cfg: RecipeConfig, out_dir: str | Path, *, param: str, values: Seq
         raise ValueError(f"ablate needs evaluation data (data.val and data.eval_gt); source {data.source!r} has "
                          f"{len(data.val)} val demonstrations and eval_gt={data.eval_gt!r}")
     base = resolve_base(cfg, root, data.train, data.types)
-    gt = load_planning_gt(data.eval_gt).subset([d.id for d in data.val]) if cfg.data.domain == "driving" else None
+    gt = load_gt(presets, data.eval_gt, EvalOptions(sample_ids=eval_rows(data)))
     ctx = _Ctx(cfg, param, out, data, base, gt, overwrite, presets, warmstart_per_seed,
                shared_warm=top not in WARM_SECTIONS and not warmstart_per_seed)
     headline = fit_metric or headline_metric(cfg, presets)

@@ -55,8 +55,9 @@ def test_planning_end_to_end(tmp_path, capsys):
     assert summary["config"]["gt"] == str(gt) and summary["config"]["allow_pickle"] is False
     res = {(r["metric"], r["pred_name"]): r for r in summary["results"]}
     u = res[("uniad", "shift")]
-    assert u["spec"]["parameters"]["averaging"] == "at" and u["metric_version"] == "1"
-    assert res[("stp3", "shift")]["spec"]["parameters"]["averaging"] == "mean_upto"
+    assert summary["metrics"]["uniad"]["parameters"]["averaging"] == "at" and u["metric_version"] == "1"
+    assert summary["metrics"]["stp3"]["parameters"]["averaging"] == "mean_upto"
+    assert "spec" not in u and "preset" not in u["summary"]  # the parameters are stored once, under "metrics"
     assert u["counts"] == {"n_samples": 2, "n_valid": 2, "n_invalid": 0, "n_missing": 0, "n_extra": 0,
                            "n_fallback": 0, "n_gt_collision": 0, "n_masked_steps": 0}
     assert u["summary"]["collision"]["2s"] == pytest.approx(50.0)
@@ -114,13 +115,14 @@ def test_navitrace_end_to_end_hand_scored(hand_navitrace, tmp_path, capsys):
                "--nav-pred", f"txt={h.text_pred}", "--nav-gt", str(h.root), "--out", str(tmp_path / "out")])
     out = capsys.readouterr().out
     assert rc == 0 and "Overall" in out and "embodiment: Human" in out and "valid/invalid" in out
-    res = json.loads((tmp_path / "out" / "summary.json").read_text())["results"]
+    summary = json.loads((tmp_path / "out" / "summary.json").read_text())
+    res = summary["results"]
     assert [(r["metric"], r["pred_name"]) for r in res] == [("navitrace", "m"), ("navitrace", "txt"),
                                                             ("navitrace-strict", "m"), ("navitrace-strict", "txt")]
     human, bicycle = h.score("Human"), h.score("Bicycle")
     assert human == pytest.approx(89.94787, abs=1e-5) and bicycle == pytest.approx(90.26698, abs=1e-5)
     for r in res:
-        assert r["spec"]["parameters"]["reference_commit"] == "2a7bfcb"
+        assert summary["metrics"][r["metric"]]["parameters"]["reference_commit"] == "2a7bfcb"
         assert r["counts"]["n_samples"] == 2 and r["counts"]["n_valid"] == 2 and r["counts"]["n_scenarios"] == 1
         s = r["summary"]
         assert s["overall"]["mean"] == pytest.approx((human + bicycle) / 2, abs=1e-9)

@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from rbencore_nav.evaluation.navitrace import evaluate_navitrace_files
+from rbencore_nav.api import evaluate
 from rbencore_nav.recipe.config import RecipeConfig, load_config
 from rbencore_nav.recipe.data import prepare_data, split_by_sample
 
@@ -79,11 +79,11 @@ def _gt_predictions(demos, path: Path, null: tuple[str, str] | None = None) -> P
 def test_sample_filter_scores_exactly_the_selected_rows(nav_root: Path, tmp_path: Path) -> None:
     data = prepare_data(load_config(CONFIG), nav_root)
     everything = _gt_predictions([*data.train, *data.val], tmp_path / "all.jsonl", null=("synthetic_val_007", "Human"))
-    full = evaluate_navitrace_files("navitrace", everything, data.eval_gt)
-    sub = evaluate_navitrace_files("navitrace", everything, data.eval_gt, sample_ids=data.eval_samples)
-    assert full.counts["n_samples"] == 30 and full.counts["n_extra"] == 0
-    assert sub.counts == {**sub.counts, "n_samples": 8, "n_valid": 7, "n_invalid": 1, "n_missing": 0,
-                          "n_extra": 22, "n_scenarios": 2}
+    [full] = evaluate("navitrace", everything, data.eval_gt)
+    [sub] = evaluate("navitrace", everything, data.eval_gt, sample_ids=data.eval_samples)
+    assert full.counts.n_samples == 30 and full.counts.n_extra == 0
+    c = sub.counts
+    assert (c.n_samples, c.n_valid, c.n_invalid, c.n_missing, c.n_extra, c.n_scenarios) == (8, 7, 1, 0, 22, 2)
     # parity: the selected rows are scored exactly as in the full evaluation
     by_key = {(r["sample_id"], r["embodiment"]): r for r in full.rows}
     assert [(r["sample_id"], r["embodiment"]) for r in sub.rows] == _keys(data.val)
@@ -91,15 +91,14 @@ def test_sample_filter_scores_exactly_the_selected_rows(nav_root: Path, tmp_path
     null_row = next(r for r in sub.rows if not r["valid"])
     assert (null_row["sample_id"], null_row["embodiment"]) == ("synthetic_val_007", "Human")
     assert null_row["score"] in ("", None) or math.isnan(null_row["score"])
-    assert sub.summary["overall"]["n_valid"] == 7 and sub.inputs["sample_ids"] == list(VAL_SAMPLES)
+    assert sub.result.overall.n_valid == 7 and sub.inputs["sample_ids"] == list(VAL_SAMPLES)
     # only val predictions: no extra rows; without the filter the 22 train rows are missing -> error
     val_only = _gt_predictions(data.val, tmp_path / "val.jsonl")
-    assert evaluate_navitrace_files("navitrace", val_only, data.eval_gt,
-                                    sample_ids=data.eval_samples).counts["n_extra"] == 0
+    assert evaluate("navitrace", val_only, data.eval_gt, sample_ids=data.eval_samples).reports[0].counts.n_extra == 0
     with pytest.raises(ValueError, match="22 of 30"):
-        evaluate_navitrace_files("navitrace", val_only, data.eval_gt)
+        evaluate("navitrace", val_only, data.eval_gt)
     with pytest.raises(ValueError, match="not in the dataset"):
-        evaluate_navitrace_files("navitrace", val_only, data.eval_gt, sample_ids=["synthetic_val_006", "nope"])
+        evaluate("navitrace", val_only, data.eval_gt, sample_ids=["synthetic_val_006", "nope"])
 
 
 @pytest.fixture(scope="module")
@@ -149,12 +148,11 @@ def test_recipe_end_to_end(nav_root: Path, nav_cfg: RecipeConfig, monkeypatch: p
     n_null = sum(p["trace"] is None for p in preds)
     assert summary["n_samples"] == 8 and summary["n_parse_failed"] == n_null
 
-    rep = evaluate_navitrace_files("navitrace", nav_root / "pred" / "predictions.jsonl", data.eval_gt,
-                                   sample_ids=data.eval_samples)
+    [rep] = evaluate("navitrace", nav_root / "pred" / "predictions.jsonl", data.eval_gt, sample_ids=data.eval_samples)
     c = rep.counts
-    assert (c["n_samples"], c["n_missing"], c["n_extra"], c["n_scenarios"]) == (8, 0, 0, 2)
-    assert c["n_valid"] + c["n_invalid"] == 8 and c["n_invalid"] >= n_null
+    assert (c.n_samples, c.n_missing, c.n_extra, c.n_scenarios) == (8, 0, 0, 2)
+    assert c.n_valid + c.n_invalid == 8 and c.n_invalid >= n_null
     for p, r in zip(preds, rep.rows, strict=True):
         if p["trace"] is None:  # a parse failure is an invalid row, never a score of 0
             assert not r["valid"] and r["error"] and (r["score"] in ("", None) or math.isnan(r["score"]))
-    assert rep.summary["overall"]["n_valid"] == c["n_valid"]
+    assert rep.result.overall.n_valid == c.n_valid

@@ -62,7 +62,7 @@ def test_changed_config_or_input_is_refused_unless_overwrite(tiny_recipe: dict, 
 
 
 def test_refine_bootstrap_predict(tiny_recipe: dict, tiny_cfg, tmp_path: Path) -> None:
-    from rbencore_nav.evaluation.planning import evaluate_planning_files
+    from rbencore_nav.api import evaluate
     from rbencore_nav.recipe.predict import predict_run
 
     d = tiny_recipe
@@ -86,9 +86,8 @@ def test_refine_bootstrap_predict(tiny_recipe: dict, tiny_cfg, tmp_path: Path) -
     for r in rows_p:  # a failed parse carries the stationary fallback, a parsed one the model's numbers
         assert np.asarray(r["trajectory"]).shape == (6, 2)
         assert (not np.asarray(r["trajectory"]).any()) if r["parse_failed"] else True
-    rep = evaluate_planning_files("uniad", tmp_path / "pred" / "predictions.jsonl", d["data"].eval_gt,
-                                  allow_missing=True)
-    assert rep.counts["n_valid"] == 3 and rep.counts["n_fallback"] == summary["n_parse_failed"]
+    [rep] = evaluate("uniad", tmp_path / "pred" / "predictions.jsonl", d["data"].eval_gt, allow_missing=True)
+    assert rep.counts.n_valid == 3 and rep.counts.n_fallback == summary["n_parse_failed"]
 
 
 def test_bootstrap_requires_refined(tiny_recipe: dict, tiny_cfg, tmp_path: Path) -> None:
