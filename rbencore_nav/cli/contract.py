@@ -39,7 +39,7 @@ EXIT_CODES_HELP = """exit codes:
 EXTRAS: dict[str, str] = {
     "torch": "engine", "transformers": "engine", "peft": "engine", "accelerate": "engine", "tokenizers": "engine",
     "safetensors": "engine", "trl": "engine", "gymnasium": "sim", "highway_env": "sim", "pygame": "sim",
-    "nuscenes": "nuscenes", "pyquaternion": "nuscenes", "pandas": "dev", "datasets": "dev", "httpx2": "vqa",
+    "nuscenes": "nuscenes", "pyquaternion": "nuscenes", "pandas": "pandas", "datasets": "dev", "httpx2": "vqa",
 }
 REQUIRES: dict[str, tuple[str, ...]] = {"convert highway": ("gymnasium", "highway_env"),
                                         "sim": ("gymnasium", "highway_env")}

@@ -204,3 +204,24 @@ def test_readme_and_help_commands_run_as_written(clone: Path, capsys: pytest.Cap
     print(report)
     assert len(ran) >= MIN_RUN, report
     assert set(skipped) <= {"elided", "heavy", "after-skipped", "user-data"}
+
+
+def readme_python_blocks(text: str) -> list[str]:
+    """The README's ``python`` code blocks."""
+    return re.findall(r"```python\n(.*?)```", text, flags=re.S)
+
+
+def test_readme_python_example_scores_the_bundled_samples(clone: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from rbencore_nav.api import evaluate, sample_path
+
+    blocks = readme_python_blocks((REPO / "README.md").read_text(encoding="utf-8"))
+    assert blocks and all(len(b.strip().splitlines()) <= 10 for b in blocks)
+    for block in blocks:
+        namespace: dict[str, object] = {}
+        exec(compile(block, "README.md (python)", "exec"), namespace)  # noqa: S102 - the README's own example
+    out = capsys.readouterr().out
+    assert "l2_avg" in out and "score_overall" in out and "noisy" in out
+    nusc = sample_path("nuscenes")
+    [uniad] = evaluate("uniad", {"noisy": nusc / "preds" / "noisy_gt.json"}, nusc / "eval_bundle")
+    printed = namespace["planning"].report("uniad", "noisy")  # type: ignore[attr-defined]
+    assert printed.record() == uniad.record() and round(uniad.value("l2", "avg"), 2) == 0.39
