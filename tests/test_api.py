@@ -129,3 +129,14 @@ def test_exclude_fallback_leaves_fallback_rows_unscored(tmp_path: Path) -> None:
     [parsed] = evaluate("uniad", path, gt, exclude_fallback=True)
     assert (scored.counts.n_valid, scored.counts.n_fallback) == (8, 1)
     assert (parsed.counts.n_valid, parsed.counts.n_invalid, parsed.counts.n_fallback) == (7, 1, 0)
+
+
+def test_planning_sample_ids_score_exactly_those_tokens() -> None:
+    path = NUSC / "preds" / "noisy_gt.json"
+    [full] = evaluate("uniad", path, BUNDLE)
+    tokens = [full.rows[5]["sample_id"], full.rows[2]["sample_id"]]
+    [sub] = evaluate("uniad", path, BUNDLE, sample_ids=tokens)
+    assert (sub.counts.n_samples, sub.counts.n_valid, sub.counts.n_extra) == (2, 2, 6)
+    assert list(sub.rows) == [full.rows[5], full.rows[2]]  # per-sample numbers as in the full evaluation
+    with pytest.raises(ValueError, match="not in the GT"):
+        evaluate("uniad", path, BUNDLE, sample_ids=["nope"])

@@ -41,8 +41,10 @@ Exit codes: 0 ok; 1 when a fraction exceeds its flag for any table; 2 on bad inp
 
 Outputs (--out DIR, always a folder), written to a temporary folder and moved into place together at the end
 (a failure leaves the previous files untouched):
-    summary.json   preset name + parameters + version, counts, aggregates, the resolved config (paths as
-                   given), package versions, git SHA and a config hash that leaves out --out
+    summary.json   each preset's name + parameters + version once ("metrics"), one flat record per
+                   (prediction, metric) ("records": counts, fractions, every reported number), the full
+                   results (counts, aggregates, notes), the resolved config (paths as given), package
+                   versions, git SHA and a config hash that leaves out --out
     summary.csv    tidy, one value per row: metric, kind, method, group (all | overall | embodiment:NAME |
                    category:NAME), horizon (1s 2s 3s avg; empty for NaviTrace), quantity (l2_m,
                    collision_pct | score), value (empty when undefined), n_rows, n_scored, n_unscored
@@ -80,9 +82,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--nav-gt", type=Path, default=None, help="NaviTrace parquet folder or file")
     parser.add_argument("--split", default="validation", help="NaviTrace split (default: validation)")
     parser.add_argument("--sample-ids", default=None, metavar="IDS_OR_FILE",
-                        help="score only these NaviTrace scenarios: a split.json from `convert navitrace --holdout` "
-                             "(its test side; SPLIT.json:train for the train side), a file with one id per line, or "
-                             "comma-separated ids; predictions for other scenarios count as n_extra")
+                        help="score only these GT rows (NaviTrace scenarios, planning tokens): a split.json from "
+                             "`convert navitrace --holdout` (its test side; SPLIT.json:train for the train side), a "
+                             "file with one id per line, or comma-separated ids; predictions for other rows count as "
+                             "n_extra")
     parser.add_argument("--out", type=Path, default=None, metavar="DIR",
                         help="output folder: summary.json, summary.csv, summary.md + per-sample CSVs (see Outputs)")
     parser.add_argument("--allow-pickle", action="store_true",
