@@ -20,11 +20,11 @@ from rbencore_nav.evaluation.predictions import (
     load_navitrace_predictions,
     navitrace_predictions_from,
 )
-from rbencore_nav.evaluation.report import DEFAULT_OPTIONS, EvalCounts, EvalOptions, EvalReport
+from rbencore_nav.evaluation.report import DEFAULT_OPTIONS, EvalCounts, EvalOptions, EvalReport, family_specs
 from rbencore_nav.evaluation.results import navitrace_summary_rows
 from rbencore_nav.evaluation.tables import navitrace_table
 from rbencore_nav.metrics.navitrace.scoring import NAVITRACE_FAMILY
-from rbencore_nav.metrics.registry import Evaluation, MetricSpec, as_list, as_specs, bind_evaluation
+from rbencore_nav.metrics.registry import Evaluation, MetricSpec, as_list, bind_evaluation
 
 logger = logging.getLogger(__name__)
 
@@ -56,12 +56,7 @@ def evaluate_navitrace_sets(specs: Sequence[str | MetricSpec], preds: Mapping[st
     """
     from rbencore_nav.evaluation.navitrace_parquet import iter_navitrace
 
-    resolved = as_specs(specs, "specs")
-    wrong = [s.name for s in resolved if s.family is not NAVITRACE_FAMILY]
-    if wrong:
-        raise ValueError(f"metrics {wrong} are not NaviTrace metrics")
-    if not isinstance(preds, Mapping):
-        raise TypeError(f"preds: expected {{name: predictions}}, got {type(preds).__name__}")
+    resolved = family_specs(specs, NAVITRACE_FAMILY, preds)
     wanted = None if options.sample_ids is None else frozenset(as_list(options.sample_ids, "sample_ids"))
     if wanted is not None and not wanted:
         raise ValueError("sample_ids is empty: nothing to score (pass None to score every sample)")

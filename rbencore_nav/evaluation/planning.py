@@ -48,11 +48,11 @@ from rbencore_nav.evaluation.predictions import (
     planning_predictions_from,
 )
 from rbencore_nav.evaluation.reference_files import load_planning_gt
-from rbencore_nav.evaluation.report import DEFAULT_OPTIONS, EvalCounts, EvalOptions, EvalReport
+from rbencore_nav.evaluation.report import DEFAULT_OPTIONS, EvalCounts, EvalOptions, EvalReport, family_specs
 from rbencore_nav.evaluation.results import planning_summary_rows
 from rbencore_nav.evaluation.tables import planning_table
 from rbencore_nav.metrics.planning.scoring import PLANNING, PlanningResult, evaluate_planning
-from rbencore_nav.metrics.registry import Evaluation, MetricSpec, as_list, as_specs, bind_evaluation
+from rbencore_nav.metrics.registry import Evaluation, MetricSpec, as_list, bind_evaluation
 
 logger = logging.getLogger(__name__)
 
@@ -77,12 +77,7 @@ def evaluate_planning_sets(specs: Sequence[str | MetricSpec], preds: Mapping[str
         TypeError: ``specs`` is a string, or ``preds`` is not a mapping.
         ValueError: A spec is not a planning metric; malformed inputs (named by file / token / field).
     """
-    resolved = as_specs(specs, "specs")
-    wrong = [s.name for s in resolved if s.family is not PLANNING]
-    if wrong:
-        raise ValueError(f"metrics {wrong} are not planning metrics")
-    if not isinstance(preds, Mapping):
-        raise TypeError(f"preds: expected {{name: predictions}}, got {type(preds).__name__}")
+    resolved = family_specs(specs, PLANNING, preds)
     gt_data = load_planning_sets_gt(gt, options)
     loaded = {name: _predictions(value, gt_data, str(name), options) for name, value in preds.items()}
     return [_report(s, p, gt_data, name, options) for s in resolved for name, p in loaded.items()]

@@ -13,7 +13,7 @@ from collections.abc import Collection, Iterable, Mapping
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
-from rbencore_nav.metrics.registry import MetricSpec, Quantity, get_metric
+from rbencore_nav.metrics.registry import MetricFamily, MetricSpec, Quantity, as_specs, get_metric
 
 
 @dataclass(frozen=True)
@@ -193,6 +193,23 @@ class EvalReport:
             result = spec.family.result_type.from_dict({"preset": spec.preset.to_dict(), **summary})
         return cls(spec, str(data["pred_name"]), result, EvalCounts.from_dict(data["counts"]),
                    inputs=dict(data.get("inputs") or {}), notes=tuple(data.get("notes") or ()))
+
+
+def family_specs(specs: Any, family: MetricFamily, preds: Any) -> list[MetricSpec]:
+    """The checks every family evaluator starts with: ``specs`` resolved (a list; a bare string is refused), all of
+    ``family``, and ``preds`` a ``{name: predictions}`` mapping.
+
+    Raises:
+        TypeError: ``specs`` is a bare string, or ``preds`` is not a mapping.
+        ValueError: A spec of another family.
+    """
+    resolved = as_specs(specs, "specs")
+    wrong = [s.name for s in resolved if s.family is not family]
+    if wrong:
+        raise ValueError(f"metrics {wrong} are not {family.name} metrics")
+    if not isinstance(preds, Mapping):
+        raise TypeError(f"preds: expected {{name: predictions}}, got {type(preds).__name__}")
+    return resolved
 
 
 def record_key(group: str) -> str:
