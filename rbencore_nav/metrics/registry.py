@@ -175,6 +175,21 @@ def get_metric_of(name: str | MetricSpec, family: MetricFamily) -> MetricSpec:
     return spec
 
 
+def preset_of(name: Any, preset_type: type) -> Any:
+    """The preset registered as ``name``, which must be a ``preset_type`` (an instance is returned unchanged).
+
+    Raises:
+        KeyError: Unknown name (the message lists the valid names).
+        ValueError: The metric's preset is of another type (another family).
+    """
+    if isinstance(name, preset_type):
+        return name
+    spec = get_metric(name)
+    if not isinstance(spec.preset, preset_type):
+        raise ValueError(f"metric {spec.name!r} is a {spec.kind!r} metric, not a {preset_type.__name__}")
+    return spec.preset
+
+
 def list_metrics() -> list[MetricSpec]:
     """All registered metrics in registration order."""
     load_builtin_metrics()

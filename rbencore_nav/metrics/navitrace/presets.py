@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from rbencore_nav.metrics.registry import get_metric
+from rbencore_nav.metrics.registry import preset_of
 
 REFERENCE_COMMIT = "2a7bfcb"
 BAD_SCORE_THRESHOLD = 3234.75  # mean raw cost of the reference's "Straight Forward" baseline
@@ -72,12 +72,7 @@ NAVITRACE_STRICT = NaviTracePreset("navitrace-strict", reproduce_quirks=False, s
 
 def get_preset(preset: str | NaviTracePreset) -> NaviTracePreset:
     """Resolve a preset name (or pass a preset through); unknown names raise ``KeyError`` listing the valid ones."""
-    if isinstance(preset, NaviTracePreset):
-        return preset
-    spec = get_metric(preset)
-    if not isinstance(spec.preset, NaviTracePreset):
-        raise ValueError(f"metric {preset!r} is a {spec.kind!r} metric, not a NaviTrace preset")
-    return spec.preset
+    return preset_of(preset, NaviTracePreset)
 
 
 # ------------------------------------------------------------------------------------------ class values

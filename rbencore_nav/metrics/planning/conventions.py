@@ -17,7 +17,7 @@ from dataclasses import asdict, dataclass, fields
 from typing import Any
 
 from rbencore_nav.core.records import DRIVING_DT, DRIVING_HORIZON
-from rbencore_nav.metrics.registry import get_metric
+from rbencore_nav.metrics.registry import preset_of
 
 #: nuScenes detection classes counted as vehicles by UniAD's ``GenerateOccFlowLabels(only_vehicle=True)``.
 VEHICLE_CLASSES: tuple[str, ...] = ("car", "bus", "construction_vehicle", "bicycle", "motorcycle", "truck",
@@ -161,9 +161,4 @@ def get_planning_preset(name: str | PlanningPreset) -> PlanningPreset:
         KeyError: Unknown name (the message lists the valid names).
         ValueError: ``name`` is registered but is not a planning metric.
     """
-    if isinstance(name, PlanningPreset):
-        return name
-    spec = get_metric(name)
-    if not isinstance(spec.preset, PlanningPreset):
-        raise ValueError(f"metric {name!r} is a {spec.kind!r} metric, not a planning convention")
-    return spec.preset
+    return preset_of(name, PlanningPreset)
