@@ -29,6 +29,7 @@ from typing import Any
 import numpy as np
 
 from rbencore_nav.core.provenance import atomic_write_json, atomic_write_text, env_block
+from rbencore_nav.evaluation.report import EvalReport
 from rbencore_nav.recipe.config import RecipeConfig, load_config
 from rbencore_nav.recipe.methods import METHODS, RBE, MethodScores, method_enabled, score_predictions
 
@@ -222,15 +223,13 @@ def summary_table(methods: dict[str, dict[str, Any]], closed: dict[str, Any], me
             "| Col Avg | parse fail | tokens | crash % |")
     lines = [head, "|" + "---|" * 13]
     for name, m in methods.items():
-        ev = m["eval"][metric]
-        l2, col = ev["summary"]["l2"] or {}, ev["summary"]["collision"] or {}
-        parsed = (m["eval"]["parsed"]["summary"]["l2"] or {}).get("avg")
+        ev = EvalReport.from_dict(m["eval"][metric])
+        parsed = EvalReport.from_dict(m["eval"]["parsed"]).value("l2", "avg")
         crash = closed.get(name, {}).get("summary", {}).get("crash_rate")
-        n = ev["counts"]["n_samples"]
         lines.append("| " + " | ".join([
-            name, *(_fmt(l2.get(k)) for k in ("1s", "2s", "3s", "avg")), _fmt(parsed),
-            *(_fmt(col.get(k)) for k in ("1s", "2s", "3s", "avg")),
-            f"{ev['counts']['n_fallback']}/{n}", _fmt(m.get("mean_tokens"), 0),
+            name, *(_fmt(ev.value("l2", k)) for k in ("1s", "2s", "3s", "avg")), _fmt(parsed),
+            *(_fmt(ev.value("collision", k)) for k in ("1s", "2s", "3s", "avg")),
+            f"{ev.counts.n_fallback}/{ev.counts.n_samples}", _fmt(m.get("mean_tokens"), 0),
             _fmt(None if crash is None else 100 * crash, 1)]) + " |")
     return "\n".join(lines)
 

@@ -7,7 +7,7 @@ base checkpoint) predicted in one mode of :data:`rbencore_nav.recipe.predict.MOD
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -68,23 +68,27 @@ class MethodScores:
         return {**{m: r.to_dict() for m, r in self.reports.items()}, "parsed": self.parsed.to_dict()}
 
 
-def score_predictions(pred_file: Path, gt: Any, metrics: tuple[str, ...]) -> MethodScores:
+def score_predictions(pred_file: Path, gt: Any, metrics: tuple[str, ...],
+                      sample_ids: Sequence[str] | None = None) -> MethodScores:
     """Score one method's predictions with the registered presets, through the same evaluation as ``rbencore-nav
-    eval``: every preset in ``metrics`` on all rows (fallbacks scored and counted), plus the headline preset
-    (``metrics[0]``) on the answers that parsed only.
+    eval`` (:func:`rbencore_nav.evaluation.evaluate.evaluate_reports`): every preset in ``metrics`` on all rows
+    (fallbacks scored and counted), plus the headline preset (``metrics[0]``) on the answers that parsed only.
 
     Args:
-        pred_file: A ``predictions.jsonl`` (``token``, ``trajectory``, ``parse_failed``).
-        gt: The evaluated rows' :class:`~rbencore_nav.evaluation.gt_bundle.PlanningGT` (already subset).
-        metrics: Registered planning presets, headline first.
+        pred_file: A ``predictions.jsonl`` (planning: ``token``, ``trajectory``, ``parse_failed``; NaviTrace:
+            ``sample_id``, ``embodiment``, ``trace``).
+        gt: The GT source of the presets' family (e.g. a loaded, already subset
+            :class:`~rbencore_nav.evaluation.gt_bundle.PlanningGT`, or a NaviTrace parquet folder).
+        metrics: Registered presets of one family, headline first.
+        sample_ids: The GT rows to score (``None``: every row of ``gt``).
 
     Returns:
         The :class:`MethodScores` (its reports keep their per-sample rows).
     """
-    from rbencore_nav.evaluation.planning import evaluate_planning_data
-    from rbencore_nav.evaluation.predictions import load_planning_predictions
+    from rbencore_nav.evaluation.evaluate import evaluate_reports
+    from rbencore_nav.evaluation.report import EvalOptions
 
-    preds = load_planning_predictions(pred_file)
-    name = pred_file.parent.name
-    reports = {m: evaluate_planning_data(m, preds, gt, name=name) for m in metrics}
-    return MethodScores(reports, evaluate_planning_data(metrics[0], preds, gt, name=name, exclude_fallback=True))
+    preds = {pred_file.parent.name: pred_file}
+    reports = {r.metric: r for r in evaluate_reports(metrics, preds, gt, EvalOptions(sample_ids=sample_ids))}
+    [parsed] = evaluate_reports(metrics[:1], preds, gt, EvalOptions(exclude_fallback=True, sample_ids=sample_ids))
+    return MethodScores(reports, parsed)
