@@ -55,19 +55,36 @@ def run(args: argparse.Namespace) -> int:
     s = run_miniature(out, long=args.long, config=args.config, overrides=args.overrides, seeds=seeds,
                       closed_loop=not args.no_closed_loop and not args.long, workers=args.workers)
     t = s["tables_markdown"]
+    # the report: each section's title line directly above its table, one blank line between sections
     print(f"\nR&B-EnCoRe driving miniature: {s['n_train']} training scenes; {s['eval_split']} split "
           f"{s['n_eval']} scenes from {s['n_eval_episodes']} episodes; seeds {s['seeds']} (UniAD: L2 in m, collision "
-          "in %)\n")
-    print(t["methods"])
-    print("\nChecks (R&B-EnCoRe minus each baseline with 95 % paired bootstrap CIs, and the per-primitive table with "
-          f"roles, Wilson CIs, ΔI and the log-w terms: {out}/miniature.md):\n")
-    print(t["checks"])
+          "in %)")
+    print(console_table(t["methods"]))
+    n_pass = sum(c["passed"] for c in s["checks"])
+    print(f"\nChecks: {n_pass} of {len(s['checks'])} pass (R&B-EnCoRe minus each baseline with 95 % paired "
+          f"bootstrap CIs, and the per-primitive table with roles, Wilson CIs, ΔI and the log-w terms: "
+          f"{out}/miniature.md)")
+    print(console_table(t["checks"]))
     if s["closed_loop"]:
-        print("\nClosed loop (first seed; a harness check, not a result):\n")
-        print(closed_loop_table(s["closed_loop"]))
-    print(f"\nWall time: {s['timings_s']['total'] / 60:.1f} min. Outputs: {out}/miniature.json, miniature.md, "
+        print("\nClosed loop (first seed; a harness check, not a result):")
+        print(console_table(closed_loop_table(s["closed_loop"])))
+    print(f"Wall time: {s['timings_s']['total'] / 60:.1f} min. Outputs: {out}/miniature.json, miniature.md, "
           f"{Path(s['plot']).name}, seed<s>/ (each seed's stages)")
     return 0
+
+
+def console_table(markdown: str, width: int | None = None) -> str:
+    """A markdown table as printed: unchanged where it fits (or stdout is not a terminal: a log keeps the
+    markdown), else drawn to the terminal's ``width`` by :func:`rbencore_nav.evaluation.tables.render_rich`
+    (column groups one below the other, the first column repeated)."""
+    from rbencore_nav.evaluation.tables import TableData, render_rich, terminal_width
+
+    width = terminal_width() if width is None else width
+    lines = markdown.splitlines()
+    if width is None or max(map(len, lines)) <= width:
+        return markdown
+    cells = [tuple(c.strip() for c in line.strip().strip("|").split("|")) for line in lines]
+    return render_rich(TableData("", cells[0], 1, tuple(cells[2:])), width).rstrip("\n")
 
 
 def closed_loop_table(closed: dict) -> str:

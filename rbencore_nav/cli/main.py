@@ -21,13 +21,12 @@ from __future__ import annotations
 
 import argparse
 import importlib
-import logging
 import os
 import sys
 from collections.abc import Sequence
 
 from rbencore_nav.cli.contract import EXIT_CODES_HELP, EXIT_INPUT, check_requirements, run_command, silence_stdout
-from rbencore_nav.core.redact import redact
+from rbencore_nav.core.progress import configure_console
 
 SUBCOMMANDS: dict[str, str] = {
     "eval": "rbencore_nav.cli.eval_cmd",
@@ -121,55 +120,6 @@ def _command_name(args: argparse.Namespace) -> str:
     return " ".join(str(p) for p in (args.command, getattr(args, "source", None)) if p)
 
 
-QUIET_ENV = {"TRANSFORMERS_VERBOSITY": "error", "TRANSFORMERS_NO_ADVISORY_WARNINGS": "1",
-             "HF_HUB_DISABLE_PROGRESS_BARS": "1", "TOKENIZERS_PARALLELISM": "false",
-             "PYGAME_HIDE_SUPPORT_PROMPT": "1", "SDL_AUDIODRIVER": "dummy"}
-"""Environment set (unless already set) before any library is imported: no transformers "Loading weights" bars or
-advisory warnings, no hub bars, no pygame prompt or SDL audio probing. ``-vv`` keeps the libraries' defaults."""
-
-
-class _ConsoleFormatter(logging.Formatter):
-    """INFO as the bare message (results, progress notes), WARNING and above prefixed with the level; ``-v`` adds
-    the logger name."""
-
-    def __init__(self, verbose: int) -> None:
-        super().__init__()
-        self.verbose = verbose
-
-    def format(self, record: logging.LogRecord) -> str:
-        msg = record.getMessage()
-        if record.exc_info and self.verbose:
-            msg += "\n" + self.formatException(record.exc_info)
-        if self.verbose:
-            return redact(f"{record.levelname.lower()} {record.name}: {msg}")
-        return redact(msg if record.levelno <= logging.INFO else f"{record.levelname.lower()}: {msg}")
-
-
-def _configure_logging(verbose: int) -> None:
-    """The console shows this package's INFO (``-v``: DEBUG) and other libraries' WARNING (``-vv``: INFO)."""
-    import os
-    import warnings
-
-    from rbencore_nav.core.progress import ConsoleHandler, quiet_transformers
-
-    if verbose < 2:
-        for key, value in QUIET_ENV.items():
-            os.environ.setdefault(key, value)
-        quiet_transformers()
-        warnings.filterwarnings("ignore", category=FutureWarning)
-        warnings.filterwarnings("ignore", category=UserWarning, module=r"(torch|transformers|peft|accelerate)\.")
-    root = logging.getLogger()
-    handler = ConsoleHandler()
-    handler.setFormatter(_ConsoleFormatter(verbose))
-    handler.setLevel(logging.DEBUG if verbose else logging.INFO)
-    for old in [h for h in root.handlers if getattr(h, "_rbencore_console", False)]:
-        root.removeHandler(old)
-    handler._rbencore_console = True  # type: ignore[attr-defined]
-    root.addHandler(handler)
-    root.setLevel(logging.INFO if verbose >= 2 else logging.WARNING)
-    logging.getLogger("rbencore_nav").setLevel(logging.DEBUG if verbose else logging.INFO)
-
-
 def main(argv: Sequence[str] | None = None) -> int:
     """Parse ``argv`` and run the chosen subcommand under the exit-code contract; returns the exit code.
 
@@ -181,7 +131,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parse_args(parser, list(argv) if argv is not None else None)
     verbose = verbosity(args)
     args.verbose = verbose
-    _configure_logging(verbose)
+    configure_console(verbose)
     if not getattr(args, "_run", None):
         parser.print_help()
         return EXIT_INPUT

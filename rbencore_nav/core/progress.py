@@ -1,4 +1,5 @@
-"""Progress bars that stay quiet where nobody watches (no TTY, ``CI`` set, or ``TQDM_DISABLE=1``)."""
+"""The console: progress bars that stay quiet where nobody watches (no TTY, ``CI`` set, or ``TQDM_DISABLE=1``),
+and the logging handler every process of a command writes through (:func:`configure_console`)."""
 
 from __future__ import annotations
 
@@ -6,7 +7,10 @@ import logging
 import os
 import sys
 from collections.abc import Iterable, Iterator
+from contextlib import contextmanager
 from typing import Any, TypeVar
+
+from rbencore_nav.core.redact import redact
 
 T = TypeVar("T")
 
@@ -73,6 +77,98 @@ class ConsoleHandler(logging.Handler):
                 sys.stderr.flush()
         except Exception:  # noqa: BLE001 - logging must never raise
             self.handleError(record)
+
+
+QUIET_ENV = {"TRANSFORMERS_VERBOSITY": "error", "TRANSFORMERS_NO_ADVISORY_WARNINGS": "1",
+             "HF_HUB_DISABLE_PROGRESS_BARS": "1", "TOKENIZERS_PARALLELISM": "false",
+             "PYGAME_HIDE_SUPPORT_PROMPT": "1", "SDL_AUDIODRIVER": "dummy"}
+"""Environment set (unless already set) before any library is imported: no transformers "Loading weights" bars or
+advisory warnings, no hub bars, no pygame prompt or SDL audio probing. ``-vv`` keeps the libraries' defaults."""
+
+
+class ConsoleFormatter(logging.Formatter):
+    """INFO as the bare message (results, progress notes), WARNING and above prefixed with the level; ``verbose``
+    adds the logger name (and tracebacks)."""
+
+    def __init__(self, verbose: int) -> None:
+        super().__init__()
+        self.verbose = verbose
+
+    def format(self, record: logging.LogRecord) -> str:
+        """The console line of ``record`` (secrets redacted)."""
+        msg = record.getMessage()
+        if record.exc_info and self.verbose:
+            msg += "\n" + self.formatException(record.exc_info)
+        if self.verbose:
+            return redact(f"{record.levelname.lower()} {record.name}: {msg}")
+        return redact(msg if record.levelno <= logging.INFO else f"{record.levelname.lower()}: {msg}")
+
+
+def configure_console(verbose: int) -> None:
+    """Show this package's INFO (``verbose`` 1: DEBUG) and other libraries' WARNING (2: INFO) on stderr.
+
+    The CLI calls it once; a worker process it spawns calls it again (:func:`console_for`), since logging
+    handlers and warning filters are not inherited by a spawned process.
+
+    Args:
+        verbose: The ``-v`` count.
+    """
+    import warnings
+
+    if verbose < 2:
+        for key, value in QUIET_ENV.items():
+            os.environ.setdefault(key, value)
+        quiet_transformers()
+        warnings.filterwarnings("ignore", category=FutureWarning)
+        warnings.filterwarnings("ignore", category=UserWarning, module=r"(torch|transformers|peft|accelerate)\.")
+    root = logging.getLogger()
+    handler = ConsoleHandler()
+    handler.setFormatter(ConsoleFormatter(verbose))
+    handler.setLevel(logging.DEBUG if verbose else logging.INFO)
+    for old in [h for h in root.handlers if isinstance(h, ConsoleHandler)]:
+        root.removeHandler(old)
+    root.addHandler(handler)
+    root.setLevel(logging.INFO if verbose >= 2 else logging.WARNING)
+    logging.getLogger("rbencore_nav").setLevel(logging.DEBUG if verbose else logging.INFO)
+
+
+def console_verbosity() -> int | None:
+    """The ``verbose`` of the console :func:`configure_console` installed in this process; None without one (a
+    library call, a test): hand it to a worker process so that it writes to the console as this one does."""
+    for h in logging.getLogger().handlers:
+        if isinstance(h, ConsoleHandler) and isinstance(h.formatter, ConsoleFormatter):
+            return h.formatter.verbose
+    return None
+
+
+@contextmanager
+def console_for(verbose: int | None) -> Iterator[None]:
+    """The console of a piece of work that may run in a worker process.
+
+    ``verbose`` an int: the work's INFO lines are shown. None: only its warnings are (in the main process the
+    console's handler is raised to WARNING for the duration), so that the lines of a run do not multiply with its
+    workers (one seed's stages are shown, not every seed's). A spawned worker process has no console of its own:
+    it gets one, drawing no progress bars (a second process's bar would overwrite the first's).
+
+    Args:
+        verbose: The parent's :func:`console_verbosity`, or None to keep the work quiet.
+    """
+    import multiprocessing
+
+    handlers = [h for h in logging.getLogger().handlers if isinstance(h, ConsoleHandler)]
+    if not handlers and multiprocessing.parent_process() is not None:  # a spawned worker
+        os.environ["TQDM_DISABLE"] = "1"
+        configure_console(0 if verbose is None else verbose)
+        handlers = [h for h in logging.getLogger().handlers if isinstance(h, ConsoleHandler)]
+    levels = [h.level for h in handlers]
+    if verbose is None:
+        for h in handlers:
+            h.setLevel(max(h.level, logging.WARNING))
+    try:
+        yield
+    finally:
+        for h, level in zip(handlers, levels, strict=True):
+            h.setLevel(level)
 
 
 def quiet_transformers() -> None:

@@ -234,8 +234,9 @@ def _refine_locked(chunks: list[list[Any]], shard_ids: set[str], run: dict[str, 
     done, truncated = _scan_existing(path, run, shard_ids)
     todo = [c for c in chunks if not all(d.id in done for d in c)]
     n_todo = sum(1 for c in todo for d in c if d.id not in done)
-    log.info("rank %d/%d: %d demos in shard, %d already done, %d to refine -> %s", rank, world_size,
-             len(shard_ids), len(done), n_todo, path)
+    log.log(logging.INFO if world_size > 1 or done else logging.DEBUG,  # a plain single-process run: no line
+            "rank %d/%d: %d demos in shard, %d already done, %d to refine -> %s", rank, world_size, len(shard_ids),
+            len(done), n_todo, path)
     written = 0
     with open(path, "a", encoding="utf-8") as fh:
         bar = progress_bar(n_todo, desc=f"refine rank {rank} (K={k})", unit="demo")

@@ -289,7 +289,7 @@ def primitive_stats(records: Iterable[RefineRecord], primitive_names: Sequence[s
             action_term_diff=float(sums[2, j] / used) if used else math.nan,
             reasoning_term_diff=float(sums[3, j] / used) if used else math.nan))
         if used < len(recs):
-            log.info("primitive %r: %d of %d demos skipped (%d one side empty, %d zero-weight side)", name,
+            log.debug("primitive %r: %d of %d demos skipped (%d one side empty, %d zero-weight side)", name,
                      len(recs) - used, len(recs), counts[1, j], counts[2, j])
     unit, len_ref, len_cand = _lengths(recs, length_fn, render_fn)
     ess = np.array([r.ess for r in recs])

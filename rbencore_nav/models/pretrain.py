@@ -144,7 +144,7 @@ def pretrain_checkpoint(base_dir: str | Path, out_dir: str | Path, texts: Sequen
     apply_umask(out)  # safetensors writes the weights 0600
     curve = tuple((int(h["step"]), float(h["loss"])) for h in trainer.state.log_history if "loss" in h)
     n_tokens = int(blocks.numel())
-    logger.info("pretrained %s for %d steps in %.1f s on %d tokens; final loss %s", out, result.global_step,
+    logger.debug("pretrained %s for %d steps in %.1f s on %d tokens; final loss %s", out, result.global_step,
                 runtime, n_tokens, curve[-1][1] if curve else "n/a")
     return PretrainReport(len(texts), n_tokens, int(blocks.shape[0]), int(result.global_step),
                           float(trainer.state.epoch or 0.0), curve, runtime)

@@ -360,7 +360,7 @@ class Qwen3VLReasoner(TrainingMixin):
                       image_root=None if self.config.image_root is None else _relative_to(self.config.image_root, out))
         atomic_write_json(out / REASONER_FILE, {**cfg.to_dict(), "env": env_block(cfg.to_dict())})
         apply_umask(out)
-        logger.info("saved reasoner adapter to %s", final or out)
+        logger.debug("saved reasoner adapter to %s", final or out)
         return out
 
     # ------------------------------------------------------------------ properties

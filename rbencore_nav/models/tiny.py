@@ -245,5 +245,6 @@ def build_tiny_checkpoint(out_dir: str | Path, *, corpus_texts: Sequence[str], h
     build_image_processor(image_edge).save_pretrained(out)
     apply_umask(out)  # safetensors writes the weights 0600
     n_params = sum(p.numel() for p in model.parameters())
-    logger.info("tiny Qwen3-VL checkpoint at %s: %d parameters, vocab %d", out, n_params, len(tok))
+    logger.info("tiny Qwen3-VL checkpoint: %d parameters, vocab %d", n_params, len(tok))
+    logger.debug("tiny Qwen3-VL checkpoint written to %s", out)
     return out

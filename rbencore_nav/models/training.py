@@ -360,7 +360,7 @@ class TrainingMixin:
             if trainer.is_world_process_zero():
                 atomic_write_json(out / "train_report.json",
                                   {**report.to_dict(), "env": env_block(self.config.to_dict())})
-        logger.info("trained %d steps in %.1fs; final loss %s", report.steps, runtime,
+        logger.debug("trained %d steps in %.1fs; final loss %s", report.steps, runtime,
                     curve[-1][1] if curve else "n/a")
         return report
 

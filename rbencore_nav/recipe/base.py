@@ -80,7 +80,7 @@ def _cached(root: Path, prefix: str, spec: dict[str, Any], build: Any) -> Path:
     """The folder ``root/base/<prefix>-<hash(spec)>``, built by ``build(tmp_folder)`` when absent."""
     out = root / "base" / f"{prefix}-{config_hash(spec)}"
     if (out / STAMP).is_file():
-        log.info("reusing base checkpoint %s", out)
+        log.debug("reusing base checkpoint %s", out)
         return out
     with folder_lock(out.parent, what="base cache", wait=True):  # one builder; the others wait, then reuse it
         if (out / STAMP).is_file():

@@ -106,14 +106,14 @@ def _highway(cfg: RecipeConfig, root: Path) -> DataBundle:
                                seed=want["seed"], dev_fraction=want["dev_fraction"],
                                test_fraction=want["test_fraction"])
     else:
-        log.info("reusing highway data in %s", out)
+        log.debug("reusing highway data in %s", out)
     types = _types(cfg, primitive_set("driving", extra=[WEATHER, *cfg.data.extra_primitives]))
     held = out / f"{cfg.data.eval_split}.jsonl"
     val = load_demos_jsonl(held)
     if not val:
         raise ValueError(f"{held}: the {cfg.data.eval_split} split is empty (config data.highway_"
                          f"{cfg.data.eval_split}_fraction is 0 or too small for data.highway_episodes)")
-    log.info("highway: evaluating the %s split (%d scenes)", cfg.data.eval_split, min(len(val), cfg.data.max_val or len(val)))
+    log.debug("highway: evaluating the %s split (%d scenes)", cfg.data.eval_split, min(len(val), cfg.data.max_val or len(val)))
     return DataBundle(_cap(load_demos_jsonl(out / "train.jsonl"), cfg.data.max_train),
                       _cap(val, cfg.data.max_val), types, str(out / "eval_bundle"), "highway")
 

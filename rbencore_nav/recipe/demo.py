@@ -38,17 +38,23 @@ CAVEAT = ("A tiny model (a few hundred thousand parameters, language-pretrained 
 
 @dataclass
 class StageTimer:
-    """Wall time per named stage (logged at INFO as each stage starts and ends)."""
+    """Wall time per named stage, logged as each stage ends: at INFO with ``report``, else at DEBUG (a training
+    stage reports its own line, a group of stages one line for the group: :meth:`report_group`)."""
 
     times: dict[str, float] = field(default_factory=dict)
 
     @contextmanager
-    def __call__(self, name: str) -> Iterator[None]:
+    def __call__(self, name: str, report: bool = True) -> Iterator[None]:
         log.debug("demo: %s ...", name)
         t0 = time.perf_counter()
         yield
         self.times[name] = round(time.perf_counter() - t0, 2)
-        log.info("demo: %s done in %.1f s", name, self.times[name])
+        log.log(logging.INFO if report else logging.DEBUG, "demo: %s done in %.1f s", name, self.times[name])
+
+    def report_group(self, prefix: str, what: str) -> None:
+        """One INFO line for the stages named ``prefix ...``: how many (``what``) and their total wall time."""
+        times = [t for name, t in self.times.items() if name.startswith(prefix + " ")]
+        log.info("demo: %s %d %s in %.1f s", prefix, len(times), what, sum(times))
 
 
 @dataclass(frozen=True)
@@ -83,17 +89,27 @@ def demo_config(long: bool = False, path: str | Path | None = None, overrides: l
     return load_config(cfg_path, overrides)
 
 
-def _train_baselines(cfg: RecipeConfig, out: Path, data: Any, base: Path, single_thread: bool = False
-                     ) -> tuple[dict[str, Any], dict[str, float]]:
+def _train_baselines(cfg: RecipeConfig, out: Path, data: Any, base: Path, single_thread: bool = False,
+                     console: int | None = None) -> tuple[dict[str, Any], dict[str, float]]:
     """The trained baselines (no reasoning, all primitives, all + no-reasoning post-training), in order:
     ``(records, wall times)``. They depend on nothing of the R&B-EnCoRe chain, so the demo runs them in a second
-    process beside it (``single_thread``: torch intra-op threads = 1 there, as in the first)."""
+    process beside it (``single_thread``: torch intra-op threads = 1 there, as in the first, and its console is
+    the parent's ``console`` verbosity: :func:`rbencore_nav.core.progress.console_for`)."""
+    from rbencore_nav.core.progress import console_for
+
+    if not single_thread:
+        return _train_baseline_stages(cfg, out, data, base)
+    import torch
+
+    torch.set_num_threads(1)
+    with console_for(console):
+        return _train_baseline_stages(cfg, out, data, base)
+
+
+def _train_baseline_stages(cfg: RecipeConfig, out: Path, data: Any, base: Path
+                           ) -> tuple[dict[str, Any], dict[str, float]]:
     from rbencore_nav.recipe.stages import run_train_stage
 
-    if single_thread:
-        import torch
-
-        torch.set_num_threads(1)
     timer = StageTimer()
     records = {}
     for name in ("noreason", "all", "all_noreason"):
@@ -101,7 +117,7 @@ def _train_baselines(cfg: RecipeConfig, out: Path, data: Any, base: Path, single
             parent = out / "all" if name == "all_noreason" else None
             if parent is not None and "all" not in cfg.baselines:
                 raise ValueError("baseline all_noreason continues the all run: list 'all' in baselines too")
-            with timer(f"baseline {name}"):
+            with timer(f"baseline {name}", report=False):  # the stage's own line has its wall time
                 records[name] = run_train_stage(cfg, name, out / name, data, base, parent=parent, overwrite=True)
     return records, timer.times
 
@@ -110,6 +126,7 @@ def _train_all(cfg: RecipeConfig, out: Path, data: Any, base: Path, timer: Stage
                ) -> dict[str, Any]:
     """Warm start -> refine -> bootstrap, and the trained baselines (in a second process when ``parallel``; each
     stage writes only its own folder, so the two never share one)."""
+    from rbencore_nav.core.progress import console_verbosity
     from rbencore_nav.recipe.stages import run_refine, run_train_stage
 
     pool = future = None
@@ -118,14 +135,14 @@ def _train_all(cfg: RecipeConfig, out: Path, data: Any, base: Path, timer: Stage
         from concurrent.futures import ProcessPoolExecutor
 
         pool = ProcessPoolExecutor(1, mp_context=mp.get_context("spawn"))
-        future = pool.submit(_train_baselines, cfg, out, data, base, True)
+        future = pool.submit(_train_baselines, cfg, out, data, base, True, console_verbosity())
     try:
         records = {}
-        with timer("warmstart"):
+        with timer("warmstart", report=False):
             records["warmstart"] = run_train_stage(cfg, "warmstart", out / "warmstart", data, base, overwrite=True)
         with timer("refine"):
             records["refine"] = run_refine(cfg, out / "warmstart", out / "refine", data, overwrite=True)
-        with timer("bootstrap"):
+        with timer("bootstrap", report=False):
             records["bootstrap"] = run_train_stage(cfg, "bootstrap", out / "bootstrap", data, base, overwrite=True,
                                                    refined=str(out / "refine" / "refined.jsonl"))
         base_records, times = future.result() if future is not None else _train_baselines(cfg, out, data, base)
@@ -161,7 +178,7 @@ def _predict_all(cfg: RecipeConfig, out: Path, data: Any, base: Path, timer: Sta
         if not method_enabled(m, cfg):
             continue
         pdir = out / "predict" / f"{m.run}_{m.mode}"
-        with timer(f"predict {m.label}"):
+        with timer(f"predict {m.label}", report=False):
             if m.run == "zeroshot":
                 res = predict_zero_shot(base, list(data.val), pdir, types=data.types, max_new_tokens=p.max_new_tokens,
                                         batch_size=p.batch_size, min_pixels=cfg.model.min_pixels,
@@ -171,6 +188,7 @@ def _predict_all(cfg: RecipeConfig, out: Path, data: Any, base: Path, timer: Sta
                                   batch_size=p.batch_size)
         results[m.label] = {**res, "dir": str(pdir), "trained": m.run != "zeroshot", "reasoning": m.mode == "reason",
                             "answer_primitives": _answer_primitives(pdir, names)}
+    timer.report_group("predict", f"methods on {len(data.val)} scenes")
     results.update(reference_predictions(data, out / "predict"))
     return results
 
@@ -227,10 +245,11 @@ def _closed_loop(cfg: RecipeConfig, out: Path, timer: StageTimer) -> dict[str, A
                 RBE: ModelPlanner(model_fn, name=RBE, params={"run_dir": str(out / "bootstrap")})}
     results = {}
     for name, planner in planners.items():
-        with timer(f"closed loop {name}"):
+        with timer(f"closed loop {name}", report=False):
             rep = run_closed_loop(planner, n_episodes=cfg.closed_loop.episodes, seed=cfg.seed + 1000,
                                   duration_s=cfg.closed_loop.duration_s, work_dir=out / "closed_loop")
         results[name] = rep.to_dict()
+    timer.report_group("closed loop", f"planners x {cfg.closed_loop.episodes} episodes")
     atomic_write_json(out / "closed_loop.json", results)
     return results
 
@@ -364,9 +383,9 @@ def run_demo(out_dir: str | Path = "runs/demo", *, long: bool = False, config: s
     cfg = demo_config(long, config, overrides)
     timer = StageTimer()
     t0 = time.perf_counter()
-    with timer("data"):
+    with timer("data", report=False):  # its own line (or reused: the miniature made it)
         data = prepare_data(cfg, Path(data_root) if data_root is not None else out)
-    with timer("base model"):
+    with timer("base model", report=False):
         base = resolve_base(cfg, Path(data_root) if data_root is not None else out, data.train, data.types)
     records = _train_all(cfg, out, data, base, timer, parallel)
     methods = _predict_all(cfg, out, data, base, timer)

@@ -312,19 +312,22 @@ def _plot(freq: Sequence[Mapping[str, Any]], seed_summaries: Sequence[Mapping[st
     return path
 
 
-def _seed_job(job: tuple[str, bool, str | None, list[str], bool, int]) -> tuple[dict[str, Any], float]:
+def _seed_job(job: tuple[str, bool, str | None, list[str], bool, int, int | None]) -> tuple[dict[str, Any], float]:
     """One training seed of the miniature, single-threaded (torch intra-op threads = 1), its trained baselines in a
-    second single-threaded process: ``(summary, wall s)``."""
+    second single-threaded process: ``(summary, wall s)``. Its console lines are shown when the job carries a
+    console verbosity (the first seed's), else only its warnings."""
     import torch
 
+    from rbencore_nav.core.progress import console_for
     from rbencore_nav.recipe.demo import run_demo
 
-    out, long, config, overrides, closed_loop, seed = job
+    out, long, config, overrides, closed_loop, seed, console = job
     torch.set_num_threads(1)
-    log.info("miniature: seed %d", seed)
     t0 = time.perf_counter()
-    summary = run_demo(Path(out) / f"seed{seed}", long=long, config=config, overrides=overrides,
-                       closed_loop=closed_loop, data_root=out, parallel=True)
+    with console_for(console):
+        log.debug("miniature: seed %d", seed)
+        summary = run_demo(Path(out) / f"seed{seed}", long=long, config=config, overrides=overrides,
+                           closed_loop=closed_loop, data_root=out, parallel=True)
     return summary, round(time.perf_counter() - t0, 1)
 
 
@@ -345,6 +348,7 @@ def run_miniature(out_dir: str | Path = "runs/miniature", *, long: bool = True, 
         workers: Seeds run at once, each in its own process (every seed runs single-threaded whatever this is, so
             the numbers do not depend on it or on the machine's core count).
     """
+    from rbencore_nav.core.progress import console_verbosity
     from rbencore_nav.evaluation.reference_files import load_planning_gt
     from rbencore_nav.recipe.base import resolve_base
     from rbencore_nav.recipe.data import prepare_data
@@ -362,8 +366,9 @@ def run_miniature(out_dir: str | Path = "runs/miniature", *, long: bool = True, 
     torch.set_num_threads(1)  # the base is built here, single-threaded like every seed
     data = prepare_data(cfg, out)  # generated (and the base built) once, before any seed runs
     resolve_base(cfg, out, data.train, data.types)
+    console = console_verbosity()  # the first seed's stages are shown; the others' lines would repeat them
     jobs = [(str(out), long, None if config is None else str(config), [*base_over, f"seed={s}"],
-             closed_loop and i == 0, s) for i, s in enumerate(seeds)]
+             closed_loop and i == 0, s, console if i == 0 else None) for i, s in enumerate(seeds)]
     if workers > 1 and len(jobs) > 1:
         import multiprocessing as mp
         from concurrent.futures import ProcessPoolExecutor
@@ -374,6 +379,9 @@ def run_miniature(out_dir: str | Path = "runs/miniature", *, long: bool = True, 
         results = [_seed_job(j) for j in jobs]
     summaries = [r for r, _ in results]
     walls = {f"seed{s}": w for s, (_, w) in zip(seeds, results, strict=True)}
+    if len(seeds) > 1:
+        log.info("miniature: seeds %s trained and scored in %s s (the stages above are seed %d's)",
+                 list(seeds), " / ".join(f"{w:.0f}" for w in walls.values()), seeds[0])
     metric = cfg.eval.metrics[0]
     gt = load_planning_gt(data.eval_gt).subset([d.id for d in data.val])
     scenes = _scene_metrics(summaries, gt, metric)

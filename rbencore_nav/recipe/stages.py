@@ -53,7 +53,7 @@ def _warmstart_sequences(cfg: RecipeConfig, data: DataBundle, _refined: str | No
 
     ws = build_warmstart(data.train, data.types, cfg.warmstart.d, cfg.warmstart.m, cfg.seed,
                          shuffle=cfg.warmstart.shuffle)
-    log.info("warmstart keep rates: %s", {k: round(v, 3) for k, v in ws.keep_rate.items()})
+    log.debug("warmstart keep rates: %s", {k: round(v, 3) for k, v in ws.keep_rate.items()})
     n_traces = len(ws.prior) + len(ws.posterior)
     return ws.to_sequences(data.train, cfg.data.action_format), {"keep_rate": dict(ws.keep_rate), "n_traces": n_traces,
                                          "n_prior": len(ws.prior), "n_posterior": len(ws.posterior)}
@@ -381,7 +381,7 @@ def _refine_summary(cfg: RecipeConfig, run_dir: Path, warm_dir: str | Path, data
         log.warning("refine: degenerate refinement (%d of %d drawn traces empty, ESS < 1.5 for %d demos): the "
                     "refined set carries no selection", stats.n_drawn_empty, stats.n_demos, stats.n_degenerate)
     if stats.n_well_formed < stats.n_candidates:
-        log.info("refine: %d of %d candidates well formed (%d hit the %d-token cap)", stats.n_well_formed,
+        log.debug("refine: %d of %d candidates well formed (%d hit the %d-token cap)", stats.n_well_formed,
                  stats.n_candidates, stats.n_hit_cap, cfg.refine.max_new_tokens)
     out = {"stage": "refine", "n_demos": len(records), "k": cfg.refine.k, "temperature": cfg.refine.temperature,
            "weighting": cfg.refine.weighting, "malformed": cfg.refine.malformed, "world_size": world_size,

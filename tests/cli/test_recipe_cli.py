@@ -74,11 +74,11 @@ def test_unwritable_output_folder_is_refused_before_any_work(cli, tmp_path: Path
 
 
 def test_console_shows_info_and_keeps_libraries_quiet(monkeypatch, capsys) -> None:
-    from rbencore_nav.cli import main as main_mod
+    from rbencore_nav.core import progress
 
-    for key in main_mod.QUIET_ENV:
+    for key in progress.QUIET_ENV:
         monkeypatch.delenv(key, raising=False)
-    main_mod._configure_logging(0)
+    progress.configure_console(0)
     logging.getLogger("rbencore_nav.recipe.stages").info("result line")
     logging.getLogger("rbencore_nav.recipe.stages").debug("debug line")
     logging.getLogger("some.library").info("library chatter")
@@ -87,10 +87,28 @@ def test_console_shows_info_and_keeps_libraries_quiet(monkeypatch, capsys) -> No
     assert "result line\n" in err and "debug line" not in err and "library chatter" not in err
     assert "warning: careful" in err
     assert os.environ["TRANSFORMERS_VERBOSITY"] == "error" and os.environ["HF_HUB_DISABLE_PROGRESS_BARS"] == "1"
-    main_mod._configure_logging(1)
+    assert progress.console_verbosity() == 0
+    progress.configure_console(1)
     logging.getLogger("rbencore_nav.recipe.stages").debug("debug line")
     assert "debug rbencore_nav.recipe.stages: debug line" in capsys.readouterr().err
-    main_mod._configure_logging(0)
+    assert progress.console_verbosity() == 1
+    progress.configure_console(0)
+
+
+def test_quiet_work_shows_only_its_warnings(capsys) -> None:
+    """``console_for(None)`` (a seed after the first) keeps its INFO lines off the console, not its warnings."""
+    from rbencore_nav.core import progress
+
+    progress.configure_console(0)
+    log = logging.getLogger("rbencore_nav.recipe.demo")
+    with progress.console_for(None):
+        log.info("seed 1: warmstart done")
+        log.warning("seed 1: careful")
+    with progress.console_for(progress.console_verbosity()):
+        log.info("seed 0: warmstart done")
+    log.info("after")
+    err = capsys.readouterr().err
+    assert err.splitlines() == ["warning: seed 1: careful", "seed 0: warmstart done", "after"]
 
 
 def test_eval_prints_no_raw_config_line(cli) -> None:

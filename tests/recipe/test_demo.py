@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 
 import pytest
@@ -16,14 +17,15 @@ SMOKE = ["data.highway_episodes=2", "data.highway_steps=3", "data.highway_dev_fr
 
 
 @pytest.mark.slow
-def test_demo_runs_every_stage_and_writes_the_summary(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+def test_demo_runs_every_stage_and_writes_the_summary(tmp_path: Path, capfd: pytest.CaptureFixture[str]) -> None:
     root = tmp_path / "demo"
     out = root / "seed0"
     argv = ["demo", "--out", str(root), *[x for o in SMOKE for x in ("--set", o)]]
     assert main(argv) == 0
-    text = capsys.readouterr().out
+    text, err = capfd.readouterr()  # file descriptors: the baselines' second process writes there too
+    _assert_console_report(text + err, root)
     for name in ("No reasoning", "All primitives", "Random primitives", "R&B-EnCoRe", "Constant velocity",
-                 "Ridge on the context", "Weather", "distractor", "Checks (", "Closed loop"):
+                 "Ridge on the context", "Weather", "distractor", "Checks: ", "Closed loop"):
         assert name in text
     s = json.loads((out / "summary.json").read_text())
     assert set(s["methods"]) == {"Zero-shot (base, native CoT)", "No reasoning", "All primitives",
@@ -68,6 +70,26 @@ def test_demo_runs_every_stage_and_writes_the_summary(tmp_path: Path, capsys: py
     assert (root / "miniature.md").read_bytes() == md
     assert {st: (out / st / "stage.json").read_bytes() for st in stages} == before
     assert {st: (out / st / "adapter" / "adapter_model.safetensors").read_bytes() for st in adapters} == adapters
+
+
+def _assert_console_report(console: str, root: Path) -> None:
+    """The demo's console without a terminal: at most 60 lines with the whole check table; one line per training
+    stage (none per step or per 10 %); one line for the predictions and one for the closed loop."""
+    lines = console.splitlines()
+    assert len(lines) <= 60, "\n".join(lines)
+    checks = json.loads((root / "miniature.json").read_text())["checks"]
+    head = lines.index("| Check | measured | bar | |")
+    rows = lines[head + 2:head + 2 + len(checks)]
+    assert [r.split(" | ")[0].lstrip("| ") for r in rows] == [c["name"] for c in checks]
+    assert [r.rstrip(" |").rsplit("| ", 1)[1] for r in rows] == ["pass" if c["passed"] else "FAIL" for c in checks]
+    assert f"Checks: {sum(c['passed'] for c in checks)} of {len(checks)} pass" in console
+    for stage in ("pretrain", "warmstart", "bootstrap", "noreason", "all", "all_noreason"):
+        assert sum(x.startswith(f"{stage}: ") and " steps in " in x for x in lines) == 1, stage
+    assert sum(x.startswith("demo: predict ") for x in lines) == 1
+    assert sum(x.startswith("demo: closed loop ") for x in lines) == 1
+    assert not any(re.search(r"step \d+/\d+|\(\d+/\d+ steps", x) or x.startswith(("miniature: seed", "reusing "))
+                   for x in lines)  # no line per logging step or per 10 %, no per-seed cache notes
+    assert ".building" not in console
 
 
 def _cv_l2(root: Path, out: Path) -> float:
