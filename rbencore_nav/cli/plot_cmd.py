@@ -3,6 +3,9 @@
 Examples:
     rbencore-nav plot bev --gt rbencore_nav/data/samples/nuscenes/eval_bundle \\
         --pred noisy=rbencore_nav/data/samples/nuscenes/preds/noisy_gt.json --first 4 --out plots/bev
+    rbencore-nav plot bev --gt rbencore_nav/data/samples/nuscenes/eval_bundle --first 2 --out plots/bev_camera \\
+        --annotations rbencore_nav/data/samples/nuscenes/data_samples_val.json \\
+        --pred noisy=rbencore_nav/data/samples/nuscenes/preds/noisy_gt.json
     rbencore-nav plot bev --gt rbencore_nav/data/samples/nuscenes/eval_bundle --grid --out plots/bev_grid \\
         --pred noisy=rbencore_nav/data/samples/nuscenes/preds/noisy_gt.json \\
         --pred cv=rbencore_nav/data/samples/nuscenes/preds/constant_velocity.json
@@ -12,8 +15,9 @@ Examples:
     rbencore-nav plot refined --run highway=runs/demo --run nuscenes=runs/demo_driving --out plots/refined
 
 Every figure is written as ``.png`` and ``.pdf``; ``--out`` is always a folder. ``bev`` writes one
-``<token>.png`` per token (or one ``bev_grid.png`` with --grid); colliding steps come from
-``evaluate_planning(per_sample=True)`` under --metric (default uniad). ``navitrace`` writes one
+``<token>.png`` per token (or one ``bev_grid.png`` with --grid; with --annotations, the front camera image
+with the trajectories projected onto it beside each BEV, waypoints behind the camera dropped and counted);
+colliding steps come from ``evaluate_planning(per_sample=True)`` under --metric (default uniad). ``navitrace`` writes one
 ``<sample_id>_<embodiment>.png`` per row, with each prediction's score (--metric, default navitrace) in the
 title; --penalty-mask shades the penalty mask of GT #1. A method keeps its colour in every image of a command.
 Lists (--tokens, --samples) take comma-separated values, as every list option of rbencore-nav does.
@@ -46,6 +50,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     sel.add_argument("--tokens", default=None, metavar="IDS_OR_FILE",
                      help="tokens to plot: comma-separated, or a file with one token per line")
     sel.add_argument("--first", type=int, default=None, help="plot the first N GT tokens (default: 4)")
+    bev.add_argument("--annotations", type=Path, default=None, metavar="FILE",
+                     help="an Agent-Driver data_samples JSON whose records carry the front camera's calibration "
+                          "(field calibrated_sensor): each token's front image with the projected trajectories is "
+                          "drawn beside its BEV (not with --grid)")
+    bev.add_argument("--images-dir", type=Path, default=None, metavar="DIR",
+                     help="front images <token>.jpg for --annotations (default: images/ beside the file)")
     nav = sub.add_parser("navitrace", help="NaviTrace image overlays with scores")
     nav.add_argument("--gt", type=Path, required=True, help="NaviTrace parquet folder or file")
     nav.add_argument("--metric", default="navitrace", help="NaviTrace preset for the scores (default: navitrace)")
@@ -161,8 +171,14 @@ def _run_bev(args: argparse.Namespace, preds: list[tuple[str, Path]]) -> list[Pa
     from rbencore_nav.viz.style import method_colors
 
     preset = resolve_metric(args.metric, "planning").preset
+    if args.annotations is not None and args.grid:
+        raise ValueError("--annotations draws one figure per token (camera beside BEV); leave out --grid")
+    if args.images_dir is not None and args.annotations is None:
+        raise ValueError("--images-dir needs --annotations (the file with the camera calibration)")
     items = bev_inputs(args, preds)
     colors = method_colors([n for n, _ in preds])
+    if args.annotations is not None:
+        return _run_bev_camera(args, items, preset, colors)
     if args.grid:
         names = [n for n, _ in preds]
         fig, _ = plot_bev_grid([it["token"] for it in items], {it["token"]: it["occ"] for it in items},
@@ -177,6 +193,41 @@ def _run_bev(args: argparse.Namespace, preds: list[tuple[str, Path]]) -> list[Pa
         fig, _ = plot_bev(it["occ"], it["gt"], it["preds"], collisions=it["collisions"], title=it["title"],
                           convention=preset, colors=colors)
         out += _save(fig, args.out / f"{_safe(it['token'])}.png")
+    return out
+
+
+def _run_bev_camera(args: argparse.Namespace, items: list[dict[str, Any]], preset: Any, colors: dict[str, str]
+                    ) -> list[Path]:
+    """One figure per token: the front image with the projected trajectories beside the BEV; a token without a
+    camera (no record, calibration or image) gets the BEV alone, and is counted."""
+    import numpy as np
+    from PIL import Image
+
+    from rbencore_nav.datasets.nuscenes.camera import load_front_views
+    from rbencore_nav.viz.bev import plot_bev, plot_bev_camera
+
+    images = args.images_dir if args.images_dir is not None else args.annotations.parent / "images"
+    front = load_front_views(args.annotations, images, [it["token"] for it in items])
+    out, dropped, n_points = [], 0, 0
+    for it in items:
+        view = front.views.get(it["token"])
+        if view is None:
+            fig, _ = plot_bev(it["occ"], it["gt"], it["preds"], collisions=it["collisions"], title=it["title"],
+                              convention=preset, colors=colors)
+        else:
+            with Image.open(view[0]) as im:
+                image = np.asarray(im.convert("RGB"))
+            fig, _, proj = plot_bev_camera(it["occ"], it["gt"], it["preds"], image, view[1],
+                                           collisions=it["collisions"], title=it["title"], convention=preset,
+                                           colors=colors)
+            dropped += sum(p.n_dropped for p in proj.values())
+            n_points += sum(len(p.in_front) for p in proj.values())
+        out += _save(fig, args.out / f"{_safe(it['token'])}.png")
+    print(f"front camera: {len(front.views)} of {len(items)} tokens; {dropped} of {n_points} projected waypoints "
+          "behind the camera (not drawn)", file=sys.stderr)
+    if front.missing:
+        reasons = ", ".join(f"{t[:12]} ({why})" for t, why in list(front.missing.items())[:5])
+        print(f"front camera: {len(front.missing)} tokens drawn as BEV only: {reasons}", file=sys.stderr)
     return out
 
 

@@ -14,6 +14,11 @@ sample's name and each method's mean L2 over the steps and its number of collidi
 the map. A grid has one colour bar and one legend for all panels. Methods keep their colour across images
 (``style.method_colors``; pass ``colors`` to share one mapping between calls).
 
+When the sample has a front camera (an image and its nuScenes calibration), :func:`plot_bev_camera` draws the
+image with the same trajectories projected onto it (pinhole model, waypoints on the ground plane:
+:class:`rbencore_nav.datasets.nuscenes.camera.FrontCamera`) beside the BEV; waypoints behind the camera are
+dropped and their number is in the panel's title.
+
 Example:
     >>> fig, ax = plot_bev(occ[i], gt[i], {"model": pred[i]}, title=token)   # doctest: +SKIP
     >>> fig.savefig("bev.png")                                                # doctest: +SKIP
@@ -30,7 +35,8 @@ import numpy as np
 from rbencore_nav.metrics.planning.conventions import PlanningPreset, get_planning_preset
 from rbencore_nav.viz import style
 
-__all__ = ["legend_handles", "plot_bev", "plot_bev_grid", "plot_bev_steps", "summary_title", "time_colors"]
+__all__ = ["draw_camera", "legend_handles", "plot_bev", "plot_bev_camera", "plot_bev_grid", "plot_bev_steps",
+           "summary_title", "time_colors"]
 
 
 def _check(occupancy: Any, gt: Any, preds: Mapping[str, Any], preset: PlanningPreset
@@ -305,3 +311,72 @@ def plot_bev_grid(tokens: Sequence[str], occupancy: Mapping[str, Any], gt: Mappi
     occ_all = np.stack([np.asarray(occupancy[t]) for t in tokens])
     _figure_legend(fig, used, occ_all, get_planning_preset(convention))
     return fig, axes
+
+
+def draw_camera(ax: Any, image: Any, camera: Any, gt: np.ndarray, preds: Mapping[str, np.ndarray],
+                colors: Mapping[str, str]) -> dict[str, Any]:
+    """Draw a front image with the GT (dashed, on top) and each method's waypoints projected onto it.
+
+    Args:
+        ax: The axes (its axis is turned off; the title names the camera and the dropped points).
+        image: ``(H, W)`` or ``(H, W, 3 | 4)`` array.
+        camera: A :class:`~rbencore_nav.datasets.nuscenes.camera.FrontCamera` (anything with ``project``).
+        gt: ``(T, 2)`` GT waypoints (m, LiDAR frame). preds: ``{label: (T, 2)}``. colors: ``{label: colour}``.
+
+    Returns:
+        ``{"GT" | label: Projection}``; a dropped (behind the camera) point breaks its line.
+    """
+    from matplotlib import patheffects
+
+    img = np.asarray(image)
+    if img.ndim not in (2, 3) or (img.ndim == 3 and img.shape[2] not in (3, 4)) or min(img.shape[:2]) < 1:
+        raise ValueError(f"image: expected an (H, W) or (H, W, 3 | 4) array, got shape {img.shape}")
+    height, width = img.shape[:2]
+    ax.imshow(img, extent=(0, width, height, 0), interpolation="bilinear", zorder=0)
+    halo = [patheffects.Stroke(linewidth=3.6, foreground="white"), patheffects.Normal()]
+    out = {}
+    for name, traj in [*preds.items(), ("GT", gt)]:  # the GT last: on top
+        proj = camera.project(traj)
+        out[name] = proj
+        is_gt = name == "GT"
+        ax.plot(proj.uv[:, 0], proj.uv[:, 1], "--" if is_gt else "-", marker="o", ms=3.5, lw=1.8, label=str(name),
+                color=style.GT_COLOR if is_gt else colors[name], zorder=7 if is_gt else 5, path_effects=halo)
+    ax.set_xlim(0, width)
+    ax.set_ylim(height, 0)
+    ax.set_axis_off()
+    n_pts = sum(len(p.in_front) for p in out.values())
+    dropped = sum(p.n_dropped for p in out.values())
+    note = f"{dropped} of {n_pts} waypoints behind the camera, not drawn" if dropped else \
+        "waypoints on the ground plane, pinhole projection"
+    ax.set_title(f"front camera ({width} x {height} px)\n{note}")
+    return out
+
+
+@style.styled
+def plot_bev_camera(occupancy_6: Any, gt: Any, preds: Mapping[str, Any], image: Any, camera: Any, *,
+                    collisions: Mapping[str, Any] | None = None, title: str | None = None,
+                    convention: str | PlanningPreset = "uniad", colors: Mapping[str, str] | None = None
+                    ) -> tuple[Any, np.ndarray, dict[str, Any]]:
+    """The front camera image with the projected trajectories (left) beside :func:`plot_bev` (right), one legend
+    below both.
+
+    Args:
+        occupancy_6, gt, preds, collisions, title, convention, colors: As :func:`plot_bev`.
+        image: The sample's front image, ``(H, W)`` or ``(H, W, 3 | 4)``.
+        camera: Its :class:`~rbencore_nav.datasets.nuscenes.camera.FrontCamera`.
+
+    Returns:
+        ``(fig, axes, projections)``: ``axes`` = ``[camera, bev]``; ``projections`` as :func:`draw_camera`.
+    """
+    preset = get_planning_preset(convention)
+    occ, gt_arr, pred_arr = _check(occupancy_6, gt, preds, preset)
+    colors = dict(colors) if colors is not None else style.method_colors(list(preds))
+    colors = {n: colors.get(n) or style.method_colors([*colors, n])[n] for n in pred_arr}
+    w, h = style.BEV_FIG_SIZE_IN
+    fig = style.new_figure((w * 2.5, h))
+    cam_ax, bev_ax = fig.subplots(1, 2, width_ratios=[1.5, 1.0])  # the image 2:1, the map square
+    plot_bev(occ, gt_arr, pred_arr, collisions=collisions, ax=bev_ax, title=title, convention=preset, colors=colors,
+             legend=False)
+    projections = draw_camera(cam_ax, image, camera, gt_arr, pred_arr, colors)
+    _figure_legend(fig, [bev_ax], occ, preset)
+    return fig, np.array([cam_ax, bev_ax], dtype=object), projections

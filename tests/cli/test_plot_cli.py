@@ -7,6 +7,7 @@ back with PIL: every figure is written at the one ``viz.style.DPI`` (cropped to 
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -16,6 +17,8 @@ from PIL import Image
 from rbencore_nav.cli.main import main
 from rbencore_nav.evaluation.gt_bundle import save_planning_bundle
 from rbencore_nav.viz import style
+
+REPO = Path(__file__).resolve().parents[2]
 
 COLLISION_RGB = to_rgb(style.COLLISION_COLOR)
 
@@ -109,6 +112,35 @@ def test_plot_bev_without_collisions_has_no_marks(tmp_path, figures):
     (ax,) = figures[0]["axes"]
     assert ax["legend"] == ["GT", "replay", "obstacles (by time step)"] and ax["marks"] == []
     assert ax["title"] == "sample 2 of 3, token t1\nreplay: L2 0.00 m, collision 0/6 steps"
+
+
+def test_plot_bev_with_the_front_camera_of_the_bundled_sample(tmp_path, cli, figures):
+    """The shipped sample's camera (f 32 px, principal point (32, 14.4), 1.5 m above the ground): the GT drawn on
+    the image is u = 32 + 32 x / y, v = 14.4 + 48 / y of its waypoints, beside the BEV."""
+    from rbencore_nav.evaluation.reference_files import load_planning_gt
+
+    sample = REPO / "rbencore_nav" / "data" / "samples" / "nuscenes"
+    args = ["plot", "bev", "--gt", sample / "eval_bundle", "--first", "2", "--annotations",
+            sample / "data_samples_val.json", "--pred", f"noisy={sample / 'preds' / 'noisy_gt.json'}"]
+    res = cli(*args, "--out", tmp_path / "out")
+    assert res.rc == 0, res.err
+    assert "front camera: 2 of 2 tokens; 0 of 24 projected waypoints behind the camera" in res.err
+    gt = load_planning_gt(sample / "eval_bundle")
+    for fig, traj in zip(figures, gt.traj[:2], strict=True):
+        camera, bev = fig["axes"]
+        assert camera["title"].startswith("front camera (64 x 32 px)") and len(camera["images"]) == 1
+        assert np.allclose(camera["lines"]["GT"], np.column_stack([32 + 32 * traj[:, 0] / traj[:, 1],
+                                                                   14.4 + 48 / traj[:, 1]]))
+        assert set(camera["lines"]) == {"GT", "noisy"} and bev["title"].startswith("sample ")
+        assert bev["legend"][:2] == ["GT", "noisy"]
+    assert cli(*args, "--grid", "--out", tmp_path / "g").rc == 2
+    records = json.loads((sample / "data_samples_val.json").read_text())
+    records[0]["calibrated_sensor"]["CAM_FRONT"]["rotation"] = [2.0, 0, 0, 0]
+    (tmp_path / "bad.json").write_text(json.dumps(records))
+    res = cli(*args[:6], "--annotations", tmp_path / "bad.json", "--images-dir", sample / "images",
+              "--out", tmp_path / "bad")
+    assert res.rc == 2 and f"record {records[0]['token']!r}: field calibrated_sensor.CAM_FRONT.rotation: not a " \
+                          "unit quaternion" in res.err and "Traceback" not in res.err
 
 
 def test_plot_navitrace_hand_scored(hand_navitrace, tmp_path, capsys, figures):

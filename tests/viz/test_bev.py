@@ -10,8 +10,10 @@ import pytest
 from matplotlib.colors import to_rgb
 from PIL import Image
 
+from rbencore_nav.datasets.nuscenes.camera import FrontCamera
+from rbencore_nav.datasets.nuscenes.samples import calibrated_sensors
 from rbencore_nav.viz import style
-from rbencore_nav.viz.bev import plot_bev, plot_bev_grid, plot_bev_steps, time_colors
+from rbencore_nav.viz.bev import plot_bev, plot_bev_camera, plot_bev_grid, plot_bev_steps, time_colors
 
 
 def _sample() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -123,3 +125,27 @@ def test_plot_bev_grid_and_errors():
         plot_bev_grid(["e"], {"a": occ}, {"a": gt}, {"m": {"a": pred}})
     with pytest.raises(ValueError, match="occupancy_6"):
         plot_bev(occ[:5], gt, {"m": pred})
+
+
+def test_camera_panel_draws_the_projections_with_the_gt_on_top() -> None:
+    """The lines on the image are the hand-checked projections (sample camera: f 32, principal point (32, 14.4),
+    1.5 m high); a waypoint behind the camera breaks its line and is counted in the title."""
+    occ, gt, pred = _sample()
+    gt = np.stack([np.zeros(6), 5.0 * np.arange(1, 7)], axis=-1)  # straight ahead, 5 .. 30 m
+    pred = np.stack([np.full(6, 2.0), np.array([-2.0, 4, 8, 12, 16, 20])], axis=-1)  # first waypoint behind
+    cam = FrontCamera.from_calibrated_sensors(calibrated_sensors())
+    image = np.zeros((32, 64, 3), np.uint8)
+    fig, axes, proj = plot_bev_camera(occ, gt, {"m": pred}, image, cam, title="tok", colors={"m": "#0072B2"})
+    cam_ax, bev_ax = axes
+    lines = {ln.get_color(): ln for ln in cam_ax.get_lines()}
+    gt_line, m_line = lines[style.GT_COLOR], lines["#0072B2"]
+    assert np.allclose(gt_line.get_xydata(), [[32.0, 14.4 + 48.0 / y] for y in 5.0 * np.arange(1, 7)])
+    assert np.isnan(m_line.get_xydata()[0]).all() and proj["m"].n_dropped == 1 and proj["GT"].n_dropped == 0
+    assert np.allclose(m_line.get_xydata()[1:], [[32 + 64.0 / y, 14.4 + 48.0 / y] for y in pred[1:, 1]])
+    assert gt_line.get_zorder() > m_line.get_zorder() and gt_line.get_linestyle() == "--"
+    assert "1 of 12 waypoints behind the camera, not drawn" in cam_ax.get_title()
+    assert cam_ax.get_xlim() == (0.0, 64.0) and cam_ax.get_ylim() == (32.0, 0.0)  # the image's pixels, v down
+    assert len(cam_ax.get_images()) == 1 and bev_ax.get_title().startswith("tok\nm: L2 ")
+    assert [t.get_text() for t in fig.legends[0].get_texts()][:2] == ["GT", "m"]  # one legend, below both
+    with pytest.raises(ValueError, match="image: expected"):
+        plot_bev_camera(occ, gt, {"m": pred}, np.zeros((4, 4, 2)), cam)

@@ -23,8 +23,10 @@ import numpy as np
 import pytest
 
 import rbencore_nav.viz
+from rbencore_nav.datasets.nuscenes.camera import FrontCamera
+from rbencore_nav.datasets.nuscenes.samples import calibrated_sensors
 from rbencore_nav.metrics.scaling import fit_k_scaling
-from rbencore_nav.viz.bev import plot_bev, plot_bev_grid, plot_bev_steps
+from rbencore_nav.viz.bev import plot_bev, plot_bev_camera, plot_bev_grid, plot_bev_steps
 from rbencore_nav.viz.navitrace_overlay import plot_trace_overlay
 from rbencore_nav.viz.primitives import FrequencySeries, plot_primitive_frequencies
 from rbencore_nav.viz.scaling import plot_scaling, plot_study_fit
@@ -219,6 +221,9 @@ CASES: dict[str, Callable[[], tuple[Any, tuple[float, float] | None]]] = {
     "bev.plot_bev_grid": lambda: (plot_bev_grid(
         ["a", "b", "c", "d"], dict.fromkeys("abcd", _bev_inputs()[0]), dict.fromkeys("abcd", _bev_inputs()[1]),
         {"m": dict.fromkeys("abcd", _bev_inputs()[2]), "n": dict.fromkeys("ab", _bev_inputs()[1] + 1)})[0], None),
+    "bev.plot_bev_camera": lambda: (plot_bev_camera(
+        *_bev_inputs()[:2], {"m": _bev_inputs()[2]}, np.full((32, 64, 3), 120, np.uint8),
+        FrontCamera.from_calibrated_sensors(calibrated_sensors()), title="sample 1")[0], None),
     "bev.plot_bev_steps": lambda: (plot_bev_steps(*_bev_inputs()[:2], {"m": _bev_inputs()[2]}, title="s")[0], None),
     "navitrace_overlay.plot_trace_overlay": lambda: (_overlay()[0], None),
     "primitives.plot_primitive_frequencies": lambda: (plot_primitive_frequencies(

@@ -30,6 +30,10 @@ Each record (keyed by a nuScenes keyframe ``sample`` token) becomes one driving 
   ``null`` when past the scene end, else a list of ``{"name", "x", "y", "w", "l", "yaw"}`` boxes: nuScenes
   category name (e.g. ``vehicle.car``), centre (m) in the **current** LiDAR frame (x right, y forward), width
   and length (m), yaw (rad, counter-clockwise from +x, the devkit's ``quaternion_yaw`` convention).
+* ``calibrated_sensor``: ``{"CAM_FRONT": record, "LIDAR_TOP": record}``, nuScenes ``calibrated_sensor`` records
+  (``translation``, ``rotation`` quaternion w-x-y-z, ``camera_intrinsic``) of the front camera and the LiDAR;
+  ``rbencore-nav plot bev --annotations`` projects the trajectories onto the front image with them
+  (:mod:`rbencore_nav.datasets.nuscenes.camera`). The converter does not read it.
 
 When every converted record has ``gt_boxes`` (or ``dataroot`` is given), ``eval_bundle/`` holds the planning GT
 (:func:`rbencore_nav.evaluation.gt_bundle.save_planning_bundle`): trajectories, masks, vehicle-only occupancy and the

@@ -3,7 +3,8 @@
 Every record has the real layout and text formats of the Agent-Driver release (``token, ego, perception,
 commonsense, experiences`` (None for ~20 %), ``reasoning`` and/or ``chain_of_thoughts``, ``planning_target``)
 plus our extension fields ``ego_fut_traj``, ``ego_fut_mask`` and ``gt_boxes`` (documented in
-:mod:`rbencore_nav.datasets.nuscenes.convert`). The numbers come from a simple kinematic scene: a unicycle ego (speed, acceleration,
+:mod:`rbencore_nav.datasets.nuscenes.convert`) and ``calibrated_sensor`` (the front camera and LiDAR records in
+nuScenes' ``calibrated_sensor`` layout: :mod:`rbencore_nav.datasets.nuscenes.camera`). The numbers come from a simple kinematic scene: a unicycle ego (speed, acceleration,
 yaw rate, optional lane change) integrated at 20 Hz, and 0-4 constant-velocity objects whose boxes never
 overlap the ego's future path (so GT replay never collides).
 
@@ -354,8 +355,29 @@ def paper_example_record(rng: np.random.Generator) -> dict[str, Any]:
 _COLOURS = {"car": (200, 40, 40), "truck": (40, 60, 200), "bicycle": (230, 200, 40), "pedestrian": (40, 180, 60)}
 
 
-def front_image(scene: Scene, path: Path, size: tuple[int, int] = (64, 32)) -> None:
-    """A tiny pinhole front view (focal = W/2 px, camera 1.5 m high): sky, road, lane lines, object boxes."""
+IMAGE_SIZE = (64, 32)  # front views, W x H px
+CAMERA_HEIGHT_M = 1.5
+LIDAR_TRANSLATION = (0.94, 0.0, 1.84)  # about nuScenes' LIDAR_TOP; the camera sits below it (same x, y)
+
+
+def calibrated_sensors(size: tuple[int, int] = IMAGE_SIZE) -> dict[str, dict[str, Any]]:
+    """The extension field ``calibrated_sensor``: nuScenes ``calibrated_sensor`` records of the camera that
+    :func:`front_image` renders with (focal W/2 px, principal point (W/2, 0.45 H), optical axis level and forward,
+    :data:`CAMERA_HEIGHT_M` above the ground, straight below the LiDAR) and of the LiDAR whose frame the
+    trajectories use (x right, y forward: a -90 degree yaw from the ego frame). Read by
+    :class:`rbencore_nav.datasets.nuscenes.camera.FrontCamera`."""
+    w, h = size
+    r = 0.5 ** 0.5
+    return {"CAM_FRONT": {"translation": [LIDAR_TRANSLATION[0], LIDAR_TRANSLATION[1], CAMERA_HEIGHT_M],
+                          "rotation": [0.5, -0.5, 0.5, -0.5],  # camera (x right, y down, z forward) -> ego
+                          "camera_intrinsic": [[w / 2, 0.0, w / 2], [0.0, w / 2, 0.45 * h], [0.0, 0.0, 1.0]]},
+            "LIDAR_TOP": {"translation": list(LIDAR_TRANSLATION), "rotation": [r, 0.0, 0.0, -r],
+                          "camera_intrinsic": []}}
+
+
+def front_image(scene: Scene, path: Path, size: tuple[int, int] = IMAGE_SIZE) -> None:
+    """A tiny pinhole front view (focal = W/2 px, camera 1.5 m high): sky, road, lane lines, object boxes
+    (the camera of :func:`calibrated_sensors`)."""
     from PIL import Image, ImageDraw
 
     w, h = size
@@ -363,7 +385,7 @@ def front_image(scene: Scene, path: Path, size: tuple[int, int] = (64, 32)) -> N
     img = Image.new("RGB", size, (135, 180, 225))
     draw = ImageDraw.Draw(img)
     draw.rectangle([0, horizon, w, h], fill=(90, 140, 70))
-    near = f * 1.5 / 2.0  # image rows below the horizon at y = 2 m
+    near = f * CAMERA_HEIGHT_M / 2.0  # image rows below the horizon at y = 2 m
 
     def col(x: float, y: float) -> float:
         return w / 2 + f * x / y
@@ -374,7 +396,7 @@ def front_image(scene: Scene, path: Path, size: tuple[int, int] = (64, 32)) -> N
     for o in sorted(scene.objects, key=lambda o: -o["y"]):
         if o["y"] < 1.0:
             continue
-        bottom, height = horizon + f * 1.5 / o["y"], f * (1.7 if o["name"] != "vehicle.truck" else 3.0) / o["y"]
+        bottom, height = horizon + f * CAMERA_HEIGHT_M / o["y"], f * (1.7 if o["name"] != "vehicle.truck" else 3.0) / o["y"]
         half = f * max(o["w"], 0.5) / (2 * o["y"])
         draw.rectangle([col(o["x"], o["y"]) - half, bottom - height, col(o["x"], o["y"]) + half, bottom],
                        fill=_COLOURS[_short(o["name"])])
@@ -465,6 +487,7 @@ def make_nuscenes_samples(out_dir: str | Path, n_train: int = 24, n_val: int = 1
                 rec = make_record(_token(seed, split, i), scene, rng)
             front_image(scene or Scene(np.zeros((4, 2)), np.zeros((6, 2)), 0, 0, 0, ()),
                         root / "images" / f"{rec['token']}.jpg")
+            rec["calibrated_sensor"] = calibrated_sensors()
             records[split].append(rec)
     for split in ("train", "val"):
         atomic_write_text(root / f"data_samples_{split}.json", json.dumps(records[split], indent=2) + "\n")
