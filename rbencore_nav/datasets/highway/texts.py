@@ -1,6 +1,6 @@
 """Context and primitive texts from simulator truth, in the Agent-Driver text style, kept short.
 
-All positions in the texts are in the ego frame of :mod:`rbencore_nav.sim.frames` (x right, y forward,
+All positions in the texts are in the ego frame of :mod:`rbencore_nav.datasets.highway.frames` (x right, y forward,
 metres, origin at the ego now); speeds in m/s. The mission goal never appears in the context text.
 
 Length matters on the embedded CPU demo: attention cost grows with the square of the sequence, and every sampled
@@ -67,11 +67,14 @@ class EgoState:
     steering: float
 
     def to_dict(self) -> dict[str, float]:
+
+        """The record as a JSON-ready dict (the inverse of :meth:`from_dict`)."""
         return {"speed": self.speed, "yaw": self.yaw, "yaw_rate": self.yaw_rate, "accel": self.accel,
                 "steering": self.steering}
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> EgoState:
+        """The record read back from :meth:`to_dict`'s dict."""
         return cls(**{k: float(d[k]) for k in ("speed", "yaw", "yaw_rate", "accel", "steering")})
 
 
@@ -164,22 +167,22 @@ def context_text(state: EgoState, history: np.ndarray, scene: SceneView | None =
 
 def mission_goal(future: np.ndarray) -> str:
     """``KEEP LANE`` / ``CHANGE LANE LEFT`` / ``CHANGE LANE RIGHT`` from the lateral offset at 3 s."""
-    x = float(np.asarray(future)[-1, 0])
-    if x > GOAL_THRESHOLD_M:
-        return "CHANGE LANE RIGHT"
-    if x < -GOAL_THRESHOLD_M:
-        return "CHANGE LANE LEFT"
-    return "KEEP LANE"
+    return _three_way(float(np.asarray(future)[-1, 0]), GOAL_THRESHOLD_M,
+                      ("CHANGE LANE RIGHT", "CHANGE LANE LEFT", "KEEP LANE"))
 
 
 def speed_label(speed_now: float, speed_3s: float) -> str:
     """``ACCELERATION`` / ``DECELERATION`` / ``CONSTANT SPEED`` from the 3 s speed change."""
-    dv = speed_3s - speed_now
-    if dv > SPEED_THRESHOLD_MS:
-        return "ACCELERATION"
-    if dv < -SPEED_THRESHOLD_MS:
-        return "DECELERATION"
-    return "CONSTANT SPEED"
+    return _three_way(speed_3s - speed_now, SPEED_THRESHOLD_MS, ("ACCELERATION", "DECELERATION", "CONSTANT SPEED"))
+
+
+def _three_way(value: float, threshold: float, labels: tuple[str, str, str]) -> str:
+    """``labels[0]`` above ``+threshold``, ``labels[1]`` below ``-threshold``, else ``labels[2]`` (bounds excluded)."""
+    if value > threshold:
+        return labels[0]
+    if value < -threshold:
+        return labels[1]
+    return labels[2]
 
 
 def driving_plan(goal: str, speed: str) -> str:
