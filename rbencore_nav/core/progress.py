@@ -137,7 +137,7 @@ def console_verbosity() -> int | None:
     library call, a test): hand it to a worker process so that it writes to the console as this one does."""
     for h in logging.getLogger().handlers:
         if isinstance(h, ConsoleHandler) and isinstance(h.formatter, ConsoleFormatter):
-            return h.formatter.verbose
+            return h.formatter.verbose if h.level <= logging.INFO else None  # None inside console_for(None)
     return None
 
 

@@ -104,6 +104,7 @@ def test_quiet_work_shows_only_its_warnings(capsys) -> None:
     with progress.console_for(None):
         log.info("seed 1: warmstart done")
         log.warning("seed 1: careful")
+        assert progress.console_verbosity() is None  # so its own worker processes stay quiet too
     with progress.console_for(progress.console_verbosity()):
         log.info("seed 0: warmstart done")
     log.info("after")
