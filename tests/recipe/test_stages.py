@@ -26,7 +26,7 @@ def test_warmstart_record_and_adapter(tiny_recipe: dict) -> None:
     assert rec["stage"] == "warmstart" and rec["train"]["steps"] == 3
     assert set(rec["sequence_kinds"]) <= {"prior", "posterior"} and sum(rec["sequence_kinds"].values()) == 8
     assert (warm / "adapter" / "adapter_model.safetensors").is_file()
-    assert "trained 3 steps" in (warm / "log.txt").read_text()
+    assert "warm: 3 steps in " in (warm / "log.txt").read_text()  # the stage's one console line, also in its log
     saved = json.loads((warm / STAGE_FILE).read_text())
     assert saved["config"]["recipe"]["warmstart"]["d"] == 0.5 and saved["env"]["versions"]["torch"]
 
