@@ -16,6 +16,7 @@ command is re-run with the same config (delete the output folder to start over).
 from __future__ import annotations
 
 import argparse
+import re
 from pathlib import Path
 
 from rbencore_nav.cli.contract import bounded_int
@@ -83,7 +84,8 @@ def console_table(markdown: str, width: int | None = None) -> str:
     lines = markdown.splitlines()
     if width is None or max(map(len, lines)) <= width:
         return markdown
-    cells = [tuple(c.strip() for c in line.strip().strip("|").split("|")) for line in lines]
+    cells = [tuple(c.strip().replace("\\|", "|") for c in re.split(r"(?<!\\)\|", line.strip()[1:-1]))
+             for line in lines]  # cells split at the unescaped pipes
     return render_rich(TableData("", cells[0], 1, tuple(cells[2:])), width).rstrip("\n")
 
 

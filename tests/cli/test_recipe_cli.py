@@ -115,3 +115,15 @@ def test_quiet_work_shows_only_its_warnings(capsys) -> None:
 def test_eval_prints_no_raw_config_line(cli) -> None:
     res = cli("eval")
     assert res.rc == 0 and "config:" not in res.err and "config:" not in res.out
+
+
+def test_demo_tables_fit_the_terminal() -> None:
+    """Without a terminal the markdown is printed as it is; a narrower terminal gets column groups that fit it,
+    every cell kept (an escaped pipe is a cell's text, not a column)."""
+    from rbencore_nav.cli.demo_cmd import console_table
+
+    md = "| Check | measured | bar | |\n|---|---|---|---|\n| a \\| b | 1.0% | >= 97 % | FAIL |"
+    assert console_table(md) == md  # captured stdout is not a terminal
+    narrow = console_table(md, width=30)
+    assert max(map(len, narrow.splitlines())) <= 30
+    assert all(cell in narrow for cell in ("a | b", "1.0%", ">= 97 %", "FAIL", "(continued)"))
