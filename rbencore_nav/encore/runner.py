@@ -267,8 +267,9 @@ def _refine_locked(shard: _Shard, model: Any, settings: RefineSettings, trace_to
     done, truncated = _scan_existing(path, run, shard.ids)
     todo = [c for c in shard.chunks if not all(d.id in done for d in c)]
     n_todo = sum(1 for c in todo for d in c if d.id not in done)
-    log.info("rank %d/%d: %d demos in shard, %d already done, %d to refine -> %s", rank, world_size,
-             len(shard.ids), len(done), n_todo, path)
+    log.log(logging.INFO if world_size > 1 or done else logging.DEBUG,  # a plain single-process run: no line
+            "rank %d/%d: %d demos in shard, %d already done, %d to refine -> %s", rank, world_size, len(shard.ids),
+            len(done), n_todo, path)
     written = 0
     with open(path, "a", encoding="utf-8") as fh:
         bar = progress_bar(n_todo, desc=f"refine rank {rank} (K={settings.k})", unit="demo")

@@ -132,7 +132,7 @@ def cached_folder(out: Path, identity: dict[str, Any], build: Callable[[], Any],
     """
     stamp = out / CACHE_FILE
     if check_cache(stamp, identity).valid:
-        log.info("reusing %s in %s", what, out)
+        log.debug("reusing %s in %s", what, out)
         return True, None
     stamp.unlink(missing_ok=True)  # a folder half rewritten by a failed build must not look valid
     built = build()
@@ -166,7 +166,7 @@ def _highway(cfg: RecipeConfig, root: Path) -> DataBundle:
     if not val:
         raise ValueError(f"{held}: the {cfg.data.eval_split} split is empty (config data.highway_"
                          f"{cfg.data.eval_split}_fraction is 0 or too small for data.highway_episodes)")
-    log.info("highway: evaluating the %s split (%d scenes)", cfg.data.eval_split, min(len(val), cfg.data.max_val or len(val)))
+    log.debug("highway: evaluating the %s split (%d scenes)", cfg.data.eval_split, min(len(val), cfg.data.max_val or len(val)))
     return DataBundle(_cap(split("train"), cfg.data.max_train),
                       _cap(val, cfg.data.max_val), types, str(out / "eval_bundle"), "highway")
 
