@@ -203,8 +203,19 @@ def atomic_write_json(path: str | Path, obj: Any, *, allow_nan: bool = True, ind
     Returns:
         ``path``.
     """
-    text = json.dumps(obj, indent=indent, sort_keys=False, default=_json_default, allow_nan=allow_nan)
-    return atomic_write_text(path, text + "\n")
+    return atomic_write_text(path, json_text(obj, allow_nan=allow_nan, indent=indent))
+
+
+def json_text(obj: Any, *, allow_nan: bool = True, indent: int | None = 2) -> str:
+    """The text :func:`atomic_write_json` writes (for a file written inside a transaction, e.g.
+    :class:`~rbencore_nav.core.staging.StagedOutputs`): ``obj`` as JSON with a final newline.
+
+    Args:
+        obj: JSON-serialisable object (numpy arrays / scalars, sets and paths are converted).
+        allow_nan: When False a NaN / infinity anywhere is a ``ValueError``.
+        indent: Spaces per nesting level (None: one line).
+    """
+    return json.dumps(obj, indent=indent, sort_keys=False, default=_json_default, allow_nan=allow_nan) + "\n"
 
 
 def _json_default(obj: Any) -> Any:

@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import csv
 import io
-import json
 import re
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -29,7 +28,7 @@ from typing import Any
 
 import numpy as np
 
-from rbencore_nav.core.provenance import env_block
+from rbencore_nav.core.provenance import env_block, json_text
 from rbencore_nav.core.staging import StagedOutputs
 from rbencore_nav.evaluation.report import EvalReport, clean_float
 from rbencore_nav.evaluation.tables import render_markdown
@@ -157,7 +156,7 @@ def write_results(reports: Sequence[EvalReport], out: str | Path, config: Mappin
     """
     folder, stem = output_names(out)
     check_csv_names([(r.metric, r.pred_name) for r in reports])
-    text = json.dumps(_jsonable(results_dict(reports, config)), indent=2, allow_nan=False) + "\n"
+    text = json_text(_jsonable(results_dict(reports, config)), allow_nan=False)
     with StagedOutputs(folder) as stage:
         for r in reports:
             stage.write_text(csv_name(r), per_sample_csv(r))

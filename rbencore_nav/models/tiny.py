@@ -81,13 +81,12 @@ def default_corpus(seed: int = 0, n_numbers: int = 64) -> list[str]:
 
     rng = np.random.default_rng(seed)
     texts: list[str] = [_EXTRA_WORDS]
-    for domain, types in (("driving", DRIVING_PRIMITIVES), ("navigation", NAVIGATION_PRIMITIVES)):
+    # per domain: primitives, action points and scale, and an example context
+    examples = (("driving", DRIVING_PRIMITIVES, 6, 10.0, Context(text="Ego speed 25.3 m/s, lane 2 of 3.")),
+                ("navigation", NAVIGATION_PRIMITIVES, 5, 1.0,
+                 Context(text="", task="go to the door", embodiment="legged robot")))
+    for domain, types, n_pts, scale, ctx in examples:
         texts += [t.description for t in types] + [t.tag for t in types]
-        n_pts = 6 if domain == "driving" else 5
-        scale = 10.0 if domain == "driving" else 1.0
-        ctx = Context(text="Ego speed 25.3 m/s, lane 2 of 3." if domain == "driving" else "",
-                      task="go to the door" if domain == "navigation" else "",
-                      embodiment="legged robot" if domain == "navigation" else "")
         demo = Demonstration(id=f"corpus-{domain}", domain=domain, context=ctx,
                              action=rng.normal(size=(n_pts, 2)) * scale,
                              primitives={t.name: f"{t.name} text" for t in types})

@@ -30,6 +30,16 @@ log = logging.getLogger(__name__)
 STAMP = "rbencore_base.json"
 
 
+#: The config fields the base checkpoint is built from: the whole ``pretrain`` section, ``model.base_path`` and the
+#: ``model.tiny_*`` fields.
+BASE_FIELD_PREFIXES = ("pretrain.", "model.base_path", "model.tiny_")
+
+
+def base_depends_on(param: str) -> bool:
+    """Whether the base checkpoint is built from config field ``param`` (``section.key``)."""
+    return param.startswith(BASE_FIELD_PREFIXES)
+
+
 def tokenizer_corpus(demos: Sequence[Demonstration], types: Sequence[PrimitiveType], limit: int = 400,
                      action_format: str = "metres") -> list[str]:
     """Texts that the tiny tokenizer is trained on: our format corpus plus rendered training sequences (actions

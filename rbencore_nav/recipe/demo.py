@@ -17,7 +17,6 @@ loaded once for all its predictions (and, for R&B-EnCoRe, the closed loop).
 
 from __future__ import annotations
 
-import json
 import logging
 import time
 from collections.abc import Iterator, Mapping
@@ -26,10 +25,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from rbencore_nav.core.provenance import atomic_write_json, atomic_write_text, env_block
+from rbencore_nav.core.records import write_jsonl
 from rbencore_nav.evaluation.report import EvalReport
+from rbencore_nav.evaluation.tables import TableData, format_number, render_markdown_plain
 from rbencore_nav.recipe.config import RecipeConfig, load_config
 from rbencore_nav.recipe.methods import METHODS, RBE, MethodScores, method_enabled, score_predictions
 
@@ -188,7 +187,7 @@ def reference_predictions(data: Any, out: Path) -> dict[str, dict[str, Any]]:
     for label, folder, preds in (("Constant velocity", "constant_velocity", constant_velocity_predictions(data.val)),
                                  ("Ridge on the context", "ridge", ridge.predict(list(data.val)))):
         rows = [{"token": t, "trajectory": traj, "parse_failed": False} for t, traj in preds.items()]
-        atomic_write_text(out / folder / "predictions.jsonl", "".join(json.dumps(r) + "\n" for r in rows))
+        write_jsonl(out / folder / "predictions.jsonl", rows)
         results[label] = {"dir": str(out / folder), "n_parse_failed": 0, "n_hit_cap": 0, "mean_tokens": None,
                           "trained": False}
     results["Ridge on the context"]["params"] = {"lambda": ridge.lam, "features": ridge.featurizer.dim,
@@ -232,36 +231,34 @@ def primitive_table(refine: dict[str, Any], keep_rate: dict[str, float], answers
 
 
 def _fmt(v: Any, nd: int = 2) -> str:
-    return "-" if v is None or (isinstance(v, float) and not np.isfinite(v)) else f"{v:.{nd}f}"
+    return format_number(v, nd, missing="-")
 
 
 def summary_table(methods: dict[str, dict[str, Any]], closed: dict[str, Any], metric: str) -> str:
     """Markdown table in the layout of the paper's Table III (preset ``metric``), plus the L2 over the answers that
     parsed, the fallback (parse-failure) count, generated tokens and the closed-loop crash rate."""
-    head = (f"| Method ({metric}) | L2 1s | L2 2s | L2 3s | L2 Avg | L2 Avg (parsed) | Col 1s | Col 2s | Col 3s "
-            "| Col Avg | parse fail | tokens | crash % |")
-    lines = [head, "|" + "---|" * 13]
+    head = (f"Method ({metric})", "L2 1s", "L2 2s", "L2 3s", "L2 Avg", "L2 Avg (parsed)", "Col 1s", "Col 2s",
+            "Col 3s", "Col Avg", "parse fail", "tokens", "crash %")
+    rows = []
     for name, m in methods.items():
         ev = EvalReport.from_dict(m["eval"][metric])
         parsed = EvalReport.from_dict(m["eval"]["parsed"]).value("l2", "avg")
         crash = closed.get(name, {}).get("summary", {}).get("crash_rate")
-        lines.append("| " + " | ".join([
-            name, *(_fmt(ev.value("l2", k)) for k in ("1s", "2s", "3s", "avg")), _fmt(parsed),
-            *(_fmt(ev.value("collision", k)) for k in ("1s", "2s", "3s", "avg")),
-            f"{ev.counts.n_fallback}/{ev.counts.n_samples}", _fmt(m.get("mean_tokens"), 0),
-            _fmt(None if crash is None else 100 * crash, 1)]) + " |")
-    return "\n".join(lines)
+        rows.append((name, *(_fmt(ev.value("l2", k)) for k in ("1s", "2s", "3s", "avg")), _fmt(parsed),
+                     *(_fmt(ev.value("collision", k)) for k in ("1s", "2s", "3s", "avg")),
+                     f"{ev.counts.n_fallback}/{ev.counts.n_samples}", _fmt(m.get("mean_tokens"), 0),
+                     _fmt(None if crash is None else 100 * crash, 1)))
+    return render_markdown_plain(TableData(f"methods ({metric})", head, 1, tuple(rows)))
 
 
 def frequency_table(rows: list[dict[str, Any]]) -> str:
     """Markdown table of :func:`primitive_table` rows."""
-    lines = ["| Primitive | warm start | posterior candidates | refined | ΔI estimate | action term | reasoning term "
-             "| R&B answers |", "|---|---|---|---|---|---|---|---|"]
-    for r in rows:
-        lines.append(f"| {r['primitive']} | {_fmt(r['warmstart_rate'])} | {_fmt(r['candidate_freq'])} | "
-                     f"{_fmt(r['refined_freq'])} | {_fmt(r['delta_I'], 3)} | {_fmt(r['action_term'])} | "
-                     f"{_fmt(r['reasoning_term'])} | {_fmt(r['answer_freq'])} |")
-    return "\n".join(lines)
+    head = ("Primitive", "warm start", "posterior candidates", "refined", "ΔI estimate", "action term",
+            "reasoning term", "R&B answers")
+    return render_markdown_plain(TableData("primitive frequencies", head, 1, tuple(
+        (r["primitive"], _fmt(r["warmstart_rate"]), _fmt(r["candidate_freq"]), _fmt(r["refined_freq"]),
+         _fmt(r["delta_I"], 3), _fmt(r["action_term"]), _fmt(r["reasoning_term"]), _fmt(r["answer_freq"]))
+        for r in rows)))
 
 
 def refine_diagnostics(refine: dict[str, Any]) -> dict[str, Any]:
@@ -291,9 +288,8 @@ class Check:
 
 def checks_table(checks: list[Check]) -> str:
     """Markdown table of the acceptance checks."""
-    lines = ["| Check | measured | bar | |", "|---|---|---|---|"]
-    lines += [f"| {c.name} | {c.value} | {c.bar} | {'pass' if c.passed else 'FAIL'} |" for c in checks]
-    return "\n".join(lines)
+    return render_markdown_plain(TableData("checks", ("Check", "measured", "bar", ""), 1, tuple(
+        (c.name, c.value, c.bar, "pass" if c.passed else "FAIL") for c in checks)))
 
 
 def _plot(rows: list[dict[str, Any]], refine: dict[str, Any], warm: dict[str, Any], n_answers: int, cfg: RecipeConfig,

@@ -31,6 +31,7 @@ import numpy as np
 
 from rbencore_nav.core.provenance import atomic_write_json, atomic_write_text, env_block
 from rbencore_nav.evaluation.report import EvalReport
+from rbencore_nav.evaluation.tables import TableData, format_number, render_markdown_plain
 from rbencore_nav.recipe.demo import Check, DemoResult, checks_table, demo_config
 from rbencore_nav.recipe.methods import RBE
 
@@ -185,46 +186,46 @@ def frequency_rows(seed_summaries: Sequence[Mapping[str, Any]], roles: Mapping[s
 
 
 def _fmt(v: Any, nd: int = 2) -> str:
-    return "-" if v is None or (isinstance(v, float) and not np.isfinite(v)) else f"{v:.{nd}f}"
+    return format_number(v, nd, missing="-")
 
 
 def method_table(rows: Sequence[Mapping[str, Any]], metric: str, n_seeds: int) -> str:
     """Markdown: the method table (means over ``n_seeds`` seeds)."""
-    head = (f"| Method ({metric}, mean of {n_seeds} seeds) | L2 1s | L2 2s | L2 3s | L2 Avg | sd (seeds) | "
-            "L2 Avg (parsed) | Col 1s | Col 2s | Col 3s | Col Avg | parse fail | tokens |")
-    lines = [head, "|" + "---|" * 13]
-    for r in rows:
-        lines.append("| " + " | ".join([r["method"], *(_fmt(r[f"l2_{k}"]) for k in ("1s", "2s", "3s", "avg")),
-                                         _fmt(r["l2_avg_sd"]), _fmt(r["l2_avg_parsed"]),
-                                         *(_fmt(r[f"collision_{k}"]) for k in ("1s", "2s", "3s", "avg")),
-                                         f"{r['n_fallback']}/{r['n_rows']}", _fmt(r["tokens"], 0)]) + " |")
-    return "\n".join(lines)
+    head = (f"Method ({metric}, mean of {n_seeds} seeds)", "L2 1s", "L2 2s", "L2 3s", "L2 Avg", "sd (seeds)",
+            "L2 Avg (parsed)", "Col 1s", "Col 2s", "Col 3s", "Col Avg", "parse fail", "tokens")
+    return render_markdown_plain(TableData("methods", head, 1, tuple(
+        (r["method"], *(_fmt(r[f"l2_{k}"]) for k in ("1s", "2s", "3s", "avg")), _fmt(r["l2_avg_sd"]),
+         _fmt(r["l2_avg_parsed"]), *(_fmt(r[f"collision_{k}"]) for k in ("1s", "2s", "3s", "avg")),
+         f"{r['n_fallback']}/{r['n_rows']}", _fmt(r["tokens"], 0)) for r in rows)))
 
 
 def difference_table(diffs: Sequence[PairedDifference]) -> str:
     """Markdown: R&B-EnCoRe minus each baseline with 95 % paired bootstrap intervals."""
-    lines = ["| R&B-EnCoRe minus | L2 avg diff [m] | 95 % CI | baseline L2 avg | Col avg diff [%] | 95 % CI | scenes |",
-             "|---|---|---|---|---|---|---|"]
-    by = {}
+    by: dict[str, dict[str, PairedDifference]] = {}
     for d in diffs:
         by.setdefault(d.baseline, {})[d.metric] = d
-    for name, m in by.items():
-        l2, col = m["l2_avg"], m["col_avg"]
-        lines.append(f"| {name} | {l2.mean:+.3f} | [{l2.low:+.3f}, {l2.high:+.3f}] | {l2.baseline_mean:.3f} | "
-                     f"{col.mean:+.2f} | [{col.low:+.2f}, {col.high:+.2f}] | {l2.n_scenes} |")
-    return "\n".join(lines)
+
+    def signed(v: float, nd: int) -> str:
+        return format_number(v, nd, sign=True)
+
+    rows = tuple((name, signed(m["l2_avg"].mean, 3), f"[{signed(m['l2_avg'].low, 3)}, {signed(m['l2_avg'].high, 3)}]",
+                  format_number(m["l2_avg"].baseline_mean, 3), signed(m["col_avg"].mean, 2),
+                  f"[{signed(m['col_avg'].low, 2)}, {signed(m['col_avg'].high, 2)}]", str(m["l2_avg"].n_scenes))
+                 for name, m in by.items())
+    head = ("R&B-EnCoRe minus", "L2 avg diff [m]", "95 % CI", "baseline L2 avg", "Col avg diff [%]", "95 % CI",
+            "scenes")
+    return render_markdown_plain(TableData("paired differences", head, 1, rows))
 
 
 def frequency_table(rows: Sequence[Mapping[str, Any]]) -> str:
     """Markdown: the per-primitive refinement table."""
-    lines = ["| Primitive | role | candidates | refined (pooled) | 95 % CI | per seed | ΔI | action term | "
-             "reasoning term | R&B answers |", "|---|---|---|---|---|---|---|---|---|---|"]
-    for r in rows:
-        seeds = " / ".join(_fmt(v) for v in r["refined_per_seed"])
-        lines.append(f"| {r['primitive']} | {r['role']} | {_fmt(r['candidate_freq'])} | {_fmt(r['refined_freq'], 3)} | "
-                     f"[{_fmt(r['refined_low'], 3)}, {_fmt(r['refined_high'], 3)}] | {seeds} | {_fmt(r['delta_I'], 3)} | "
-                     f"{_fmt(r['action_term'])} | {_fmt(r['reasoning_term'])} | {_fmt(r['answer_freq'])} |")
-    return "\n".join(lines)
+    head = ("Primitive", "role", "candidates", "refined (pooled)", "95 % CI", "per seed", "ΔI", "action term",
+            "reasoning term", "R&B answers")
+    return render_markdown_plain(TableData("primitive frequencies", head, 1, tuple(
+        (r["primitive"], r["role"], _fmt(r["candidate_freq"]), _fmt(r["refined_freq"], 3),
+         f"[{_fmt(r['refined_low'], 3)}, {_fmt(r['refined_high'], 3)}]",
+         " / ".join(_fmt(v) for v in r["refined_per_seed"]), _fmt(r["delta_I"], 3), _fmt(r["action_term"]),
+         _fmt(r["reasoning_term"]), _fmt(r["answer_freq"])) for r in rows)))
 
 
 def miniature_checks(rows: Sequence[Mapping[str, Any]], diffs: Sequence[PairedDifference],

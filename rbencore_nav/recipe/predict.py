@@ -15,7 +15,6 @@ predictions in memory (callers use them directly; the files are the artifacts).
 
 from __future__ import annotations
 
-import json
 import logging
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
@@ -24,8 +23,8 @@ from typing import Any
 
 import numpy as np
 
-from rbencore_nav.core.provenance import atomic_write_json, atomic_write_text, env_block
-from rbencore_nav.core.records import DRIVING_HORIZON, Demonstration
+from rbencore_nav.core.provenance import atomic_write_json, env_block
+from rbencore_nav.core.records import DRIVING_HORIZON, Demonstration, write_jsonl
 from rbencore_nav.recipe.config import ModelConfig, PredictConfig
 
 log = logging.getLogger(__name__)
@@ -92,25 +91,50 @@ class PredictResult:
         return {n: sum(n in p.primitives for p in self.predictions) / max(len(self.predictions), 1) for n in names}
 
 
-def _parse(text: str, demo: Demonstration, types: Sequence[Any], action_format: str = "metres"
-           ) -> tuple[np.ndarray | None, bool, str, tuple[str, ...]]:
-    """``(action, parse_failed, reason, primitive names)`` of one answer; a driving action is decoded from
-    ``action_format`` to metres (a parse failure stays the stationary fallback, zeros, in metres)."""
+def _parse_driving(text: str, demo: Demonstration, action_format: str) -> tuple[np.ndarray, bool, str]:
+    """The planned trajectory in metres (decoded from ``action_format``; a parse failure stays the stationary
+    fallback, zeros, in metres)."""
     from rbencore_nav.encore.action_format import decode_action
-    from rbencore_nav.encore.parse import parse_reasoning, parse_trajectory
-    from rbencore_nav.encore.sequences import split_output
+    from rbencore_nav.encore.parse import parse_trajectory
 
-    domain = demo.domain
-    names = parse_reasoning(text, types, domain).names
-    if domain == "driving":
-        p = parse_trajectory(text, DRIVING_HORIZON, domain)
-        traj = p.traj if p.parse_failed else decode_action(p.traj, demo, action_format)
-        return traj, p.parse_failed, p.reason, names
+    p = parse_trajectory(text, DRIVING_HORIZON, demo.domain)
+    return (p.traj if p.parse_failed else decode_action(p.traj, demo, action_format)), p.parse_failed, p.reason
+
+
+def _parse_navigation(text: str, demo: Demonstration, action_format: str) -> tuple[np.ndarray | None, bool, str]:
+    """The trace after the action header (``None`` when there is none that parses)."""
+    from rbencore_nav.encore.sequences import split_output
     from rbencore_nav.metrics.navitrace.parse import parse_trace
 
-    _, action = split_output(text, domain)
+    _, action = split_output(text, demo.domain)
     trace = parse_trace(action) if action else None
-    return trace, trace is None, "" if trace is not None else "no parseable trace after the action header", names
+    return trace, trace is None, "" if trace is not None else "no parseable trace after the action header"
+
+
+def _driving_row(p: Prediction, demo: Demonstration) -> dict[str, Any]:
+    """A ``predictions.jsonl`` row in the planning evaluation's format."""
+    return {"token": p.demo_id, "trajectory": np.asarray(p.action).tolist(), "parse_failed": p.parse_failed,
+            "error": p.reason}
+
+
+def _navigation_row(p: Prediction, demo: Demonstration) -> dict[str, Any]:
+    """A ``predictions.jsonl`` row in the NaviTrace evaluation's format."""
+    return {"sample_id": demo.meta.get("sample_id", p.demo_id.split("|")[0]), "embodiment": demo.context.embodiment,
+            "trace": None if p.action is None else np.asarray(p.action).tolist()}
+
+
+#: Per domain: the action parser of a generated answer and the evaluation row of a prediction.
+DOMAIN_OUTPUTS: dict[str, tuple[Any, Any]] = {"driving": (_parse_driving, _driving_row),
+                                               "navigation": (_parse_navigation, _navigation_row)}
+
+
+def _parse(text: str, demo: Demonstration, types: Sequence[Any], action_format: str = "metres"
+           ) -> tuple[np.ndarray | None, bool, str, tuple[str, ...]]:
+    """``(action, parse_failed, reason, primitive names)`` of one answer."""
+    from rbencore_nav.encore.parse import parse_reasoning
+
+    action, failed, reason = DOMAIN_OUTPUTS[demo.domain][0](text, demo, action_format)
+    return action, failed, reason, parse_reasoning(text, types, demo.domain).names
 
 
 def predict_demos(reasoner: Any, demos: Sequence[Demonstration], *, mode: str = "reason",
@@ -140,16 +164,9 @@ def write_predictions(preds: Sequence[Prediction], demos: Sequence[Demonstration
     out = Path(out_dir)
     by_id = {d.id: d for d in demos}
     domain = demos[0].domain if demos else "driving"
-    if domain == "driving":
-        rows = [{"token": p.demo_id, "trajectory": np.asarray(p.action).tolist(), "parse_failed": p.parse_failed,
-                 "error": p.reason} for p in preds]
-        atomic_write_text(out / "predictions.jsonl", "".join(json.dumps(r) + "\n" for r in rows))
-    else:
-        rows = [{"sample_id": by_id[p.demo_id].meta.get("sample_id", p.demo_id.split("|")[0]),
-                 "embodiment": by_id[p.demo_id].context.embodiment,
-                 "trace": None if p.action is None else np.asarray(p.action).tolist()} for p in preds]
-        atomic_write_text(out / "predictions.jsonl", "".join(json.dumps(r) + "\n" for r in rows))
-    atomic_write_text(out / "per_sample.jsonl", "".join(json.dumps(p.to_dict()) + "\n" for p in preds))
+    row = DOMAIN_OUTPUTS[domain][1]
+    write_jsonl(out / "predictions.jsonl", [row(p, by_id[p.demo_id]) for p in preds])
+    write_jsonl(out / "per_sample.jsonl", preds)
     n = max(len(preds), 1)
     summary = {"n_samples": len(preds), "n_parse_failed": sum(p.parse_failed for p in preds),
                "n_hit_cap": sum(p.hit_cap for p in preds),

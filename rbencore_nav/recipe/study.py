@@ -132,9 +132,15 @@ def value_config(cfg: RecipeConfig, param: str, value: Any) -> RecipeConfig:
 
 def check_values(cfg: RecipeConfig, param: str, values: Sequence[Any]) -> list[Any]:
     """The values of ``param`` as the config resolver reads them (strings as ``--set`` values), each checked by
-    building its config (:func:`value_config`); distinct. ``refine.seed`` values are checked as ``seed``."""
+    building its config (:func:`value_config`); distinct. ``refine.seed`` values are checked as ``seed``. A field the
+    base checkpoint is built from (:func:`rbencore_nav.recipe.base.base_depends_on`) is refused."""
+    from rbencore_nav.recipe.base import base_depends_on
+
     if not values:
         raise ValueError(f"ablation of {param}: no values given")
+    if base_depends_on(param):
+        raise ValueError(f"ablation of {param}: a study builds its base checkpoint once, from this field's configured "
+                         "value, so every value would share one base; run one study per value (--set) instead")
     if param != REFINE_SEED:
         field_value(cfg, param)  # an unknown field: KeyError naming the valid ones
     out = [field_value(value_config(cfg, param, v), _field_key(param)) for v in values]

@@ -73,11 +73,11 @@ def _demos_file(data, path: Path) -> Path:
 
 def test_predict_on_a_full_disk_leaves_no_partial_results(tiny_recipe: dict, tmp_path: Path, monkeypatch,
                                                           capsys) -> None:
-    from rbencore_nav.recipe import predict as predict_mod
+    from rbencore_nav.core import provenance
 
     demos = _demos_file(tiny_recipe["data"], tmp_path / "val.jsonl")
     out = tmp_path / "pred"
-    real_write = predict_mod.atomic_write_text
+    real_write = provenance.atomic_write_text
     calls: list[str] = []
 
     def write_then_full(path, text):  # the first file is written, the second finds the disk full
@@ -86,7 +86,7 @@ def test_predict_on_a_full_disk_leaves_no_partial_results(tiny_recipe: dict, tmp
             raise OSError(errno.ENOSPC, "No space left on device", str(path))
         return real_write(path, text)
 
-    monkeypatch.setattr(predict_mod, "atomic_write_text", write_then_full)
+    monkeypatch.setattr(provenance, "atomic_write_text", write_then_full)
     capsys.readouterr()
     rc = main(["predict", "--run-dir", str(tiny_recipe["warm_dir"]), "--demos", str(demos), "--out", str(out),
                "--max-new-tokens", "8", "--allow-external-paths"])  # the demos point at the data cache's images
@@ -98,7 +98,7 @@ def test_predict_on_a_full_disk_leaves_no_partial_results(tiny_recipe: dict, tmp
     assert not out.exists()  # neither the first file nor any staging folder is left
     assert sorted(p.name for p in tmp_path.iterdir()) == ["val.jsonl"]
 
-    monkeypatch.setattr(predict_mod, "atomic_write_text", real_write)
+    monkeypatch.setattr(provenance, "atomic_write_text", real_write)
     assert main(["predict", "--run-dir", str(tiny_recipe["warm_dir"]), "--demos", str(demos), "--out", str(out),
                  "--max-new-tokens", "8", "--allow-external-paths"]) == 0
     assert sorted(p.name for p in out.iterdir()) == ["per_sample.jsonl", "predict.json", "predictions.jsonl"]

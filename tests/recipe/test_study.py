@@ -159,6 +159,9 @@ def test_warm_start_per_value_exactly_for_the_fields_it_is_trained_from() -> Non
 
 def test_values_are_read_as_the_config_resolver_reads_them(tiny_cfg) -> None:
     assert check_values(tiny_cfg, "refine.k", ["2", 4]) == [2, 4]
+    for base_field in ("pretrain.steps", "model.tiny_hidden", "model.base_path"):  # the base is built once
+        with pytest.raises(ValueError, match=f"ablation of {base_field}: a study builds its base checkpoint once"):
+            check_values(tiny_cfg, base_field, [1, 2])
     assert check_values(tiny_cfg, "refine.temperature", ["0.7", 1]) == [0.7, 1.0]
     assert check_values(tiny_cfg, "warmstart.shuffle", ["true", "no"]) == [True, False]
     assert check_values(tiny_cfg, "warmstart.shuffle", [True, False]) == [True, False]
