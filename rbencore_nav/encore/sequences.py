@@ -40,6 +40,8 @@ KINDS = ("prior", "posterior", "noreason", "forced", "zeroshot")
 ACTION_HEADER = {"driving": "Planned Trajectory:", "navigation": "Trace:"}
 REASONING_ACTION_SEPARATOR = "\n\n"
 """Text between the reasoning and the action in a prior completion (part of the action segment)."""
+#: Per domain: one point of an action list (driving: GPT-Driver ``(x,y)`` tuples; navigation: ``[x, y]`` lists).
+POINT_FORMAT = {"driving": "({x},{y})", "navigation": "[{x}, {y}]"}
 
 _INSTRUCTION = {
     "driving": "Plan 6 ego waypoints, one per 0.5 s (x right, y forward, metres).",
@@ -110,11 +112,8 @@ def format_action(action: np.ndarray, domain: str, decimals: int = 2) -> str:
         decimals: Digits after the point.
     """
     a = np.asarray(action, dtype=np.float64)
-    f = f"{{:.{decimals}f}}"
-    if domain == "driving":
-        body = "[" + ", ".join(f"({f.format(x)},{f.format(y)})" for x, y in a) + "]"
-    else:
-        body = "[" + ", ".join(f"[{f.format(x)}, {f.format(y)}]" for x, y in a) + "]"
+    point = POINT_FORMAT[domain]
+    body = "[" + ", ".join(point.format(x=f"{x:.{decimals}f}", y=f"{y:.{decimals}f}") for x, y in a) + "]"
     return f"{ACTION_HEADER[domain]}\n{body}"
 
 
