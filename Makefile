@@ -33,12 +33,13 @@ export HYPOTHESIS_PROFILE
 # Exactly the lock (CPU torch 2.13.0+cpu, pip and setuptools included), every file checked against its hash; then
 # the project itself on top, resolving nothing and built with the locked setuptools (PYTHONWARNINGS drops only
 # setuptools' informational "Editable installation." screen, which every flat-layout editable install prints).
-# Quiet: two lines on the console (this one's start, check_lock's verdict) unless something fails.
+# Quiet: two lines on the console (this one's start, check_lock's verdict); pip shows errors only (-qq: no warnings
+# about the machine's own pip configuration), and check_lock then verifies the environment against the lock.
 $(STAMP): pyproject.toml $(LOCK)
 	@echo "installing .venv from $(LOCK)"
 	@test -x $(BIN)/python || $(PY) -m venv $(VENV)
-	@$(BIN)/python -m pip install -q --require-hashes --no-deps -r $(LOCK)
-	@PYTHONWARNINGS="ignore:Editable installation" $(BIN)/python -m pip install -q --no-deps --no-build-isolation -e .
+	@$(BIN)/python -m pip install -qq --require-hashes --no-deps -r $(LOCK)
+	@PYTHONWARNINGS="ignore:Editable installation" $(BIN)/python -m pip install -qq --no-deps --no-build-isolation -e .
 	@$(BIN)/python scripts/check_lock.py --prune $(BIN)/python $(LOCK)
 	@rm -f $(VENV)/.installed-*; touch $(STAMP)
 
