@@ -23,7 +23,7 @@ from __future__ import annotations
 import logging
 import time
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
@@ -68,8 +68,8 @@ class PairedDifference:
     n_scenes: int
 
     def to_dict(self) -> dict[str, Any]:
-        return {"baseline": self.baseline, "metric": self.metric, "mean": self.mean, "low": self.low,
-                "high": self.high, "baseline_mean": self.baseline_mean, "n_scenes": self.n_scenes}
+        """The difference as a JSON-ready dict (``miniature.json``)."""
+        return asdict(self)
 
 
 def per_scene(eval_rows: Sequence[Mapping[str, Any]]) -> dict[str, tuple[float, float]]:

@@ -55,7 +55,6 @@ class DiversityConfig:
     time_wanted: float = 1.5
 
     def to_dict(self) -> dict[str, Any]:
-
         """The record as a JSON-ready dict (the inverse of :meth:`from_dict`)."""
         return {"other_speed": list(self.other_speed), "ego_speed": list(self.ego_speed),
                 "resample_s": list(self.resample_s), "lane_change_p": self.lane_change_p,

@@ -14,7 +14,7 @@ is about 130 tokens; the trajectory adds 75.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass, fields
 from typing import Any
 
 import numpy as np
@@ -67,15 +67,13 @@ class EgoState:
     steering: float
 
     def to_dict(self) -> dict[str, float]:
-
         """The record as a JSON-ready dict (the inverse of :meth:`from_dict`)."""
-        return {"speed": self.speed, "yaw": self.yaw, "yaw_rate": self.yaw_rate, "accel": self.accel,
-                "steering": self.steering}
+        return asdict(self)
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> EgoState:
         """The record read back from :meth:`to_dict`'s dict."""
-        return cls(**{k: float(d[k]) for k in ("speed", "yaw", "yaw_rate", "accel", "steering")})
+        return cls(**{f.name: float(d[f.name]) for f in fields(cls)})
 
 
 def _pts(points: np.ndarray) -> str:
