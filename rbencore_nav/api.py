@@ -125,7 +125,8 @@ def evaluate(metrics: str | MetricSpec | Sequence[str | MetricSpec], pred: Any, 
         allow_missing: Count GT rows without a prediction instead of failing.
         exclude_fallback: Planning: leave fallback rows (answers that did not parse) unscored.
         split: NaviTrace split (``None``: every split).
-        sample_ids: NaviTrace: score only these scenarios (a list; a bare string is refused).
+        sample_ids: Score only these samples: planning tokens or NaviTrace scenario ids (a list; a bare string is
+            refused).
 
     Returns:
         The :class:`EvalResult`.
